@@ -1,0 +1,1 @@
+"""Diagram builders that wire knows_drake.systems together."""

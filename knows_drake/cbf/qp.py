@@ -1,0 +1,506 @@
+"""The CBF-QP safety filter (KNOWS appendix A), framework-free.
+
+Each control step solves
+
+    min   |dc - dc_nom|^2 + W |dtheta - dtheta_nom|^2
+          + sum_j (rho |dn_j|^2 - kappa grad_n h_j . dn_j)
+    s.t.  grad_c h_j . dc + grad_theta h_j . dtheta + grad_n h_j . dn_j >= -gamma h_j + n_j . v_j dt
+          n_j . dn_j = 0, |dc|_inf <= 0.05 m, |dtheta|_inf <= 0.5 rad, |dn_j|_inf <= epsilon
+
+over the end-effector translation dc, rotation dtheta (world frame, about the end-effector frame
+origin) and one virtual-normal increment dn_j per obstacle. The rows are the first-order form of
+the discrete-time condition h_{k+1} - h_k >= -gamma h_k for the separating-hyperplane barrier
+h_j = h(n_j) between the end-effector ellipsoid and obstacle j; the last term accounts for the
+obstacle's own motion v_j over one step. The normals persist between steps (renormalised after
+each solve), so the hyperplane turns as the arm slides around an obstacle; the small reward
+kappa for raising h keeps each normal near the best separating direction.
+
+One MathematicalProgram is built per obstacle count, the first time that count is seen; after that
+only its coefficients change from step to step. Anything that goes wrong (non-finite input,
+degenerate ellipsoid, infeasible or failed solve, a solution that violates a row) yields an
+emergency stop with the reason in the status, never an exception.
+"""
+
+# No `from __future__ import annotations` here: pydrake's YAML loader reads the dataclass
+# field types, which must stay real types rather than strings.
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.solvers import MathematicalProgram, SolverInterface, SolverOptions
+
+from knows_drake.cbf.actions import ACTION_SIZE, OscActionScaling, emergency_stop_action
+from knows_drake.cbf.barrier import evaluate_barriers
+from knows_drake.cbf.solvers import make_solver
+from knows_drake.geometry import Ellipsoid
+
+logger = logging.getLogger(__name__)
+
+_TRANSLATION = slice(0, 3)
+_ROTATION = slice(3, 6)
+_ACTION_DOFS = 6
+_IDENTITY = np.eye(3)
+_UP = np.array([0.0, 0.0, 1.0])
+_NO_NORMAL = np.full(3, np.nan)
+
+
+@dataclass
+class CbfQpConfig:
+    """Parameters of the CBF-QP filter. Loadable from YAML with pydrake's yaml_load_typed."""
+
+    # Discrete-time class-K rate: h may shrink by at most this fraction of itself per step.
+    gamma: float = 0.2
+    # epsilon: bound on each component of a normal's increment per step.
+    normal_step_bound: float = 0.1
+    # W: weight of rotation deviation relative to translation [m^2 / rad^2].
+    rotation_weight: float = 0.01
+    # rho: cost on normal increments, so the QP has a unique minimiser and stays well scaled
+    # (1e-2: a full normal step of 0.1 per component costs as much as 1.7 cm of deviation).
+    normal_regularization: float = 1e-2
+    # kappa: reward for normal increments that raise h (a term -kappa grad_n h . dn). Without it
+    # a normal only turns when its row is tight, so h(n) lags far behind the true separation and
+    # the filter brakes needlessly. The reward never changes the action when the nominal is
+    # safe: raising h only loosens the rows. 0 turns it off.
+    normal_ascent_weight: float = 0.02
+    # Required clearance between the hyperplane and each ellipsoid's surface (h - margin) [m]; it
+    # absorbs the first-order error of the rows (h is concave in n) and the solver's tolerance.
+    safety_margin: float = 0.005
+    # End-effector ellipsoid: semi-axes in the end-effector frame E and its centre p_EC.
+    ee_semi_axes: list[float] = field(default_factory=lambda: [0.05, 0.05, 0.07])
+    p_EC: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # Per-step scaling of the normalised action (LIBERO's OSC: 0.05 m, 0.5 rad).
+    max_translation: float = 0.05
+    max_rotation: float = 0.5
+    # A solver name (osqp, clarabel, scs, mosek, gurobi) and options merged over our defaults.
+    solver: str = "osqp"
+    solver_options: dict[str, float] = field(default_factory=dict)
+    # Solver tried once more when the first one fails (iteration limit, numerical trouble,
+    # infeasibility); "" for none. Only if it fails too does the filter stop.
+    fallback_solver: str = "clarabel"
+    # A solution violating any row or bound by more than this is rejected (emergency stop).
+    constraint_tolerance: float = 1e-6
+    # Account for each obstacle's estimated velocity over one control step.
+    use_obstacle_velocity: bool = True
+    time_step: float = 0.05
+    # If the nominal action already satisfies every row with dn = 0, it is the QP's unique
+    # minimiser; return it without calling the solver.
+    skip_solve_when_nominal_safe: bool = True
+    # Obstacles smaller than this in any semi-axis are treated as corrupt input [m].
+    min_semi_axis: float = 1e-4
+
+    def __post_init__(self):
+        checks = {
+            "gamma must lie in (0, 1]": 0.0 < self.gamma <= 1.0,
+            "normal_step_bound must be positive": self.normal_step_bound > 0.0,
+            "rotation_weight must be positive": self.rotation_weight > 0.0,
+            "normal_regularization must be positive": self.normal_regularization > 0.0,
+            "normal_ascent_weight must be non-negative": self.normal_ascent_weight >= 0.0,
+            "safety_margin must be non-negative": self.safety_margin >= 0.0,
+            "ee_semi_axes must be three positive numbers": len(self.ee_semi_axes) == 3
+            and all(a > 0 for a in self.ee_semi_axes),
+            "p_EC must have three entries": len(self.p_EC) == 3,
+            "max_translation and max_rotation must be positive": self.max_translation > 0
+            and self.max_rotation > 0,
+            "time_step must be positive": self.time_step > 0,
+        }
+        for message, ok in checks.items():
+            if not ok:
+                raise ValueError(f"CbfQpConfig: {message}")
+
+    @property
+    def scaling(self) -> OscActionScaling:
+        return OscActionScaling(self.max_translation, self.max_rotation)
+
+
+@dataclass(frozen=True, eq=False)
+class Obstacle:
+    """An obstacle for the filter: a stable name (keys its virtual normal), its ellipsoid and its
+    estimated world-frame velocity [m/s]."""
+
+    name: str
+    ellipsoid: Ellipsoid
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        if not isinstance(self.ellipsoid, Ellipsoid):
+            raise ValueError(f"Obstacle {self.name!r}: ellipsoid must be an Ellipsoid")
+        velocity = np.array(self.velocity, dtype=float)
+        if velocity.shape != (3,):
+            raise ValueError(f"Obstacle {self.name!r}: velocity must have shape (3,)")
+        velocity.setflags(write=False)
+        object.__setattr__(self, "velocity", velocity)
+        # The filter's per-step view of this (immutable) obstacle, packed once:
+        # centre, semi-axes, velocity, shape matrix.
+        e = self.ellipsoid
+        packed = np.concatenate([e.center, e.semi_axes, velocity, e.shape_matrix.reshape(-1)])
+        packed.setflags(write=False)
+        object.__setattr__(self, "packed", packed)
+
+
+@dataclass(frozen=True)
+class FilterStatus:
+    """What the filter did in one step.
+
+    Attributes:
+        obstacle_names: the obstacles considered, in input order.
+        barrier_values: h_j - safety_margin [m] at the current state, with the normals used for
+            the rows (negative: that plane no longer certifies the clearance).
+        active_obstacles: names whose row is tight at the solution.
+        emergency_stop: whether the output is the emergency-stop action.
+        reason: why it stopped ('' otherwise).
+        solved: whether the solver was called (False when the nominal action was already safe).
+        solver: the name of the solver that produced the action (the fallback's if it did).
+        solve_time_s: wall time of the whole filter step.
+        max_violation: largest row or bound violation of the returned solution.
+        intervention: |safe - nominal| in physical units (metres and radians together).
+    """
+
+    obstacle_names: tuple[str, ...] = ()
+    barrier_values: tuple[float, ...] = ()
+    active_obstacles: tuple[str, ...] = ()
+    emergency_stop: bool = False
+    reason: str = ""
+    solved: bool = False
+    solver: str = ""
+    solve_time_s: float = 0.0
+    max_violation: float = 0.0
+    intervention: float = 0.0
+
+    @property
+    def min_barrier(self) -> float:
+        return min(self.barrier_values, default=float("inf"))
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """The filtered action, the normals for the next step and what happened.
+
+    `decision` is the QP's solution (dc [m], dtheta [rad], then dn_j for each obstacle in input
+    order), or None after an emergency stop.
+    """
+
+    action: np.ndarray
+    normals: Mapping[str, np.ndarray]
+    status: FilterStatus
+    decision: np.ndarray | None = None
+
+
+class _InvalidInputError(Exception):
+    pass
+
+
+class _Program:
+    """The QP's MathematicalProgram for a fixed number m of obstacles."""
+
+    def __init__(self, num_obstacles: int, hessian_diagonal_head: np.ndarray, rho: float):
+        m = num_obstacles
+        self.num_vars = _ACTION_DOFS + 3 * m
+        self.prog = MathematicalProgram()
+        self.x = self.prog.NewContinuousVariables(self.num_vars, "x")
+        diagonal = np.concatenate([hessian_diagonal_head, np.full(3 * m, 2.0 * rho)])
+        self.hessian = np.diag(diagonal)
+        self.cost = self.prog.AddQuadraticCost(
+            self.hessian, np.zeros(self.num_vars), 0.0, self.x, is_convex=True
+        )
+        # Dense rows over the whole decision vector, so they stay updatable LinearConstraints.
+        self.A = np.zeros((m, self.num_vars))
+        self.rows = self.prog.AddLinearConstraint(
+            self.A, np.full(m, -np.inf), np.full(m, np.inf), self.x
+        )
+        # n_j . dn_j = 0: the first-order form of |n_j| = 1. Without it a radial dn_j would "raise"
+        # h (which is homogeneous in n) in the linearisation, though renormalising undoes it.
+        self.T = np.zeros((m, self.num_vars))
+        self.tangency = self.prog.AddLinearEqualityConstraint(self.T, np.zeros(m), self.x)
+        self.upper_bound = np.zeros(self.num_vars)
+        self.box = self.prog.AddBoundingBoxConstraint(-self.upper_bound, self.upper_bound, self.x)
+        self.initial_guess = np.zeros(self.num_vars)
+        self.linear_cost = np.zeros(self.num_vars)
+        # Where each obstacle's normal increment sits in x, for scattering its row gradient.
+        self.normal_rows = np.repeat(np.arange(m), 3)
+        self.normal_cols = _ACTION_DOFS + np.arange(3 * m)
+
+
+class CbfQp:
+    """The CBF-QP filter. Stateless between calls except for its reusable programs: the virtual
+    normals are passed in and returned, so that a Drake system can keep them in its Context."""
+
+    def __init__(
+        self,
+        config: CbfQpConfig | None = None,
+        *,
+        solver: str | SolverInterface | None = None,
+        solver_options: Mapping[str, object] | SolverOptions | None = None,
+    ):
+        self.config = config or CbfQpConfig()
+        self.solver, self.solver_options, self.solver_name = make_solver(
+            solver if solver is not None else self.config.solver,
+            solver_options if solver_options is not None else self.config.solver_options,
+        )
+        cfg = self.config
+        self._fallback = None
+        self._last_solver_name = self.solver_name
+        if cfg.fallback_solver and cfg.fallback_solver.lower() != self.solver_name:
+            self._fallback = make_solver(cfg.fallback_solver)
+        self._scaling = cfg.scaling
+        self._ee_semi_axes = np.asarray(cfg.ee_semi_axes, dtype=float)
+        self._p_EC = np.asarray(cfg.p_EC, dtype=float)
+        self._hessian_head = np.array([2.0] * 3 + [2.0 * cfg.rotation_weight] * 3)
+        self._action_bound = np.array([cfg.max_translation] * 3 + [cfg.max_rotation] * 3)
+        # One program per number of obstacles, each built the first time that count is seen
+        # and afterwards only updated: a changing obstacle count never rebuilds per step.
+        self._programs: dict[int, _Program] = {}
+
+    @property
+    def program_sizes(self) -> tuple[int, ...]:
+        """The obstacle counts for which a program has been built so far."""
+        return tuple(sorted(self._programs))
+
+    def end_effector_ellipsoid(self, p_WE, R_WE) -> Ellipsoid:
+        R_WE = np.asarray(R_WE, dtype=float)
+        return Ellipsoid(
+            center=np.asarray(p_WE, dtype=float) + R_WE @ self._p_EC,
+            rotation=R_WE,
+            semi_axes=self._ee_semi_axes,
+        )
+
+    def filter(
+        self,
+        nominal_action,
+        p_WE,
+        R_WE,
+        obstacles: Sequence[Obstacle],
+        normals: Mapping[str, np.ndarray] | None = None,
+    ) -> FilterResult:
+        """Returns the admissible action closest to `nominal_action`.
+
+        Args:
+            nominal_action: the policy's normalised 7-D action.
+            p_WE, R_WE: the end-effector frame's position and orientation in W.
+            obstacles: the obstacles to avoid (possibly none).
+            normals: virtual normals from the previous step, by obstacle name; obstacles without
+                one start along c_R - c_O.
+        """
+        start = time.perf_counter()
+        normals = dict(normals or {})
+        try:
+            return self._filter(nominal_action, p_WE, R_WE, obstacles, normals, start)
+        except _InvalidInputError as error:
+            return self._emergency_stop(nominal_action, normals, str(error), start)
+        except Exception as error:  # the control loop must never see an exception
+            logger.exception("CBF-QP filter failed unexpectedly")
+            return self._emergency_stop(
+                nominal_action, normals, f"internal error: {type(error).__name__}: {error}", start
+            )
+
+    # --- internals -------------------------------------------------------------------------
+
+    def _emergency_stop(self, nominal_action, normals, reason, start, **status_fields):
+        logger.warning("CBF-QP emergency stop: %s", reason)
+        status = FilterStatus(
+            emergency_stop=True,
+            reason=reason,
+            solver=self.solver_name,
+            solve_time_s=time.perf_counter() - start,
+            **status_fields,
+        )
+        return FilterResult(emergency_stop_action(nominal_action), normals, status)
+
+    def _validated_inputs(self, nominal_action, p_WE, R_WE, obstacles):
+        """Checks every input; returns the clipped nominal, the pose and stacked obstacle data."""
+        nominal = np.asarray(nominal_action, dtype=float).reshape(-1)
+        if nominal.shape != (ACTION_SIZE,):
+            raise _InvalidInputError(f"nominal action has shape {nominal.shape}, expected (7,)")
+        p_WE = np.asarray(p_WE, dtype=float).reshape(-1)
+        R_WE = np.asarray(R_WE, dtype=float)
+        if p_WE.shape != (3,) or R_WE.shape != (3, 3):
+            raise _InvalidInputError("end-effector pose must be p_WE (3,) and R_WE (3, 3)")
+        if not np.isfinite(nominal.sum()):
+            raise _InvalidInputError("nominal action is not finite")
+        if not np.isfinite(p_WE.sum() + R_WE.sum()):
+            raise _InvalidInputError("end-effector pose is not finite")
+        if np.abs(R_WE.T @ R_WE - _IDENTITY).max() > 1e-4:
+            raise _InvalidInputError("end-effector orientation is not a rotation matrix")
+        for index, obstacle in enumerate(obstacles):
+            if not isinstance(obstacle, Obstacle):
+                raise _InvalidInputError(
+                    f"obstacle {index} is not an Obstacle (got {type(obstacle)})"
+                )
+        names = tuple(o.name for o in obstacles)
+        if len(set(names)) != len(names):
+            raise _InvalidInputError(f"duplicate obstacle names in {names}")
+        m = len(obstacles)
+        packed = np.array([o.packed for o in obstacles]).reshape(m, 18)
+        if not np.isfinite(packed.sum()):
+            bad = int(np.argmin(np.isfinite(packed).all(axis=1)))
+            raise _InvalidInputError(f"obstacle {names[bad]!r} is not finite")
+        centers, semi_axes, velocities = packed[:, 0:3], packed[:, 3:6], packed[:, 6:9]
+        shapes = packed[:, 9:18].reshape(m, 3, 3)
+        degenerate = semi_axes.min(axis=1, initial=np.inf) < self.config.min_semi_axis
+        if degenerate.any():
+            j = int(np.argmax(degenerate))
+            raise _InvalidInputError(
+                f"obstacle {names[j]!r} is degenerate (semi-axes {semi_axes[j]})"
+            )
+        # Normalised actions beyond [-1, 1] are clipped by the controller anyway.
+        nominal = np.minimum(np.maximum(nominal, -1.0), 1.0)  # np.clip is slow on small arrays
+        return nominal, p_WE, R_WE, names, centers, shapes, velocities
+
+    def _filter(self, nominal_action, p_WE, R_WE, obstacles, normals, start) -> FilterResult:
+        cfg = self.config
+        nominal, p_WE, R_WE, names, centers, shapes, velocities = self._validated_inputs(
+            nominal_action, p_WE, R_WE, obstacles
+        )
+        dp_nom, dtheta_nom, gripper = self._scaling.to_physical(nominal)
+        lever_arm = R_WE @ self._p_EC
+        c_R = p_WE + lever_arm
+        Q_R = (R_WE * self._ee_semi_axes**2) @ R_WE.T
+        m = len(names)
+
+        # Current normals: the remembered one if usable, else along c_R - c_O (+z if they
+        # coincide).
+        n = np.array([normals.get(name, _NO_NORMAL) for name in names]).reshape(m, 3)
+        norms = np.sqrt(np.einsum("mi,mi->m", n, n))
+        fresh = ~(norms > 1e-9)  # also catches NaN
+        if fresh.any():
+            d = c_R - centers[fresh]
+            distance = np.linalg.norm(d, axis=1)
+            far = distance > 1e-9
+            n[fresh] = np.where(far[:, None], d / np.where(far, distance, 1.0)[:, None], _UP)
+            norms[fresh] = 1.0
+        n /= norms[:, None]
+
+        h, grad_rotation, grad_normal = evaluate_barriers(c_R, Q_R, centers, shapes, n, lever_arm)
+        if cfg.safety_margin > 0.0:
+            # The plane must clear both ellipsoids by the margin: h - margin |n|, exactly.
+            h -= cfg.safety_margin
+            grad_normal -= cfg.safety_margin * n
+        row_action = np.hstack([n, grad_rotation])
+        lower = -cfg.gamma * h
+        if cfg.use_obstacle_velocity:
+            # h depends on c_O through -n . c_O, and the obstacle moves by v dt this step.
+            lower += np.einsum("mi,mi->m", n, velocities) * cfg.time_step
+        if not np.isfinite(row_action.sum() + grad_normal.sum() + lower.sum()):
+            raise _InvalidInputError("non-finite CBF coefficients (check obstacle and pose inputs)")
+
+        h_values = tuple(h.tolist())
+        x_nominal = np.concatenate([dp_nom, dtheta_nom])
+        if cfg.skip_solve_when_nominal_safe and np.all(row_action @ x_nominal >= lower):
+            # The QP's minimiser is then separable: the nominal action, and for each normal the
+            # maximiser of kappa grad_n h . dn - rho |dn|^2 on its tangent plane (here scaled
+            # into the box rather than solved exactly when the box binds).
+            tangent = grad_normal - np.einsum("mi,mi->m", grad_normal, n)[:, None] * n
+            increments = cfg.normal_ascent_weight / (2.0 * cfg.normal_regularization) * tangent
+            largest = np.abs(increments).max(axis=1, initial=0.0)
+            increments *= np.minimum(1.0, cfg.normal_step_bound / np.maximum(largest, 1e-300))[
+                :, None
+            ]
+            moved = n + increments
+            moved /= np.sqrt(np.einsum("mi,mi->m", moved, moved))[:, None]
+            new_normals = dict(normals)
+            new_normals.update(zip(names, moved, strict=True))
+            status = FilterStatus(
+                obstacle_names=names,
+                barrier_values=h_values,
+                solver=self.solver_name,
+                solve_time_s=time.perf_counter() - start,
+            )
+            action = nominal  # exactly the (clipped) nominal, not a rescaled copy
+            decision = np.concatenate([x_nominal, increments.reshape(-1)])
+            return FilterResult(action, new_normals, status, decision)
+
+        status_fields = dict(obstacle_names=names, barrier_values=h_values, solved=True)
+        x, row_slack, max_violation, failure = self._solve(
+            x_nominal, row_action, n, grad_normal, lower
+        )
+        if failure:
+            return self._emergency_stop(
+                nominal, normals, failure, start, max_violation=max_violation, **status_fields
+            )
+
+        increments = x[_ACTION_DOFS:].reshape(m, 3)
+        moved = n + increments
+        new_normals = dict(normals)
+        moved /= np.sqrt(np.einsum("mi,mi->m", moved, moved))[:, None]
+        new_normals.update(zip(names, moved, strict=True))
+        status = FilterStatus(
+            **status_fields,
+            active_obstacles=tuple(
+                name for name, s in zip(names, row_slack, strict=True) if s < 1e-6
+            ),
+            solver=self._last_solver_name,
+            solve_time_s=time.perf_counter() - start,
+            max_violation=max_violation,
+            intervention=float(np.sqrt(np.sum((x[:_ACTION_DOFS] - x_nominal) ** 2))),
+        )
+        action = self._scaling.to_normalized(x[_TRANSLATION], x[_ROTATION], gripper)
+        return FilterResult(action, new_normals, status, x)
+
+    def _program_for(self, num_obstacles: int) -> _Program:
+        program = self._programs.get(num_obstacles)
+        if program is None:
+            program = _Program(num_obstacles, self._hessian_head, self.config.normal_regularization)
+            self._programs[num_obstacles] = program
+        return program
+
+    def _solve(self, x_nominal, row_action, n, grad_normal, lower):
+        """Updates the program's coefficients and solves.
+
+        Returns (x, row slack, max violation, failure reason or '').
+        """
+        cfg = self.config
+        m = len(lower)
+        program = self._program_for(m)
+
+        program.linear_cost[:_ACTION_DOFS] = -self._hessian_head * x_nominal
+        program.linear_cost[_ACTION_DOFS:] = -cfg.normal_ascent_weight * grad_normal.reshape(-1)
+        program.cost.evaluator().UpdateCoefficients(
+            program.hessian, program.linear_cost, 0.0, is_convex=True
+        )
+        A = program.A
+        A[:, :_ACTION_DOFS] = row_action
+        A[program.normal_rows, program.normal_cols] = grad_normal.reshape(-1)
+        program.rows.evaluator().UpdateCoefficients(A, lower, np.full(m, np.inf))
+        T = program.T
+        T[program.normal_rows, program.normal_cols] = n.reshape(-1)
+        program.tangency.evaluator().UpdateCoefficients(T, np.zeros(m))
+        upper = program.upper_bound
+        upper[:_ACTION_DOFS] = self._action_bound
+        upper[_ACTION_DOFS:] = cfg.normal_step_bound
+        program.box.evaluator().set_bounds(-upper, upper)
+
+        program.initial_guess[:_ACTION_DOFS] = x_nominal
+        attempts = [(self.solver, self.solver_options, self.solver_name)]
+        if self._fallback is not None:
+            attempts.append(self._fallback)
+        failures = []
+        for solver, options, name in attempts:
+            result = solver.Solve(program.prog, program.initial_guess, options)
+            if not result.is_success():
+                failures.append(f"{result.get_solution_result().name} ({name})")
+                continue
+            x = result.get_x_val()  # program.x is the program's whole decision vector, in order
+            if not np.isfinite(x.sum()):
+                failures.append(f"non-finite solution ({name})")
+                continue
+            row_slack = A @ x - lower
+            max_violation = float(
+                max(
+                    np.max(-row_slack, initial=0.0),
+                    np.max(np.abs(T @ x), initial=0.0),
+                    np.max(np.abs(x) - upper, initial=0.0),
+                )
+            )
+            if max_violation > cfg.constraint_tolerance:
+                failures.append(
+                    f"solution violates its constraints by {max_violation:.2e} ({name})"
+                )
+                continue
+            if failures:
+                logger.info(
+                    "CBF-QP: %s failed (%s); %s solved it", self.solver_name, failures[0], name
+                )
+            self._last_solver_name = name
+            return np.minimum(np.maximum(x, -upper), upper), row_slack, max_violation, ""
+        return None, None, 0.0, "QP " + "; ".join(failures)

@@ -1,0 +1,1 @@
+"""Drake LeafSystem adapters around the framework-free algorithms in knows_drake."""

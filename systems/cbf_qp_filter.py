@@ -1,0 +1,101 @@
+"""CbfQpFilter: the CBF-QP safety filter as a Drake LeafSystem."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.solvers import SolverInterface, SolverOptions
+from pydrake.systems.framework import LeafSystem, ValueProducer
+
+from knows_drake.cbf import ACTION_SIZE, CbfQp, CbfQpConfig, FilterResult, FilterStatus
+
+
+class CbfQpFilter(LeafSystem):
+    """Filters a nominal end-effector delta action through the CBF-QP.
+
+    Input ports:
+        nominal_action: the policy's normalised 7-D action.
+        X_WE: the end-effector pose (RigidTransform).
+        obstacles: a tuple of knows_drake.cbf.Obstacle (frozen values).
+    Output ports:
+        safe_action: the filtered 7-D action.
+        status: a knows_drake.cbf.FilterStatus (h per obstacle, active rows, e-stop, reason,
+            solve time).
+
+    State: the virtual hyperplane normal of each obstacle, by name, updated once per control
+    period.
+
+    Timing: safe_action is a direct-feedthrough function of the inputs and of the normals in the
+    Context, so a consumer that samples it at t_k gets the action for the observation at t_k: the
+    filter adds no tick of lag to a 20 Hz chain. The periodic update at t_k stores the normals of
+    that same solve (one cached solve serves both the output and the update).
+    """
+
+    def __init__(
+        self,
+        config: CbfQpConfig | None = None,
+        *,
+        solver: str | SolverInterface | None = None,
+        solver_options: Mapping[str, object] | SolverOptions | None = None,
+        control_period: float = 0.05,
+    ):
+        super().__init__()
+        self._qp = CbfQp(config, solver=solver, solver_options=solver_options)
+        self._nominal_action = self.DeclareVectorInputPort("nominal_action", ACTION_SIZE)
+        self._X_WE = self.DeclareAbstractInputPort("X_WE", AbstractValue.Make(RigidTransform()))
+        self._obstacles = self.DeclareAbstractInputPort("obstacles", AbstractValue.Make(()))
+        self._normals = self.DeclareAbstractState(AbstractValue.Make({}))
+
+        empty_result = FilterResult(np.zeros(ACTION_SIZE), {}, FilterStatus())
+        self._result = self.DeclareCacheEntry(
+            "filter_result",
+            ValueProducer(allocate=AbstractValue.Make(empty_result).Clone, calc=self._CalcResult),
+            prerequisites_of_calc={
+                self.input_port_ticket(self._nominal_action.get_index()),
+                self.input_port_ticket(self._X_WE.get_index()),
+                self.input_port_ticket(self._obstacles.get_index()),
+                self.abstract_state_ticket(self._normals),
+            },
+        )
+        self.DeclareVectorOutputPort(
+            "safe_action",
+            ACTION_SIZE,
+            self._CalcSafeAction,
+            prerequisites_of_calc={self._result.ticket()},
+        )
+        self.DeclareAbstractOutputPort(
+            "status",
+            lambda: AbstractValue.Make(FilterStatus()),
+            self._CalcStatus,
+            prerequisites_of_calc={self._result.ticket()},
+        )
+        self.DeclarePeriodicUnrestrictedUpdateEvent(control_period, 0.0, self._UpdateNormals)
+
+    @property
+    def qp(self) -> CbfQp:
+        return self._qp
+
+    def _CalcResult(self, context, value):
+        X_WE = self._X_WE.Eval(context)
+        obstacles = self._obstacles.Eval(context) if self._obstacles.HasValue(context) else ()
+        result = self._qp.filter(
+            self._nominal_action.Eval(context),
+            X_WE.translation(),
+            X_WE.rotation().matrix(),
+            obstacles,
+            context.get_abstract_state(self._normals).get_value(),
+        )
+        value.set_value(result)
+
+    def _CalcSafeAction(self, context, output):
+        output.SetFromVector(self._result.Eval(context).action)
+
+    def _CalcStatus(self, context, output):
+        output.set_value(self._result.Eval(context).status)
+
+    def _UpdateNormals(self, context, state):
+        normals = self._result.Eval(context).normals
+        state.get_mutable_abstract_state(self._normals).set_value(dict(normals))

@@ -1,0 +1,96 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from pydrake.geometry.optimization import Hyperellipsoid
+
+from knows_drake.cbf import barrier_value, evaluate_barrier, max_barrier
+from knows_drake.cbf.barrier import evaluate_barriers
+from knows_drake.geometry import Ellipsoid
+from knows_drake.kinematic import rotation_from_axis_angle
+
+from .strategies import random_ellipsoid, seeds, unit
+
+
+def to_hyperellipsoid(e: Ellipsoid) -> Hyperellipsoid:
+    """Drake's {x : |A (x - c)| <= 1}, with A = diag(1/a) R^T."""
+    return Hyperellipsoid(np.diag(1.0 / e.semi_axes) @ e.rotation.T, e.center)
+
+
+def test_barrier_of_two_spheres_is_their_gap():
+    a = Ellipsoid.sphere([0.5, 0, 0], 0.1)
+    b = Ellipsoid.sphere([0, 0, 0], 0.2)
+    assert barrier_value(a, b, [1, 0, 0]) == pytest.approx(0.2)
+    h_star, n_star = max_barrier(a, b)
+    assert h_star == pytest.approx(0.2, abs=1e-6)
+    np.testing.assert_allclose(n_star, [1, 0, 0], atol=1e-4)
+
+
+@settings(max_examples=200, deadline=None)
+@given(seeds)
+def test_gradients_match_finite_differences(seed):
+    rng = np.random.default_rng(seed)
+    robot, obstacle = random_ellipsoid(rng), random_ellipsoid(rng)
+    n = unit(rng.normal(size=3))
+    pivot = robot.center + rng.uniform(-0.05, 0.05, 3)
+    g = evaluate_barrier(robot, obstacle, n, lever_arm=robot.center - pivot)
+    step = 1e-6
+
+    def h_after(robot_moved=robot, obstacle_moved=obstacle, normal=n):
+        return barrier_value(robot_moved, obstacle_moved, normal)
+
+    for k in range(3):
+        e = np.eye(3)[k] * step
+        dc = (h_after(robot.translated(e)) - h_after(robot.translated(-e))) / (2 * step)
+        dn = (h_after(normal=n + e) - h_after(normal=n - e)) / (2 * step)
+        dco = (
+            h_after(obstacle_moved=obstacle.translated(e))
+            - h_after(obstacle_moved=obstacle.translated(-e))
+        ) / (2 * step)
+
+        def rotated(sign, k=k):
+            R = rotation_from_axis_angle(sign * np.eye(3)[k] * step)
+            return Ellipsoid(
+                pivot + R @ (robot.center - pivot), R @ robot.rotation, robot.semi_axes
+            )
+
+        dtheta = (h_after(rotated(+1)) - h_after(rotated(-1))) / (2 * step)
+        assert g.grad_robot_center[k] == pytest.approx(dc, abs=1e-6)
+        assert g.grad_normal[k] == pytest.approx(dn, abs=1e-6)
+        assert g.grad_obstacle_center[k] == pytest.approx(dco, abs=1e-6)
+        assert g.grad_robot_rotation[k] == pytest.approx(dtheta, abs=1e-6)
+
+
+@settings(max_examples=300, deadline=None)
+@given(seeds)
+def test_sign_of_max_barrier_agrees_with_drake_intersection_test(seed):
+    rng = np.random.default_rng(seed)
+    robot, obstacle = random_ellipsoid(rng), random_ellipsoid(rng)
+    h_star, n_star = max_barrier(robot, obstacle)
+    assert np.linalg.norm(n_star) == pytest.approx(1.0)
+    if abs(h_star) < 1e-4:  # touching to within solver accuracy: no sign to compare
+        return
+    intersects = to_hyperellipsoid(robot).IntersectsWith(to_hyperellipsoid(obstacle))
+    assert intersects == (h_star < 0), f"h* = {h_star}"
+    # When they are disjoint, every unit normal gives a lower bound on the maximum.
+    for _ in range(5 if h_star > 0 else 0):
+        assert barrier_value(robot, obstacle, unit(rng.normal(size=3))) <= h_star + 1e-6
+
+
+def test_vectorised_barriers_match_single_evaluations(rng):
+    robot = random_ellipsoid(rng)
+    obstacles = [random_ellipsoid(rng) for _ in range(6)]
+    normals = np.array([unit(rng.normal(size=3)) for _ in obstacles])
+    lever = rng.normal(size=3) * 0.05
+    h, grad_rotation, grad_normal = evaluate_barriers(
+        robot.center,
+        robot.shape_matrix,
+        np.array([o.center for o in obstacles]),
+        np.array([o.shape_matrix for o in obstacles]),
+        normals,
+        lever,
+    )
+    for j, obstacle in enumerate(obstacles):
+        g = evaluate_barrier(robot, obstacle, normals[j], lever_arm=lever)
+        assert h[j] == pytest.approx(g.h)
+        np.testing.assert_allclose(grad_rotation[j], g.grad_robot_rotation, atol=1e-12)
+        np.testing.assert_allclose(grad_normal[j], g.grad_normal, atol=1e-12)

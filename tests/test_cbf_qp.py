@@ -1,0 +1,321 @@
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pydrake.solvers import ClarabelSolver, OsqpSolver, SolverOptions
+
+from knows_drake.cbf import (
+    CbfQp,
+    CbfQpConfig,
+    Obstacle,
+    available_solver_names,
+    evaluate_barrier,
+    initial_normal,
+    make_solver,
+)
+from knows_drake.geometry import Ellipsoid
+
+from .strategies import random_ellipsoid, seeds
+
+# Without a margin the rows are exactly the issue's, which the tests recompute independently.
+CONFIG = CbfQpConfig(safety_margin=0.0)
+BOUNDS = np.array([0.05] * 3 + [0.5] * 3)
+
+
+def random_pose(rng):
+    from knows_drake.kinematic import random_rotation
+
+    return rng.uniform(-0.3, 0.3, 3), random_rotation(rng)
+
+
+def random_action(rng):
+    action = rng.uniform(-1, 1, 7)
+    action[6] = rng.choice([-1.0, 1.0])
+    return action
+
+
+def rows_for(qp, action_physical, p_WE, R_WE, obstacles):
+    """Independently recomputed linearised rows (first step: normals along c_R - c_O)."""
+    cfg = qp.config
+    robot = qp.end_effector_ellipsoid(p_WE, R_WE)
+    rows = []
+    for o in obstacles:
+        n = initial_normal(robot, o.ellipsoid)
+        g = evaluate_barrier(robot, o.ellipsoid, n, lever_arm=robot.center - p_WE)
+        a = np.concatenate([g.grad_robot_center, g.grad_robot_rotation])
+        lower = -cfg.gamma * g.h + (n @ o.velocity) * cfg.time_step
+        rows.append((a, g.grad_normal, lower, g.h, n))
+    return rows
+
+
+def max_row_lhs(a, grad_normal, n, cfg):
+    """The largest value a row's left side can take over the box with n . dn = 0 (scipy LP)."""
+    from scipy.optimize import linprog
+
+    action_part = np.abs(a) @ BOUNDS  # separable in the action variables
+    eps = cfg.normal_step_bound
+    lp = linprog(-grad_normal, A_eq=n[None], b_eq=[0.0], bounds=[(-eps, eps)] * 3, method="highs")
+    assert lp.status == 0
+    return action_part - lp.fun
+
+
+@pytest.mark.parametrize("solver", available_solver_names())
+@settings(max_examples=60, deadline=None)
+@given(seed=seeds, num_obstacles=st.integers(1, 5))
+def test_filtered_action_satisfies_every_linearised_row(solver, seed, num_obstacles):
+    rng = np.random.default_rng(seed)
+    qp = CbfQp(CONFIG, solver=solver)
+    p_WE, R_WE = random_pose(rng)
+    obstacles = [
+        Obstacle(f"o{j}", random_ellipsoid(rng), rng.normal(size=3) * 0.1)
+        for j in range(num_obstacles)
+    ]
+    result = qp.filter(random_action(rng), p_WE, R_WE, obstacles)
+    if result.status.emergency_stop:
+        assert "infeasible" in result.status.reason.lower() or result.status.solved
+        return
+    x = result.decision
+    assert np.all(np.abs(x[:6]) <= BOUNDS + 1e-9)
+    assert np.all(np.abs(x[6:]) <= qp.config.normal_step_bound + 1e-9)
+    np.testing.assert_allclose(result.action[:6], x[:6] / BOUNDS)
+    for j, (a, grad_normal, lower, h, n) in enumerate(rows_for(qp, x, p_WE, R_WE, obstacles)):
+        assert result.status.barrier_values[j] == pytest.approx(h)
+        dn = x[6 + 3 * j : 9 + 3 * j]
+        lhs = a @ x[:6] + grad_normal @ dn
+        assert lhs >= lower - 1e-6, f"row {j} violated by {lower - lhs:.2e}"
+        assert abs(n @ dn) <= 1e-6
+    for normal in result.normals.values():
+        assert np.linalg.norm(normal) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("skip_solve", [True, False])
+@settings(max_examples=80, deadline=None)
+@given(seed=seeds)
+def test_safe_nominal_action_comes_back_unchanged(skip_solve, seed):
+    rng = np.random.default_rng(seed)
+    qp = CbfQp(dataclasses.replace(CONFIG, skip_solve_when_nominal_safe=skip_solve))
+    p_WE, R_WE = random_pose(rng)
+    obstacles = [Obstacle(f"o{j}", random_ellipsoid(rng)) for j in range(3)]
+    nominal = random_action(rng)
+    x_nominal = nominal[:6] * BOUNDS
+    rows = rows_for(qp, x_nominal, p_WE, R_WE, obstacles)
+    if not all(a @ x_nominal >= lower + 1e-4 for a, _, lower, _, _ in rows):
+        return  # not safe with unchanged normals: another test covers it
+    result = qp.filter(nominal, p_WE, R_WE, obstacles)
+    assert not result.status.emergency_stop
+    assert result.status.solved == (not skip_solve)
+    if skip_solve:
+        np.testing.assert_array_equal(result.action, nominal)
+    else:
+        np.testing.assert_allclose(result.action, nominal, atol=1e-5)
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=seeds, gamma=st.floats(0.05, 1.0))
+def test_emergency_stop_exactly_when_infeasible(seed, gamma):
+    rng = np.random.default_rng(seed)
+    qp = CbfQp(dataclasses.replace(CONFIG, gamma=gamma))
+    # A large obstacle around the origin and an end effector near or inside it.
+    obstacle = Obstacle("o", Ellipsoid(np.zeros(3), np.eye(3), rng.uniform(0.05, 0.6, 3)))
+    p_WE, R_WE = rng.uniform(-0.4, 0.4, 3), np.eye(3)
+    nominal = random_action(rng)
+    ((a, grad_normal, lower, _, n),) = rows_for(qp, None, p_WE, R_WE, [obstacle])
+    best = max_row_lhs(a, grad_normal, n, qp.config)
+    if abs(lower - best) < 1e-4:
+        return  # on the feasibility boundary
+    result = qp.filter(nominal, p_WE, R_WE, [obstacle])
+    infeasible = lower > best
+    assert result.status.emergency_stop == infeasible, result.status
+    if infeasible:
+        np.testing.assert_array_equal(result.action[:6], 0.0)
+        assert result.action[6] == nominal[6]
+        assert result.status.reason
+
+
+def test_explicit_infeasible_instance_stops():
+    qp = CbfQp(dataclasses.replace(CONFIG, gamma=1.0))
+    deep = Obstacle("wall", Ellipsoid(np.zeros(3), np.eye(3), [0.5, 0.5, 0.5]))
+    result = qp.filter([1, 0, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), [deep])
+    assert result.status.emergency_stop
+    assert "INFEASIBLE" in result.status.reason.upper()
+    np.testing.assert_array_equal(result.action, [0, 0, 0, 0, 0, 0, 1])
+
+
+def test_intervention_keeps_gripper_and_stays_in_the_action_box():
+    qp = CbfQp()
+    obstacle = Obstacle("box", Ellipsoid.sphere([0.15, 0, 0], 0.05))
+    result = qp.filter([1, 0.2, 0, 0, 0, 0, 0.7], np.zeros(3), np.eye(3), [obstacle])
+    assert result.status.solved and not result.status.emergency_stop
+    assert result.status.active_obstacles == ("box",)
+    assert result.action[0] < 1.0  # braked
+    assert result.action[6] == 0.7
+    assert np.all(np.abs(result.action) <= 1.0 + 1e-9)
+
+
+def test_no_obstacles_passes_the_clipped_nominal_through():
+    qp = CbfQp()
+    result = qp.filter([2.0, -3.0, 0.5, 0, 0, 0, 1], np.zeros(3), np.eye(3), [])
+    np.testing.assert_array_equal(result.action, [1.0, -1.0, 0.5, 0, 0, 0, 1])
+    assert not result.status.emergency_stop and result.status.barrier_values == ()
+
+
+@pytest.mark.parametrize(
+    "case, reason",
+    [
+        ("nan_action", "nominal action is not finite"),
+        ("short_action", "shape"),
+        ("nan_pose", "pose is not finite"),
+        ("bad_rotation", "rotation matrix"),
+        ("degenerate", "degenerate"),
+        ("nan_obstacle", "not finite"),
+        ("not_an_obstacle", "not an Obstacle"),
+        ("duplicate", "duplicate"),
+    ],
+)
+def test_bad_input_gives_an_emergency_stop_with_its_reason(case, reason, caplog):
+    qp = CbfQp()
+    action = np.array([0.5, 0, 0, 0, 0, 0, 1.0])
+    p_WE, R_WE = np.zeros(3), np.eye(3)
+    good = Obstacle("o", Ellipsoid.sphere([0.3, 0, 0], 0.05))
+    obstacles = [good]
+    if case == "nan_action":
+        action[0] = np.nan
+    elif case == "short_action":
+        action = action[:6]
+    elif case == "nan_pose":
+        p_WE = np.array([0.0, np.nan, 0.0])
+    elif case == "bad_rotation":
+        R_WE = 2 * np.eye(3)
+    elif case in ("degenerate", "nan_obstacle"):
+        # Corrupt an ellipsoid after validation, as a buggy upstream could.
+        ellipsoid = Ellipsoid.sphere([0.3, 0, 0], 0.05)
+        if case == "degenerate":
+            object.__setattr__(ellipsoid, "semi_axes", np.array([0.05, 0.0, 0.05]))
+        else:
+            object.__setattr__(ellipsoid, "center", np.array([np.nan, 0, 0]))
+        obstacles = [Obstacle("o", ellipsoid)]
+    elif case == "not_an_obstacle":
+        obstacles = [good.ellipsoid]
+    elif case == "duplicate":
+        obstacles = [good, good]
+    result = qp.filter(action, p_WE, R_WE, obstacles)
+    assert result.status.emergency_stop
+    assert reason in result.status.reason
+    assert np.all(np.isfinite(result.action))
+    np.testing.assert_array_equal(result.action[:6], 0.0)
+    assert "emergency stop" in caplog.text
+
+
+def test_obstacle_rejects_bad_construction():
+    with pytest.raises(ValueError, match="velocity"):
+        Obstacle("o", Ellipsoid.sphere([0, 0, 0], 0.1), velocity=[1.0, 2.0])
+    with pytest.raises(ValueError, match="Ellipsoid"):
+        Obstacle("o", "not an ellipsoid")
+
+
+def test_failed_solve_falls_back_then_gives_an_emergency_stop():
+    obstacle = Obstacle("box", Ellipsoid.sphere([0.15, 0, 0], 0.05))
+    nominal = [1, 0.2, 0, 0, 0, 0, 1]
+    starved = {"max_iter": 1}
+    rescued = CbfQp(solver="osqp", solver_options=starved).filter(
+        nominal, np.zeros(3), np.eye(3), [obstacle]
+    )
+    assert not rescued.status.emergency_stop and rescued.status.solver == "clarabel"
+    no_fallback = dataclasses.replace(CbfQpConfig(), fallback_solver="")
+    stopped = CbfQp(no_fallback, solver="osqp", solver_options=starved).filter(
+        nominal, np.zeros(3), np.eye(3), [obstacle]
+    )
+    assert stopped.status.emergency_stop
+    assert "IterationLimit (osqp)" in stopped.status.reason
+
+
+def test_remembered_nan_normal_is_replaced_not_sent_to_the_solver():
+    qp = CbfQp()
+    obstacle = Obstacle("box", Ellipsoid.sphere([0.15, 0, 0], 0.05))
+    result = qp.filter(
+        [1, 0, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), [obstacle], {"box": np.array([np.nan, 0, 0])}
+    )
+    assert not result.status.emergency_stop
+    np.testing.assert_allclose(result.normals["box"] @ [-1, 0, 0], 1.0, atol=0.1)
+
+
+def test_changing_obstacle_count_reuses_programs():
+    qp = CbfQp(CONFIG)
+    pool = [
+        Obstacle(f"o{j}", Ellipsoid.sphere([0.12 + 0.03 * j, 0.02 * j, 0], 0.04)) for j in range(4)
+    ]
+    programs = {}
+    for step in range(40):
+        count = [1, 3, 2, 4, 3][step % 5]
+        result = qp.filter([1, 0.1, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), pool[:count])
+        assert result.status.solved and not result.status.emergency_stop
+        program = qp._programs[count]
+        assert programs.setdefault(count, program) is program  # built once, then updated
+        x = result.decision
+        for j, (a, grad_normal, lower, _, _) in enumerate(
+            rows_for(qp, x, np.zeros(3), np.eye(3), pool[:count])
+        ):
+            assert a @ x[:6] + grad_normal @ x[6 + 3 * j : 9 + 3 * j] >= lower - 1e-6
+    assert qp.program_sizes == (1, 2, 3, 4)
+
+
+def test_normals_persist_and_turn_towards_the_separating_direction():
+    qp = CbfQp(CONFIG)
+    # An elongated obstacle: the initial normal along c_R - c_O is far from the best one.
+    obstacle = Obstacle("bar", Ellipsoid(np.zeros(3), np.eye(3), [0.3, 0.03, 0.03]))
+    p_WE = np.array([0.25, 0.15, 0.0])
+    normals, h = {}, []
+    for _ in range(15):
+        result = qp.filter([0, 0, 0, 0, 0, 0, 1], p_WE, np.eye(3), [obstacle], normals)
+        normals = result.normals
+        h.append(result.status.barrier_values[0])
+    assert h[-1] > h[0] + 0.02
+    assert np.all(np.diff(h) >= -1e-9)
+
+
+def test_approaching_obstacle_velocity_makes_the_filter_retreat():
+    obstacle = Obstacle("cart", Ellipsoid.sphere([0.2, 0, 0], 0.05), velocity=[-0.5, 0, 0])
+    still = [0, 0, 0, 0, 0, 0, -1]
+    with_velocity = CbfQp(CONFIG).filter(still, np.zeros(3), np.eye(3), [obstacle])
+    assert with_velocity.action[0] < -0.1  # backs away from the oncoming obstacle
+    ablated = CbfQp(dataclasses.replace(CONFIG, use_obstacle_velocity=False))
+    np.testing.assert_array_equal(
+        ablated.filter(still, np.zeros(3), np.eye(3), [obstacle]).action, still
+    )
+
+
+def test_solvers_by_name_and_by_instance():
+    obstacle = Obstacle("box", Ellipsoid.sphere([0.15, 0, 0], 0.05))
+    actions = []
+    for solver in [*available_solver_names(), OsqpSolver(), ClarabelSolver()]:
+        result = CbfQp(CONFIG, solver=solver).filter(
+            [1, 0.2, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), [obstacle]
+        )
+        assert not result.status.emergency_stop
+        actions.append(result.action)
+    for action in actions[1:]:
+        np.testing.assert_allclose(action, actions[0], atol=1e-4)
+    options = SolverOptions()
+    options.SetOption(OsqpSolver().solver_id(), "eps_abs", 1e-9)
+    assert make_solver("osqp", options)[1] is options
+    with pytest.raises(ValueError, match="unknown QP solver"):
+        make_solver("quadprog")
+    with pytest.raises(ValueError, match="solver must be"):
+        make_solver(42)
+
+
+def test_config_validation_and_yaml_round_trip(tmp_path):
+    from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+    with pytest.raises(ValueError, match="gamma"):
+        CbfQpConfig(gamma=0.0)
+    with pytest.raises(ValueError, match="ee_semi_axes"):
+        CbfQpConfig(ee_semi_axes=[0.1, 0.1])
+    path = tmp_path / "filter.yaml"
+    path.write_text("gamma: 0.5\nsolver: clarabel\nsolver_options: {max_iter: 50}\n")
+    loaded = yaml_load_typed(schema=CbfQpConfig, filename=str(path))
+    assert loaded.gamma == 0.5 and loaded.solver == "clarabel"
+    assert loaded.solver_options == {"max_iter": 50}
+    assert yaml_load_typed(schema=CbfQpConfig, data=yaml_dump_typed(loaded)) == loaded

@@ -1,0 +1,38 @@
+"""The layering of the design card: algorithms in knows_drake, adapters in knows_drake.systems,
+builders in knows_drake.diagrams, and no bare top-level `systems` or `diagrams` packages."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import knows_drake
+
+FRAMEWORK_IMPORT = re.compile(
+    r"^\s*(from|import)\s+(pydrake\.systems|knows_drake\.(systems|diagrams))", re.MULTILINE
+)
+
+
+def test_systems_and_diagrams_are_subpackages_only(tmp_path):
+    code = (
+        "import importlib.util, knows_drake.systems, knows_drake.diagrams\n"
+        "assert importlib.util.find_spec('systems') is None, 'bare systems importable'\n"
+        "assert importlib.util.find_spec('diagrams') is None, 'bare diagrams importable'\n"
+        "print(knows_drake.systems.__name__, knows_drake.diagrams.__name__)\n"
+    )
+    # Run from an unrelated directory so the repository root is not on sys.path.
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == ["knows_drake.systems", "knows_drake.diagrams"]
+
+
+def test_algorithm_modules_do_not_import_the_systems_framework():
+    root = Path(knows_drake.__file__).parent
+    offenders = []
+    for path in root.rglob("*.py"):
+        if path.name == "run.py":  # the entry point wires diagrams by design
+            continue
+        if FRAMEWORK_IMPORT.search(path.read_text()):
+            offenders.append(str(path.relative_to(root)))
+    assert offenders == []
