@@ -35,10 +35,11 @@ def apply_delta_action(
 
 
 def goal_reaching_action(p_WE, p_WG, *, gain: float = 1.0, max_translation: float = 0.05):
-    """Proportional translation towards the goal G, saturated to the unit action box; no rotation,
-    gripper open."""
+    """Proportional translation towards the goal G, scaled down as a whole (so the path stays a
+    straight line) to fit the unit action box; no rotation, gripper open."""
     action = np.zeros(ACTION_SIZE)
-    action[0:3] = np.clip(gain * (np.asarray(p_WG) - np.asarray(p_WE)) / max_translation, -1, 1)
+    velocity = gain * (np.asarray(p_WG) - np.asarray(p_WE)) / max_translation
+    action[0:3] = velocity / max(1.0, float(np.abs(velocity).max()))
     action[6] = -1.0
     return action
 

@@ -26,12 +26,16 @@ class CbfQpFilter(LeafSystem):
             solve time).
 
     State: the virtual hyperplane normal of each obstacle, by name, updated once per control
-    period.
+    period, in a discrete state vector of `max_remembered_obstacles` slots [name id, n_x, n_y,
+    n_z] (obstacles beyond that start each step from c_R - c_O).
 
     Timing: safe_action is a direct-feedthrough function of the inputs and of the normals in the
     Context, so a consumer that samples it at t_k gets the action for the observation at t_k: the
     filter adds no tick of lag to a 20 Hz chain. The periodic update at t_k stores the normals of
-    that same solve (one cached solve serves both the output and the update).
+    that same solve (one cached solve serves both the output and the update). The normals are
+    discrete rather than abstract state on purpose: Drake applies unrestricted updates before it
+    computes discrete ones at the same instant, so a normals update of the unrestricted kind
+    would change the action that a discrete-update consumer (a sampled plant) reads at t_k.
     """
 
     def __init__(
@@ -41,13 +45,19 @@ class CbfQpFilter(LeafSystem):
         solver: str | SolverInterface | None = None,
         solver_options: Mapping[str, object] | SolverOptions | None = None,
         control_period: float = 0.05,
+        max_remembered_obstacles: int = 32,
     ):
         super().__init__()
         self._qp = CbfQp(config, solver=solver, solver_options=solver_options)
+        self._slots = max_remembered_obstacles
+        # Interning table name -> id for the state slots. It only grows and is a pure function of
+        # the names seen, so it is shared by all Contexts without being state.
+        self._name_ids: dict[str, int] = {}
+        self._names_by_id: dict[int, str] = {}
         self._nominal_action = self.DeclareVectorInputPort("nominal_action", ACTION_SIZE)
         self._X_WE = self.DeclareAbstractInputPort("X_WE", AbstractValue.Make(RigidTransform()))
         self._obstacles = self.DeclareAbstractInputPort("obstacles", AbstractValue.Make(()))
-        self._normals = self.DeclareAbstractState(AbstractValue.Make({}))
+        self._normals = self.DeclareDiscreteState(np.zeros(4 * self._slots))
 
         empty_result = FilterResult(np.zeros(ACTION_SIZE), {}, FilterStatus())
         self._result = self.DeclareCacheEntry(
@@ -57,7 +67,7 @@ class CbfQpFilter(LeafSystem):
                 self.input_port_ticket(self._nominal_action.get_index()),
                 self.input_port_ticket(self._X_WE.get_index()),
                 self.input_port_ticket(self._obstacles.get_index()),
-                self.abstract_state_ticket(self._normals),
+                self.discrete_state_ticket(self._normals),
             },
         )
         self.DeclareVectorOutputPort(
@@ -72,7 +82,7 @@ class CbfQpFilter(LeafSystem):
             self._CalcStatus,
             prerequisites_of_calc={self._result.ticket()},
         )
-        self.DeclarePeriodicUnrestrictedUpdateEvent(control_period, 0.0, self._UpdateNormals)
+        self.DeclarePeriodicDiscreteUpdateEvent(control_period, 0.0, self._UpdateNormals)
 
     @property
     def qp(self) -> CbfQp:
@@ -86,9 +96,22 @@ class CbfQpFilter(LeafSystem):
             X_WE.translation(),
             X_WE.rotation().matrix(),
             obstacles,
-            context.get_abstract_state(self._normals).get_value(),
+            self._decode(context.get_discrete_state(self._normals).value()),
         )
         value.set_value(result)
+
+    def _decode(self, slots: np.ndarray) -> dict[str, np.ndarray]:
+        rows = slots.reshape(self._slots, 4)
+        return {self._names_by_id[int(row[0])]: row[1:].copy() for row in rows if row[0] > 0}
+
+    def _encode(self, normals) -> np.ndarray:
+        rows = np.zeros((self._slots, 4))
+        for slot, (name, normal) in enumerate(list(normals.items())[: self._slots]):
+            if name not in self._name_ids:
+                self._name_ids[name] = len(self._name_ids) + 1  # 0 marks an empty slot
+                self._names_by_id[self._name_ids[name]] = name
+            rows[slot] = (self._name_ids[name], *normal)
+        return rows.reshape(-1)
 
     def _CalcSafeAction(self, context, output):
         output.SetFromVector(self._result.Eval(context).action)
@@ -96,6 +119,11 @@ class CbfQpFilter(LeafSystem):
     def _CalcStatus(self, context, output):
         output.set_value(self._result.Eval(context).status)
 
-    def _UpdateNormals(self, context, state):
-        normals = self._result.Eval(context).normals
-        state.get_mutable_abstract_state(self._normals).set_value(dict(normals))
+    def _UpdateNormals(self, context, discrete_state):
+        result = self._result.Eval(context)
+        # Remember the obstacles of this step first, then older ones while slots remain.
+        current = set(result.status.obstacle_names)
+        ordered = {name: result.normals[name] for name in result.status.obstacle_names
+                   if name in result.normals}
+        ordered.update((k, v) for k, v in result.normals.items() if k not in current)
+        discrete_state.set_value(self._normals, self._encode(ordered))

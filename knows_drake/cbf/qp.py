@@ -52,8 +52,11 @@ class CbfQpConfig:
 
     # Discrete-time class-K rate: h may shrink by at most this fraction of itself per step.
     gamma: float = 0.2
-    # epsilon: bound on each component of a normal's increment per step.
-    normal_step_bound: float = 0.1
+    # epsilon: bound on each component of a normal's increment per step. The rows are first
+    # order in dn and h is concave in n, so larger steps overstate the gain: 0.1 let a thin
+    # ellipsoid's barrier fall ~4 mm below its linear prediction in one step; 0.05 kept 1000
+    # random scenes collision-free within the 5 mm margin (tests/test_closed_loop_kinematic.py).
+    normal_step_bound: float = 0.05
     # W: weight of rotation deviation relative to translation [m^2 / rad^2].
     rotation_weight: float = 0.01
     # rho: cost on normal increments, so the QP has a unique minimiser and stays well scaled

@@ -1,0 +1,1 @@
+"""Benchmark definitions: SafeLIBERO tasks, levels, episode layouts and the original-tree loader."""
