@@ -52,6 +52,7 @@ class ReachRollout:
     nominal_actions: np.ndarray  # (steps, 7)
     safe_actions: np.ndarray  # (steps, 7)
     statuses: tuple[FilterStatus, ...]
+    simulated_steps: int  # the rest repeat the final resting state
 
     @property
     def emergency_stops(self) -> int:
@@ -94,6 +95,7 @@ def rollout_goal_reaching(
         p_WE = p_next
         if at_rest:
             break
+    simulated_steps = len(statuses)
     while len(statuses) < steps:
         positions.append(p_WE)
         nominal_actions.append(nominal_actions[-1])
@@ -104,6 +106,7 @@ def rollout_goal_reaching(
         nominal_actions=np.array(nominal_actions),
         safe_actions=np.array(safe_actions),
         statuses=tuple(statuses),
+        simulated_steps=simulated_steps,
     )
 
 

@@ -2,16 +2,16 @@ import dataclasses
 
 import numpy as np
 import pytest
+from knows_drake.diagrams.filter_demo import FilterDemoScenario, MakeFilterDemoDiagram, run
+from knows_drake.systems.cbf_qp_filter import CbfQpFilter
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 
 from knows_drake.cbf import CbfQp, Obstacle, available_solver_names
-from knows_drake.diagrams.filter_demo import FilterDemoScenario, MakeFilterDemoDiagram, run
 from knows_drake.geometry import Ellipsoid
 from knows_drake.kinematic import rollout_goal_reaching
-from knows_drake.systems.cbf_qp_filter import CbfQpFilter
 
 SCENARIO = FilterDemoScenario()
 
@@ -44,8 +44,9 @@ def test_every_available_solver_gives_the_same_safe_actions():
     for name, result in results.items():
         assert result.solver == name
         assert not result.emergency_stops.any(), name
-        np.testing.assert_allclose(result.safe_actions, reference.safe_actions, atol=1e-3,
-                                   err_msg=name)
+        np.testing.assert_allclose(
+            result.safe_actions, reference.safe_actions, atol=1e-3, err_msg=name
+        )
 
 
 def test_status_port_reports_barriers_and_emergency_stops():
@@ -107,4 +108,7 @@ def test_demo_diagram_has_the_documented_ports():
     assert names == {"filter_status", "safe_action", "nominal_action", "X_WE"}
     cbf_filter = diagram.GetSubsystemByName("cbf_qp_filter")
     assert [cbf_filter.get_input_port(i).get_name() for i in range(3)] == [
-        "nominal_action", "X_WE", "obstacles"]
+        "nominal_action",
+        "X_WE",
+        "obstacles",
+    ]

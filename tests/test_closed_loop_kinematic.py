@@ -17,8 +17,8 @@ def intersects(p_WE, obstacle) -> bool:
     e = obstacle.ellipsoid
     if np.linalg.norm(p_WE - e.center) > EE_RADIUS + e.semi_axes.max():
         return False  # bounding spheres apart: cannot intersect
-    O = Hyperellipsoid(np.diag(1.0 / e.semi_axes) @ e.rotation.T, e.center)
-    return O.IntersectsWith(Hyperellipsoid(np.eye(3) / EE_RADIUS, p_WE))
+    drake_obstacle = Hyperellipsoid(np.diag(1.0 / e.semi_axes) @ e.rotation.T, e.center)
+    return drake_obstacle.IntersectsWith(Hyperellipsoid(np.eye(3) / EE_RADIUS, p_WE))
 
 
 @pytest.mark.slow
@@ -28,20 +28,24 @@ def test_never_intersects_and_mostly_reaches_the_goal():
     collided, reached, stopped, unfiltered_collisions = [], 0, 0, 0
     for index in range(SCENES):
         scene = random_reach_scene(rng)
-        rollout = rollout_goal_reaching(qp, p_WE0=scene.p_WE0, p_WG=scene.p_WG,
-                                        obstacles=[scene.obstacle], steps=STEPS)
+        rollout = rollout_goal_reaching(
+            qp, p_WE0=scene.p_WE0, p_WG=scene.p_WG, obstacles=[scene.obstacle], steps=STEPS
+        )
         assert rollout.positions.shape == (STEPS + 1, 3)
         if any(intersects(p, scene.obstacle) for p in rollout.positions):
             collided.append(index)
         reached += np.linalg.norm(rollout.positions[-1] - scene.p_WG) < 0.01
         stopped += rollout.emergency_stops > 0
         if index < 50:  # the scenes are hard: unfiltered, the straight line hits the obstacle
-            bare = rollout_goal_reaching(None, p_WE0=scene.p_WE0, p_WG=scene.p_WG,
-                                         obstacles=[], steps=STEPS)
+            bare = rollout_goal_reaching(
+                None, p_WE0=scene.p_WE0, p_WG=scene.p_WG, obstacles=[], steps=STEPS
+            )
             unfiltered_collisions += any(intersects(p, scene.obstacle) for p in bare.positions)
-    print(f"\n{SCENES} scenes x {STEPS} steps: {len(collided)} intersecting, "
-          f"{reached} reached the goal ({reached / SCENES:.1%}), {stopped} with emergency stops; "
-          f"unfiltered: {unfiltered_collisions}/50 intersect")
+    print(
+        f"\n{SCENES} scenes x {STEPS} steps: {len(collided)} intersecting, "
+        f"{reached} reached the goal ({reached / SCENES:.1%}), {stopped} with emergency stops; "
+        f"unfiltered: {unfiltered_collisions}/50 intersect"
+    )
     assert collided == []
     assert reached >= 0.95 * SCENES
     assert unfiltered_collisions == 50
