@@ -207,21 +207,21 @@ class _Program:
         self.cost = self.prog.AddQuadraticCost(
             self.hessian, np.zeros(self.num_vars), 0.0, self.x, is_convex=True
         )
-        # Dense rows over the whole decision vector, so they stay updatable LinearConstraints.
-        self.A = np.zeros((m, self.num_vars))
-        self.rows = self.prog.AddLinearConstraint(
-            self.A, np.full(m, -np.inf), np.full(m, np.inf), self.x
-        )
-        # n_j . dn_j = 0: the first-order form of |n_j| = 1. Without it a radial dn_j would "raise"
-        # h (which is homogeneous in n) in the linearisation, though renormalising undoes it.
-        self.T = np.zeros((m, self.num_vars))
-        self.tangency = self.prog.AddLinearEqualityConstraint(self.T, np.zeros(m), self.x)
+        # One dense block of 2m rows over the whole decision vector (dense, so it stays an
+        # updatable LinearConstraint): the m CBF rows, then m tangency rows n_j . dn_j = 0, the
+        # first-order form of |n_j| = 1. Without those a radial dn_j would "raise" h (which is
+        # homogeneous in n) in the linearisation, though renormalising undoes it.
+        self.A = np.zeros((2 * m, self.num_vars))
+        self.lower = np.zeros(2 * m)
+        self.upper = np.concatenate([np.full(m, np.inf), np.zeros(m)])
+        self.rows = self.prog.AddLinearConstraint(self.A, self.lower, self.upper, self.x)
         self.upper_bound = np.zeros(self.num_vars)
         self.box = self.prog.AddBoundingBoxConstraint(-self.upper_bound, self.upper_bound, self.x)
         self.initial_guess = np.zeros(self.num_vars)
         self.linear_cost = np.zeros(self.num_vars)
         # Where each obstacle's normal increment sits in x, for scattering its row gradient.
         self.normal_rows = np.repeat(np.arange(m), 3)
+        self.tangency_rows = m + self.normal_rows
         self.normal_cols = _ACTION_DOFS + np.arange(3 * m)
 
 
@@ -246,7 +246,6 @@ class CbfQp:
         self._last_solver_name = self.solver_name
         if cfg.fallback_solver and cfg.fallback_solver.lower() != self.solver_name:
             self._fallback = make_solver(cfg.fallback_solver)
-        self._scaling = cfg.scaling
         self._ee_semi_axes = np.asarray(cfg.ee_semi_axes, dtype=float)
         self._p_EC = np.asarray(cfg.p_EC, dtype=float)
         self._hessian_head = np.array([2.0] * 3 + [2.0 * cfg.rotation_weight] * 3)
@@ -355,7 +354,7 @@ class CbfQp:
         nominal, p_WE, R_WE, names, centers, shapes, velocities = self._validated_inputs(
             nominal_action, p_WE, R_WE, obstacles
         )
-        dp_nom, dtheta_nom, gripper = self._scaling.to_physical(nominal)
+        x_nominal = nominal[:_ACTION_DOFS] * self._action_bound  # physical [m, rad] per step
         lever_arm = R_WE @ self._p_EC
         c_R = p_WE + lever_arm
         Q_R = (R_WE * self._ee_semi_axes**2) @ R_WE.T
@@ -379,7 +378,9 @@ class CbfQp:
             # The plane must clear both ellipsoids by the margin: h - margin |n|, exactly.
             h -= cfg.safety_margin
             grad_normal -= cfg.safety_margin * n
-        row_action = np.hstack([n, grad_rotation])
+        row_action = np.empty((m, _ACTION_DOFS))
+        row_action[:, _TRANSLATION] = n
+        row_action[:, _ROTATION] = grad_rotation
         lower = -cfg.gamma * h
         if cfg.use_obstacle_velocity:
             # h depends on c_O through -n . c_O, and the obstacle moves by v dt this step.
@@ -388,7 +389,6 @@ class CbfQp:
             raise _InvalidInputError("non-finite CBF coefficients (check obstacle and pose inputs)")
 
         h_values = tuple(h.tolist())
-        x_nominal = np.concatenate([dp_nom, dtheta_nom])
         if cfg.skip_solve_when_nominal_safe and np.all(row_action @ x_nominal >= lower):
             # The QP's minimiser is then separable: the nominal action, and for each normal the
             # maximiser of kappa grad_n h . dn - rho |dn|^2 on its tangent plane (here scaled
@@ -437,7 +437,8 @@ class CbfQp:
             max_violation=max_violation,
             intervention=float(np.sqrt(np.sum((x[:_ACTION_DOFS] - x_nominal) ** 2))),
         )
-        action = self._scaling.to_normalized(x[_TRANSLATION], x[_ROTATION], gripper)
+        action = nominal.copy()  # keeps the gripper command
+        action[:_ACTION_DOFS] = x[:_ACTION_DOFS] / self._action_bound
         return FilterResult(action, new_normals, status, x)
 
     def _program_for(self, num_obstacles: int) -> _Program:
@@ -462,12 +463,11 @@ class CbfQp:
             program.hessian, program.linear_cost, 0.0, is_convex=True
         )
         A = program.A
-        A[:, :_ACTION_DOFS] = row_action
+        A[:m, :_ACTION_DOFS] = row_action
         A[program.normal_rows, program.normal_cols] = grad_normal.reshape(-1)
-        program.rows.evaluator().UpdateCoefficients(A, lower, np.full(m, np.inf))
-        T = program.T
-        T[program.normal_rows, program.normal_cols] = n.reshape(-1)
-        program.tangency.evaluator().UpdateCoefficients(T, np.zeros(m))
+        A[program.tangency_rows, program.normal_cols] = n.reshape(-1)
+        program.lower[:m] = lower
+        program.rows.evaluator().UpdateCoefficients(A, program.lower, program.upper)
         upper = program.upper_bound
         upper[:_ACTION_DOFS] = self._action_bound
         upper[_ACTION_DOFS:] = cfg.normal_step_bound
@@ -487,13 +487,10 @@ class CbfQp:
             if not np.isfinite(x.sum()):
                 failures.append(f"non-finite solution ({name})")
                 continue
-            row_slack = A @ x - lower
+            residual = A @ x
+            row_slack = residual[:m] - lower
             max_violation = float(
-                max(
-                    np.max(-row_slack, initial=0.0),
-                    np.max(np.abs(T @ x), initial=0.0),
-                    np.max(np.abs(x) - upper, initial=0.0),
-                )
+                max(0.0, -row_slack.min(), np.abs(residual[m:]).max(), (np.abs(x) - upper).max())
             )
             if max_violation > cfg.constraint_tolerance:
                 failures.append(
