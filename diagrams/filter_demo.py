@@ -14,8 +14,6 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
-from knows_drake.systems.cbf_qp_filter import CbfQpFilter
-from knows_drake.systems.kinematic import GoalReachingPolicy, KinematicEndEffector
 from pydrake.common.value import AbstractValue
 from pydrake.common.yaml import yaml_load_typed
 from pydrake.math import RigidTransform, RollPitchYaw
@@ -25,6 +23,8 @@ from pydrake.systems.primitives import ConstantValueSource
 
 from knows_drake.cbf import CbfQpConfig, Obstacle
 from knows_drake.geometry import Ellipsoid
+from knows_drake.systems.cbf_qp_filter import CbfQpFilter
+from knows_drake.systems.kinematic import GoalReachingPolicy, KinematicEndEffector
 
 
 @dataclass

@@ -2,16 +2,16 @@ import dataclasses
 
 import numpy as np
 import pytest
-from knows_drake.diagrams.filter_demo import FilterDemoScenario, MakeFilterDemoDiagram, run
-from knows_drake.systems.cbf_qp_filter import CbfQpFilter
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 
 from knows_drake.cbf import CbfQp, Obstacle, available_solver_names
+from knows_drake.diagrams.filter_demo import FilterDemoScenario, MakeFilterDemoDiagram, run
 from knows_drake.geometry import Ellipsoid
 from knows_drake.kinematic import rollout_goal_reaching
+from knows_drake.systems.cbf_qp_filter import CbfQpFilter
 
 SCENARIO = FilterDemoScenario()
 
