@@ -1,0 +1,1 @@
+"""Policies: the privileged scripted expert (and, later, the learned VLAs)."""
