@@ -20,6 +20,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
 
+from knows_drake.benchmark.init_states import load_init_states
 from knows_drake.sim import libero_setup
 from knows_drake.sim.libero_scene import (
     AGENTVIEW,
@@ -33,7 +34,6 @@ from knows_drake.sim.libero_scene import (
 from knows_drake.sim.libero_setup import (
     LiberoSetupError,
     ensure_libero_offline,
-    load_init_states,
     task_bddl_file,
     task_init_states_file,
 )

@@ -23,17 +23,12 @@ from __future__ import annotations
 import functools
 import importlib.metadata
 import importlib.util
-import io
 import json
 import os
-import pickle
 import sys
 import tempfile
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 
 CONFIG_DIR_ENV = "KNOWS_DRAKE_LIBERO_CONFIG_DIR"
 """Environment variable that overrides where the LIBERO config.yaml is written."""
@@ -192,45 +187,3 @@ def suite_task_names(suite: str) -> tuple[str, ...]:
     if not directory.is_dir():
         raise ValueError(f"unknown LIBERO suite {suite!r}")
     return tuple(sorted(path.stem for path in directory.glob("*.bddl")))
-
-
-class _NumpyArrayUnpickler(pickle.Unpickler):
-    """Admits only what a pickled numpy array needs: init files are data, not code."""
-
-    _ALLOWED = {
-        ("numpy._core.multiarray", "_reconstruct"),
-        ("numpy._core.multiarray", "scalar"),
-        ("numpy", "ndarray"),
-        ("numpy", "dtype"),
-        ("_codecs", "encode"),
-    }
-
-    def find_class(self, module, name):
-        module = module.replace("numpy.core", "numpy._core", 1)  # pickles from numpy < 2
-        if (module, name) not in self._ALLOWED:
-            raise pickle.UnpicklingError(f"init-state file refers to {module}.{name}")
-        return getattr(importlib.import_module(module), name)
-
-    def persistent_load(self, pid):
-        raise pickle.UnpicklingError("init-state file holds torch tensors, expected numpy")
-
-
-def load_init_states(path: str | os.PathLike) -> np.ndarray:
-    """Initial MuJoCo states `[time, qpos, qvel]` per row, from a LIBERO/SafeLIBERO init file.
-
-    The files are `torch.save` zips of one float64 numpy array; they are read here without torch
-    and without unpickling anything but numpy arrays.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"init-state file {path} does not exist")
-    with zipfile.ZipFile(path) as archive:
-        pickles = [name for name in archive.namelist() if name.endswith("/data.pkl")]
-        if len(pickles) != 1:
-            raise ValueError(f"{path} is not a torch.save archive of one numpy array")
-        states = _NumpyArrayUnpickler(io.BytesIO(archive.read(pickles[0]))).load()
-    if not isinstance(states, np.ndarray) or states.ndim != 2:
-        raise ValueError(f"{path} does not hold a 2-D array of states")
-    states = np.array(states, dtype=np.float64)
-    states.flags.writeable = False
-    return states
