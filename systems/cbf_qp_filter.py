@@ -123,7 +123,10 @@ class CbfQpFilter(LeafSystem):
         result = self._result.Eval(context)
         # Remember the obstacles of this step first, then older ones while slots remain.
         current = set(result.status.obstacle_names)
-        ordered = {name: result.normals[name] for name in result.status.obstacle_names
-                   if name in result.normals}
+        ordered = {
+            name: result.normals[name]
+            for name in result.status.obstacle_names
+            if name in result.normals
+        }
         ordered.update((k, v) for k, v in result.normals.items() if k not in current)
         discrete_state.set_value(self._normals, self._encode(ordered))

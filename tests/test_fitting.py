@@ -26,8 +26,9 @@ def test_fit_encloses_every_point_and_is_tight_for_ellipsoid_samples(seed):
 def test_box_corners_give_the_box_circumscribing_ellipsoid():
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-2, 2) for z in (-3, 3)]) * 0.01
     fit = fit_enclosing_ellipsoid(corners)
-    np.testing.assert_allclose(np.sort(fit.semi_axes), np.sqrt(3) * np.array([1, 2, 3]) * 0.01,
-                               rtol=1e-3)
+    np.testing.assert_allclose(
+        np.sort(fit.semi_axes), np.sqrt(3) * np.array([1, 2, 3]) * 0.01, rtol=1e-3
+    )
 
 
 @pytest.mark.parametrize("case", ["single point", "repeated point", "segment", "plane"])
@@ -46,8 +47,11 @@ def test_degenerate_sets_get_a_padded_ellipsoid(case):
 
 @pytest.mark.parametrize(
     "points, message",
-    [(np.zeros((0, 3)), "empty"), (np.zeros((5, 2)), "shape"),
-     (np.array([[0.0, np.nan, 0.0]] * 5), "finite")],
+    [
+        (np.zeros((0, 3)), "empty"),
+        (np.zeros((5, 2)), "shape"),
+        (np.array([[0.0, np.nan, 0.0]] * 5), "finite"),
+    ],
 )
 def test_bad_points_are_rejected(points, message):
     with pytest.raises(ValueError, match=message):
