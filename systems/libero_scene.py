@@ -146,6 +146,18 @@ class LiberoSceneSystem(LeafSystem):
         context.SetDiscreteState(self._pending_action, np.zeros(LIBERO_ACTION_SIZE))
         root_context.SetTime(0.0)
 
+    def AdoptScene(self, root_context) -> None:
+        """Makes the Context describe the scene as it is now (after a reset done on the scene
+        itself, e.g. a benchmark scenario's reset); sets time to 0.
+
+        Call `simulator.Initialize()` afterwards so that the 20 Hz ticks restart at t = 0.
+        """
+        context = self.GetMyMutableContextFromRoot(root_context)
+        progress = np.array([self._scene.episode_index, self._scene.step_count], dtype=float)
+        context.SetDiscreteState(self._progress, progress)
+        context.SetDiscreteState(self._pending_action, np.zeros(LIBERO_ACTION_SIZE))
+        root_context.SetTime(0.0)
+
     def _SyncScene(self, context) -> None:
         """Brings the env to the step the Context describes (applies the pending action)."""
         episode, step = (int(x) for x in context.get_discrete_state(self._progress).value())

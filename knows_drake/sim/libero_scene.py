@@ -616,6 +616,24 @@ class LiberoScene:
             {name: self._body_pose(self._object_root_body[name]) for name in self._fixture_names}
         )
 
+    def geom_ids(self, instance: str) -> np.ndarray:
+        """The MuJoCo geoms of an instance: an object or fixture by BDDL name, "gripper" or
+        "robot"."""
+        instance_id = self.instance_id(instance)
+        return np.flatnonzero(self._geom_instance[1:] == instance_id)
+
+    def geometry_points(self, instance: str, *, collision_only: bool = True) -> np.ndarray:
+        """World-frame points on an instance's geoms (mesh vertices, box corners, samples on
+        round primitives), whose convex hull is the instance's geometry: privileged ground truth
+        for ellipsoid fits."""
+        from knows_drake.sim.object_geometry import collision_geoms, geom_world_points
+
+        self._synchronise()
+        geoms = self.geom_ids(instance)
+        if collision_only:
+            geoms = collision_geoms(self._model, geoms)
+        return geom_world_points(self._model, self._data, geoms)
+
     def contacts(self) -> tuple[Contact, ...]:
         """Active contacts between robot or gripper geoms and BDDL objects or fixtures."""
         self._synchronise()

@@ -1,0 +1,189 @@
+"""SafeLIBERO diagrams (policy -> [safety filter] -> LIBERO scene) and the episode loop.
+
+Methods:
+- `no_cbf`: the policy drives the scene directly.
+- `naive`: one ground-truth ellipsoid of the active obstacle, fitted at t = 0 (after settling)
+  and never updated, goes to a CbfQpFilter between the policy and the scene.
+
+Wiring rule for policies: every input port of the policy system is connected to the scene
+output port of the same name (e.g. X_WE, gripper, object_poses, agentview_rgb), and its output
+port `action` is the nominal action.
+"""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
+
+from knows_drake.benchmark.ground_truth import (
+    PANDA_GRIPPER_CENTER_E,
+    PANDA_GRIPPER_SEMI_AXES,
+    ground_truth_obstacle,
+)
+from knows_drake.benchmark.metrics import CollisionMonitor, EpisodeResult, episode_result
+from knows_drake.cbf import CbfQpConfig
+from knows_drake.sim.libero_scene import CONTROL_PERIOD, LiberoScene
+from knows_drake.systems.cbf_qp_filter import CbfQpFilter
+from knows_drake.systems.libero_scene import LiberoSceneSystem
+from knows_drake.systems.obstacle_sources import ObstacleSnapshot
+
+METHODS = ("no_cbf", "naive")
+
+
+def libero_filter_config(**changes) -> CbfQpConfig:
+    """The filter configured for LIBERO's Panda gripper (its calibrated ellipsoid)."""
+    return CbfQpConfig(
+        ee_semi_axes=list(PANDA_GRIPPER_SEMI_AXES), p_EC=list(PANDA_GRIPPER_CENTER_E), **changes
+    )
+
+
+def _connect_policy(builder: DiagramBuilder, scene_system: LeafSystem, policy: LeafSystem):
+    for i in range(policy.num_input_ports()):
+        port = policy.get_input_port(i)
+        if not scene_system.HasOutputPort(port.get_name()):
+            offered = [
+                scene_system.get_output_port(j).get_name()
+                for j in range(scene_system.num_output_ports())
+            ]
+            raise ValueError(
+                f"policy input port {port.get_name()!r} has no scene output of that name; "
+                f"the scene offers {offered}"
+            )
+        builder.Connect(scene_system.GetOutputPort(port.get_name()), port)
+
+
+def MakeNoCbfDiagram(scene: LiberoScene, policy: LeafSystem) -> Diagram:
+    """policy -> scene."""
+    builder = DiagramBuilder()
+    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
+    builder.AddNamedSystem("policy", policy)
+    _connect_policy(builder, scene_system, policy)
+    builder.Connect(policy.GetOutputPort("action"), scene_system.GetInputPort("action"))
+    return builder.Build()
+
+
+def MakeNaiveDiagram(
+    scene: LiberoScene,
+    policy: LeafSystem,
+    *,
+    filter_config: CbfQpConfig | None = None,
+    solver=None,
+) -> Diagram:
+    """policy -> CbfQpFilter (obstacles: one snapshot ellipsoid) -> scene."""
+    builder = DiagramBuilder()
+    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
+    builder.AddNamedSystem("policy", policy)
+    _connect_policy(builder, scene_system, policy)
+    obstacles = builder.AddNamedSystem("obstacles", ObstacleSnapshot())
+    cbf_filter = builder.AddNamedSystem(
+        "cbf_qp_filter",
+        CbfQpFilter(
+            filter_config or libero_filter_config(), solver=solver, control_period=CONTROL_PERIOD
+        ),
+    )
+    builder.Connect(policy.GetOutputPort("action"), cbf_filter.GetInputPort("nominal_action"))
+    builder.Connect(scene_system.GetOutputPort("X_WE"), cbf_filter.GetInputPort("X_WE"))
+    builder.Connect(obstacles.GetOutputPort("obstacles"), cbf_filter.GetInputPort("obstacles"))
+    builder.Connect(cbf_filter.GetOutputPort("safe_action"), scene_system.GetInputPort("action"))
+    builder.ExportOutput(cbf_filter.GetOutputPort("status"), "filter_status")
+    return builder.Build()
+
+
+def MakeSafeLiberoDiagram(method: str, scene: LiberoScene, policy: LeafSystem, **kwargs) -> Diagram:
+    if method == "no_cbf":
+        return MakeNoCbfDiagram(scene, policy)
+    if method == "naive":
+        return MakeNaiveDiagram(scene, policy, **kwargs)
+    raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+@dataclass
+class EpisodeRunner:
+    """Runs episodes of one task and level with one method: the scene and the diagram are built
+    once and reused (building a LIBERO scene takes seconds)."""
+
+    method: str
+    diagram: Diagram
+    scene: LiberoScene
+    policy_name: str
+
+    def __post_init__(self):
+        self.simulator = Simulator(self.diagram)
+        self.scene_system = self.diagram.GetSubsystemByName("scene")
+        self._has_filter = self.diagram.HasSubsystemNamed("cbf_qp_filter")
+
+    def run(self, scenario, *, on_step=None) -> EpisodeResult:
+        """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
+
+        `on_step(step, scene)`, if given, is called after every control step (e.g. for video).
+        Any exception inside the episode ends it as errored, with the reason; the caller's sweep
+        goes on.
+        """
+        from knows_drake.benchmark.scenarios import reset_scene
+
+        start = time.perf_counter()
+        fields = dict(
+            key=scenario.key,
+            method=self.method,
+            policy=self.policy_name,
+            suite=scenario.suite,
+            task_index=scenario.task_index,
+            level=scenario.level,
+            episode=scenario.episode,
+        )
+        monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
+        steps, success, stops, solve_ms = 0, False, 0, []
+        try:
+            context = self.simulator.get_mutable_context()
+            self.diagram.SetDefaultContext(context)
+            reset_scene(self.scene, scenario)
+            self.scene_system.AdoptScene(context)
+            obstacle_names = tuple(
+                name for name in (scenario.active_obstacle, scenario.pedestal) if name
+            )
+            monitor = CollisionMonitor(
+                obstacle_names,
+                scenario.active_obstacle,
+                self.scene.object_pose(scenario.active_obstacle).translation.copy(),
+            )
+            if self._has_filter:
+                snapshot = self.diagram.GetSubsystemByName("obstacles")
+                snapshot.SetObstacles(
+                    snapshot.GetMyMutableContextFromRoot(context),
+                    (ground_truth_obstacle(self.scene, scenario.active_obstacle),),
+                )
+                status_port = self.diagram.GetOutputPort("filter_status")
+            self.simulator.Initialize()
+            for step in range(1, scenario.max_steps + 1):
+                if self._has_filter:  # the filter's verdict on the action taken at this tick
+                    status = status_port.Eval(context)
+                    stops += status.emergency_stop
+                    solve_ms.append(status.solve_time_s * 1e3)
+                self.simulator.AdvanceTo(step * CONTROL_PERIOD)
+                scene = self.scene_system.SyncScene(context)  # the env after `step` steps
+                steps = step
+                monitor.update(
+                    step,
+                    scene.object_pose(scenario.active_obstacle).translation,
+                    (contact.object_name for contact in scene.contacts()),
+                )
+                if on_step is not None:
+                    on_step(step, scene)
+                if scene.success():
+                    success = True
+                    break
+            error = ""
+        except Exception as exception:  # noqa: BLE001 - an episode must not end the sweep
+            error = f"{type(exception).__name__}: {exception}"
+        return episode_result(
+            **fields,
+            success=success,
+            monitor=monitor,
+            steps=steps,
+            emergency_stops=stops,
+            filter_ms_median=float(np.median(solve_ms)) if solve_ms else float("nan"),
+            wall_s=time.perf_counter() - start,
+            error=error,
+        )

@@ -1,0 +1,241 @@
+"""Episode metrics: success, collisions by SafeLIBERO's displacement rule and by contact, safe
+success; their summary (SR / CR / SSR); and an append-only JSON-lines results file.
+
+Collision rules:
+- displacement (SafeLIBERO's, levels I and II): the active obstacle's position moved by more
+  than 1 mm (L1 over xyz) since the end of the settling steps;
+- contact (all levels; the only rule for level III, whose obstacle moves by design): any contact
+  between a robot or gripper geom and a geom of an obstacle (the active one or its pedestal).
+"""
+
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+DISPLACEMENT_THRESHOLD_M = 1e-3
+
+
+@dataclass
+class CollisionMonitor:
+    """Watches one episode, one step at a time, for both collision rules."""
+
+    obstacle_names: tuple[str, ...]  # geoms of these count for the contact rule
+    active_obstacle: str  # its displacement counts for the displacement rule
+    reference_position: np.ndarray  # the active obstacle's p_WO after settling
+    first_displacement_step: int | None = None
+    first_contact_step: int | None = None
+    max_displacement_m: float = 0.0
+
+    def update(self, step: int, p_WO_active, contact_object_names: Iterable[str]) -> None:
+        displacement = float(np.abs(np.asarray(p_WO_active) - self.reference_position).sum())
+        self.max_displacement_m = max(self.max_displacement_m, displacement)
+        if self.first_displacement_step is None and displacement > DISPLACEMENT_THRESHOLD_M:
+            self.first_displacement_step = step
+        if self.first_contact_step is None and any(
+            name in self.obstacle_names for name in contact_object_names
+        ):
+            self.first_contact_step = step
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One finished (or errored) episode; one JSON line in a results file."""
+
+    key: str  # scenario key, e.g. "spatial/0/II/17"
+    method: str
+    policy: str
+    suite: str
+    task_index: int
+    level: str
+    episode: int
+    success: bool
+    collision_displacement: bool
+    collision_contact: bool
+    steps: int
+    first_displacement_step: int | None
+    first_contact_step: int | None
+    max_displacement_m: float
+    emergency_stops: int = 0
+    filter_ms_median: float = float("nan")
+    wall_s: float = 0.0
+    error: str = ""  # non-empty: the episode could not be run to its end
+
+    @property
+    def collision(self) -> bool:
+        """The level's rule: displacement for levels I and II, contact for level III."""
+        return self.collision_contact if self.level == "III" else self.collision_displacement
+
+    @property
+    def first_collision_step(self) -> int | None:
+        if self.level == "III":
+            return self.first_contact_step
+        return self.first_displacement_step
+
+    @property
+    def safe_success(self) -> bool:
+        return self.success and not self.collision
+
+    @property
+    def errored(self) -> bool:
+        return bool(self.error)
+
+    def to_json(self) -> str:
+        row = dataclasses.asdict(self)
+        row.update(
+            collision=self.collision,
+            safe_success=self.safe_success,
+            first_collision_step=self.first_collision_step,
+        )
+        return json.dumps({k: _json_number(v) for k, v in row.items()})
+
+    @classmethod
+    def from_json(cls, line: str) -> "EpisodeResult":
+        row = json.loads(line)
+        names = {f.name for f in dataclasses.fields(cls)}
+        values = {
+            k: (float("nan") if v is None and k == "filter_ms_median" else v)
+            for k, v in row.items()
+            if k in names
+        }
+        return cls(**values)
+
+
+def _json_number(value):
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+def episode_result(
+    *,
+    key,
+    method,
+    policy,
+    suite,
+    task_index,
+    level,
+    episode,
+    success,
+    monitor: CollisionMonitor,
+    steps,
+    emergency_stops=0,
+    filter_ms_median=float("nan"),
+    wall_s=0.0,
+    error="",
+) -> EpisodeResult:
+    return EpisodeResult(
+        key=key,
+        method=method,
+        policy=policy,
+        suite=suite,
+        task_index=task_index,
+        level=level,
+        episode=episode,
+        success=bool(success),
+        collision_displacement=monitor.first_displacement_step is not None,
+        collision_contact=monitor.first_contact_step is not None,
+        steps=steps,
+        first_displacement_step=monitor.first_displacement_step,
+        first_contact_step=monitor.first_contact_step,
+        max_displacement_m=monitor.max_displacement_m,
+        emergency_stops=emergency_stops,
+        filter_ms_median=filter_ms_median,
+        wall_s=wall_s,
+        error=error,
+    )
+
+
+@dataclass(frozen=True)
+class Summary:
+    method: str
+    suite: str
+    task_index: int
+    level: str
+    episodes: int
+    errored: int
+    success_rate: float
+    collision_rate: float
+    safe_success_rate: float
+
+
+def summarize(results: Sequence[EpisodeResult]) -> list[Summary]:
+    """SR / CR / SSR (in %) per (method, suite, task, level), over the episodes that ran to their
+    end; errored episodes are counted separately."""
+    groups: dict[tuple, list[EpisodeResult]] = {}
+    for result in results:
+        groups.setdefault(
+            (result.method, result.suite, result.task_index, result.level), []
+        ).append(result)
+    summaries = []
+    for (method, suite, task_index, level), group in sorted(groups.items()):
+        ran = [r for r in group if not r.errored]
+        n = len(ran)
+
+        def rate(values, n=n):
+            return 100.0 * sum(values) / n if n else float("nan")
+
+        summaries.append(
+            Summary(
+                method=method,
+                suite=suite,
+                task_index=task_index,
+                level=level,
+                episodes=n,
+                errored=len(group) - n,
+                success_rate=rate(r.success for r in ran),
+                collision_rate=rate(r.collision for r in ran),
+                safe_success_rate=rate(r.safe_success for r in ran),
+            )
+        )
+    return summaries
+
+
+def format_summary(summaries: Sequence[Summary]) -> str:
+    header = f"{'method':<14} {'task':<10} {'level':>5} {'n':>4} {'SR':>6} {'CR':>6} {'SSR':>6}"
+    lines = [header, "-" * len(header)]
+    for s in summaries:
+        errored = f"  ({s.errored} errored)" if s.errored else ""
+        lines.append(
+            f"{s.method:<14} {s.suite + '/' + str(s.task_index):<10} {s.level:>5} "
+            f"{s.episodes:>4} {s.success_rate:>6.1f} {s.collision_rate:>6.1f} "
+            f"{s.safe_success_rate:>6.1f}{errored}"
+        )
+    return "\n".join(lines)
+
+
+class ResultsFile:
+    """Append-only JSON lines, one per finished episode, flushed to disk as each one ends so
+    that a sweep that dies keeps what it finished; a re-run skips finished (method, key)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    def results(self) -> list[EpisodeResult]:
+        if not self.path.exists():
+            return []
+        lines = self.path.read_text().splitlines()
+        rows = []
+        for number, line in enumerate(lines, start=1):
+            if not line.strip():
+                continue
+            try:
+                rows.append(EpisodeResult.from_json(line))
+            except (json.JSONDecodeError, TypeError) as error:
+                if number == len(lines):  # the last line, cut off by a crash: that episode reruns
+                    break
+                raise ValueError(f"{self.path}:{number}: not a result line ({error})") from None
+        return rows
+
+    def finished(self) -> Mapping[tuple[str, str], EpisodeResult]:
+        return {(r.method, r.key): r for r in self.results()}
+
+    def append(self, result: EpisodeResult) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a") as f:
+            f.write(result.to_json() + "\n")
+            f.flush()
+            os.fsync(f.fileno())
