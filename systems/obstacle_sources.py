@@ -1,7 +1,7 @@
 """Obstacle sources for the CbfQpFilter's `obstacles` port."""
 
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import AbstractParameterIndex, LeafSystem
 
 
 class ObstacleSnapshot(LeafSystem):
@@ -19,7 +19,9 @@ class ObstacleSnapshot(LeafSystem):
             "obstacles",
             lambda: AbstractValue.Make(()),
             self._CalcObstacles,
-            prerequisites_of_calc={self.abstract_parameter_ticket(self._snapshot)},
+            prerequisites_of_calc={
+                self.abstract_parameter_ticket(AbstractParameterIndex(self._snapshot))
+            },
         )
 
     def SetObstacles(self, context, obstacles) -> None:
