@@ -94,3 +94,36 @@ def test_vectorised_barriers_match_single_evaluations(rng):
         assert h[j] == pytest.approx(g.h)
         np.testing.assert_allclose(grad_rotation[j], g.grad_robot_rotation, atol=1e-12)
         np.testing.assert_allclose(grad_normal[j], g.grad_normal, atol=1e-12)
+
+
+@settings(max_examples=50, deadline=None)
+@given(seeds)
+def test_compiled_rows_match_the_numpy_reference(seed):
+    from knows_drake.cbf import _kernels
+
+    rng = np.random.default_rng(seed)
+    robot = random_ellipsoid(rng)
+    obstacles = [random_ellipsoid(rng) for _ in range(4)]
+    normals = np.array([unit(rng.normal(size=3)) for _ in obstacles])
+    normals[1] = np.nan  # no remembered normal: starts along c_R - c_O
+    lever, velocities = rng.normal(size=3) * 0.05, rng.normal(size=(4, 3))
+    gamma, margin, dt = 0.3, 0.004, 0.05
+    m = len(obstacles)
+    n, h, grad_normal = np.empty((m, 3)), np.empty(m), np.empty((m, 3))
+    rows, lower = np.empty((m, 6)), np.empty(m)
+    centers = np.array([o.center for o in obstacles])
+    shapes = np.array([o.shape_matrix for o in obstacles])
+    assert _kernels.cbf_rows(robot.center, robot.shape_matrix, lever, centers, shapes, velocities,
+                             normals, gamma, margin, dt, True, n, h, rows, grad_normal, lower)
+    expected_n = normals.copy()
+    expected_n[1] = unit(robot.center - obstacles[1].center)
+    np.testing.assert_allclose(n, expected_n, atol=1e-12)
+    h_ref, grad_rotation_ref, grad_normal_ref = evaluate_barriers(
+        robot.center, robot.shape_matrix, centers, shapes, expected_n, lever)
+    np.testing.assert_allclose(h, h_ref - margin, atol=1e-12)
+    np.testing.assert_allclose(rows[:, :3], expected_n, atol=1e-12)
+    np.testing.assert_allclose(rows[:, 3:], grad_rotation_ref, atol=1e-12)
+    np.testing.assert_allclose(grad_normal, grad_normal_ref - margin * expected_n, atol=1e-12)
+    np.testing.assert_allclose(
+        lower, -gamma * (h_ref - margin) + np.einsum("mi,mi->m", expected_n, velocities) * dt,
+        atol=1e-12)

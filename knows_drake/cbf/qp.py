@@ -24,6 +24,7 @@ emergency stop with the reason in the status, never an exception.
 # No `from __future__ import annotations` here: pydrake's YAML loader reads the dataclass
 # field types, which must stay real types rather than strings.
 import logging
+import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -31,8 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.solvers import MathematicalProgram, SolverInterface, SolverOptions
 
+from knows_drake.cbf import _kernels
 from knows_drake.cbf.actions import ACTION_SIZE, OscActionScaling, emergency_stop_action
-from knows_drake.cbf.barrier import evaluate_barriers
 from knows_drake.cbf.solvers import make_solver
 from knows_drake.geometry import Ellipsoid
 
@@ -41,8 +42,6 @@ logger = logging.getLogger(__name__)
 _TRANSLATION = slice(0, 3)
 _ROTATION = slice(3, 6)
 _ACTION_DOFS = 6
-_IDENTITY = np.eye(3)
-_UP = np.array([0.0, 0.0, 1.0])
 _NO_NORMAL = np.full(3, np.nan)
 
 
@@ -197,7 +196,14 @@ class _InvalidInputError(Exception):
 class _Program:
     """The QP's MathematicalProgram for a fixed number m of obstacles."""
 
-    def __init__(self, num_obstacles: int, hessian_diagonal_head: np.ndarray, rho: float):
+    def __init__(
+        self,
+        num_obstacles: int,
+        hessian_diagonal_head: np.ndarray,
+        rho: float,
+        action_bound: np.ndarray,
+        normal_step_bound: float,
+    ):
         m = num_obstacles
         self.num_vars = _ACTION_DOFS + 3 * m
         self.prog = MathematicalProgram()
@@ -215,14 +221,11 @@ class _Program:
         self.lower = np.zeros(2 * m)
         self.upper = np.concatenate([np.full(m, np.inf), np.zeros(m)])
         self.rows = self.prog.AddLinearConstraint(self.A, self.lower, self.upper, self.x)
-        self.upper_bound = np.zeros(self.num_vars)
+        # The box is the same every step: the action limits, then epsilon for the normals.
+        self.upper_bound = np.concatenate([action_bound, np.full(3 * m, normal_step_bound)])
         self.box = self.prog.AddBoundingBoxConstraint(-self.upper_bound, self.upper_bound, self.x)
         self.initial_guess = np.zeros(self.num_vars)
         self.linear_cost = np.zeros(self.num_vars)
-        # Where each obstacle's normal increment sits in x, for scattering its row gradient.
-        self.normal_rows = np.repeat(np.arange(m), 3)
-        self.tangency_rows = m + self.normal_rows
-        self.normal_cols = _ACTION_DOFS + np.arange(3 * m)
 
 
 class CbfQp:
@@ -318,12 +321,6 @@ class CbfQp:
         R_WE = np.asarray(R_WE, dtype=float)
         if p_WE.shape != (3,) or R_WE.shape != (3, 3):
             raise _InvalidInputError("end-effector pose must be p_WE (3,) and R_WE (3, 3)")
-        if not np.isfinite(nominal.sum()):
-            raise _InvalidInputError("nominal action is not finite")
-        if not np.isfinite(p_WE.sum() + R_WE.sum()):
-            raise _InvalidInputError("end-effector pose is not finite")
-        if np.abs(R_WE.T @ R_WE - _IDENTITY).max() > 1e-4:
-            raise _InvalidInputError("end-effector orientation is not a rotation matrix")
         for index, obstacle in enumerate(obstacles):
             if not isinstance(obstacle, Obstacle):
                 raise _InvalidInputError(
@@ -334,17 +331,22 @@ class CbfQp:
             raise _InvalidInputError(f"duplicate obstacle names in {names}")
         m = len(obstacles)
         packed = np.array([o.packed for o in obstacles]).reshape(m, 18)
-        if not np.isfinite(packed.sum()):
-            bad = int(np.argmin(np.isfinite(packed).all(axis=1)))
-            raise _InvalidInputError(f"obstacle {names[bad]!r} is not finite")
-        centers, semi_axes, velocities = packed[:, 0:3], packed[:, 3:6], packed[:, 6:9]
-        shapes = packed[:, 9:18].reshape(m, 3, 3)
-        degenerate = semi_axes.min(axis=1, initial=np.inf) < self.config.min_semi_axis
-        if degenerate.any():
-            j = int(np.argmax(degenerate))
+        problem, index = _kernels.input_problem(
+            nominal, p_WE, R_WE, packed, self.config.min_semi_axis
+        )
+        if problem:
             raise _InvalidInputError(
-                f"obstacle {names[j]!r} is degenerate (semi-axes {semi_axes[j]})"
+                {
+                    _kernels.NOMINAL_NOT_FINITE: "nominal action is not finite",
+                    _kernels.POSE_NOT_FINITE: "end-effector pose is not finite",
+                    _kernels.NOT_A_ROTATION: "end-effector orientation is not a rotation matrix",
+                    _kernels.OBSTACLE_NOT_FINITE: f"obstacle {names[index]!r} is not finite",
+                    _kernels.OBSTACLE_DEGENERATE: f"obstacle {names[index]!r} is degenerate "
+                    f"(semi-axes {packed[index, 3:6]})",
+                }[problem]
             )
+        centers, velocities = packed[:, 0:3], packed[:, 6:9]
+        shapes = packed[:, 9:18].reshape(m, 3, 3)
         # Normalised actions beyond [-1, 1] are clipped by the controller anyway.
         nominal = np.minimum(np.maximum(nominal, -1.0), 1.0)  # np.clip is slow on small arrays
         return nominal, p_WE, R_WE, names, centers, shapes, velocities
@@ -360,49 +362,43 @@ class CbfQp:
         Q_R = (R_WE * self._ee_semi_axes**2) @ R_WE.T
         m = len(names)
 
-        # Current normals: the remembered one if usable, else along c_R - c_O (+z if they
-        # coincide).
-        n = np.array([normals.get(name, _NO_NORMAL) for name in names]).reshape(m, 3)
-        norms = np.sqrt(np.einsum("mi,mi->m", n, n))
-        fresh = ~(norms > 1e-9)  # also catches NaN
-        if fresh.any():
-            d = c_R - centers[fresh]
-            distance = np.linalg.norm(d, axis=1)
-            far = distance > 1e-9
-            n[fresh] = np.where(far[:, None], d / np.where(far, distance, 1.0)[:, None], _UP)
-            norms[fresh] = 1.0
-        n /= norms[:, None]
-
-        h, grad_rotation, grad_normal = evaluate_barriers(c_R, Q_R, centers, shapes, n, lever_arm)
-        if cfg.safety_margin > 0.0:
-            # The plane must clear both ellipsoids by the margin: h - margin |n|, exactly.
-            h -= cfg.safety_margin
-            grad_normal -= cfg.safety_margin * n
-        row_action = np.empty((m, _ACTION_DOFS))
-        row_action[:, _TRANSLATION] = n
-        row_action[:, _ROTATION] = grad_rotation
-        lower = -cfg.gamma * h
-        if cfg.use_obstacle_velocity:
-            # h depends on c_O through -n . c_O, and the obstacle moves by v dt this step.
-            lower += np.einsum("mi,mi->m", n, velocities) * cfg.time_step
-        if not np.isfinite(row_action.sum() + grad_normal.sum() + lower.sum()):
+        # Rows for every obstacle, from the remembered normals (a missing one starts along
+        # c_R - c_O); `evaluate_barriers` is the numpy reference of this compiled kernel.
+        remembered = np.array([normals.get(name, _NO_NORMAL) for name in names]).reshape(m, 3)
+        n, grad_normal = np.empty((m, 3)), np.empty((m, 3))
+        h, lower, row_action = np.empty(m), np.empty(m), np.empty((m, _ACTION_DOFS))
+        finite = _kernels.cbf_rows(
+            c_R,
+            Q_R,
+            lever_arm,
+            centers,
+            shapes,
+            velocities,
+            remembered,
+            cfg.gamma,
+            cfg.safety_margin,
+            cfg.time_step,
+            cfg.use_obstacle_velocity,
+            n,
+            h,
+            row_action,
+            grad_normal,
+            lower,
+        )
+        if not finite:
             raise _InvalidInputError("non-finite CBF coefficients (check obstacle and pose inputs)")
 
         h_values = tuple(h.tolist())
-        if cfg.skip_solve_when_nominal_safe and np.all(row_action @ x_nominal >= lower):
+        if cfg.skip_solve_when_nominal_safe and _kernels.nominal_is_safe(
+            row_action, x_nominal, lower
+        ):
             # The QP's minimiser is then separable: the nominal action, and for each normal the
             # maximiser of kappa grad_n h . dn - rho |dn|^2 on its tangent plane (here scaled
             # into the box rather than solved exactly when the box binds).
-            tangent = grad_normal - np.einsum("mi,mi->m", grad_normal, n)[:, None] * n
-            increments = cfg.normal_ascent_weight / (2.0 * cfg.normal_regularization) * tangent
-            largest = np.abs(increments).max(axis=1, initial=0.0)
-            increments *= np.minimum(1.0, cfg.normal_step_bound / np.maximum(largest, 1e-300))[
-                :, None
-            ]
-            moved = n + increments
-            moved /= np.sqrt(np.einsum("mi,mi->m", moved, moved))[:, None]
+            gain = cfg.normal_ascent_weight / (2.0 * cfg.normal_regularization)
+            increments = _kernels.tangent_ascent_steps(n, grad_normal, gain, cfg.normal_step_bound)
             new_normals = dict(normals)
-            new_normals.update(zip(names, moved, strict=True))
+            new_normals.update(zip(names, _kernels.renormalised(n, increments), strict=True))
             status = FilterStatus(
                 obstacle_names=names,
                 barrier_values=h_values,
@@ -422,10 +418,8 @@ class CbfQp:
                 nominal, normals, failure, start, max_violation=max_violation, **status_fields
             )
 
-        increments = x[_ACTION_DOFS:].reshape(m, 3)
-        moved = n + increments
         new_normals = dict(normals)
-        moved /= np.sqrt(np.einsum("mi,mi->m", moved, moved))[:, None]
+        moved = _kernels.renormalised(n, x[_ACTION_DOFS:].reshape(m, 3))
         new_normals.update(zip(names, moved, strict=True))
         status = FilterStatus(
             **status_fields,
@@ -435,7 +429,7 @@ class CbfQp:
             solver=self._last_solver_name,
             solve_time_s=time.perf_counter() - start,
             max_violation=max_violation,
-            intervention=float(np.sqrt(np.sum((x[:_ACTION_DOFS] - x_nominal) ** 2))),
+            intervention=math.dist(x[:_ACTION_DOFS], x_nominal),
         )
         action = nominal.copy()  # keeps the gripper command
         action[:_ACTION_DOFS] = x[:_ACTION_DOFS] / self._action_bound
@@ -444,7 +438,13 @@ class CbfQp:
     def _program_for(self, num_obstacles: int) -> _Program:
         program = self._programs.get(num_obstacles)
         if program is None:
-            program = _Program(num_obstacles, self._hessian_head, self.config.normal_regularization)
+            program = _Program(
+                num_obstacles,
+                self._hessian_head,
+                self.config.normal_regularization,
+                self._action_bound,
+                self.config.normal_step_bound,
+            )
             self._programs[num_obstacles] = program
         return program
 
@@ -457,22 +457,24 @@ class CbfQp:
         m = len(lower)
         program = self._program_for(m)
 
-        program.linear_cost[:_ACTION_DOFS] = -self._hessian_head * x_nominal
-        program.linear_cost[_ACTION_DOFS:] = -cfg.normal_ascent_weight * grad_normal.reshape(-1)
+        A = program.A
+        _kernels.fill_program(
+            A,
+            program.linear_cost,
+            program.lower,
+            row_action,
+            grad_normal,
+            n,
+            lower,
+            x_nominal,
+            self._hessian_head,
+            cfg.normal_ascent_weight,
+        )
         program.cost.evaluator().UpdateCoefficients(
             program.hessian, program.linear_cost, 0.0, is_convex=True
         )
-        A = program.A
-        A[:m, :_ACTION_DOFS] = row_action
-        A[program.normal_rows, program.normal_cols] = grad_normal.reshape(-1)
-        A[program.tangency_rows, program.normal_cols] = n.reshape(-1)
-        program.lower[:m] = lower
         program.rows.evaluator().UpdateCoefficients(A, program.lower, program.upper)
         upper = program.upper_bound
-        upper[:_ACTION_DOFS] = self._action_bound
-        upper[_ACTION_DOFS:] = cfg.normal_step_bound
-        program.box.evaluator().set_bounds(-upper, upper)
-
         program.initial_guess[:_ACTION_DOFS] = x_nominal
         attempts = [(self.solver, self.solver_options, self.solver_name)]
         if self._fallback is not None:
@@ -487,11 +489,7 @@ class CbfQp:
             if not np.isfinite(x.sum()):
                 failures.append(f"non-finite solution ({name})")
                 continue
-            residual = A @ x
-            row_slack = residual[:m] - lower
-            max_violation = float(
-                max(0.0, -row_slack.min(), np.abs(residual[m:]).max(), (np.abs(x) - upper).max())
-            )
+            row_slack, max_violation = _kernels.check_solution(A, x, lower, upper, m)
             if max_violation > cfg.constraint_tolerance:
                 failures.append(
                     f"solution violates its constraints by {max_violation:.2e} ({name})"
@@ -502,5 +500,5 @@ class CbfQp:
                     "CBF-QP: %s failed (%s); %s solved it", self.solver_name, failures[0], name
                 )
             self._last_solver_name = name
-            return np.minimum(np.maximum(x, -upper), upper), row_slack, max_violation, ""
+            return x, row_slack, max_violation, ""  # check_solution clipped x into the box
         return None, None, 0.0, "QP " + "; ".join(failures)
