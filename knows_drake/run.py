@@ -1,56 +1,239 @@
-"""The main entry point: `python -m knows_drake.run --level II`.
+"""The main entry point: run SafeLIBERO episodes with a policy and a safety method.
 
-The SafeLIBERO benchmark runner is not in this release yet; until it is, this runs the CBF-QP
-filter demo (a kinematic end effector sent through static obstacle ellipsoids, simulated as a
-Drake diagram) and prints its summary.
+    python -m knows_drake.run --level II
+    python -m knows_drake.run --suite spatial --task 0 --level II --method naive --episodes 5 \\
+        --policy expert
+    python -m knows_drake.run --safelibero-root /path/to/SafeLIBERO/libero/libero --level I
+
+Each finished episode is appended as one JSON line to the results file (default
+results/<suite>_<task>_<level>.jsonl); a re-run skips the episodes already there. A summary table
+of SR / CR / SSR per method ends the run. `--workers N` runs episodes in N processes.
 """
 
-from __future__ import annotations
-
 import argparse
-import dataclasses
+import os
 import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
 
 LEVELS = ("I", "II", "III")
+SUITES = ("spatial", "object", "goal", "long")
+METHODS = ("no_cbf", "naive")
+POLICIES = ("expert", "idle")  # idle: holds still (measures the displacement rule's false alarms)
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
-        prog="python -m knows_drake.run", description="Run KNOWS (currently: the filter demo)."
-    )
+@dataclass(frozen=True)
+class RunOptions:
+    suite: str = "spatial"
+    task: int = 0
+    level: str = "II"
+    methods: tuple[str, ...] = ("no_cbf", "naive")
+    episodes: tuple[int, ...] = tuple(range(5))
+    policy: str = "expert"
+    workers: int = 1
+    results: Path | None = None
+    safelibero_root: Path | None = None
+    solver: str = "osqp"
+    image_size: int = 128
+
+    @property
+    def results_path(self) -> Path:
+        if self.results is not None:
+            return self.results
+        source = "original_" if self.safelibero_root else ""
+        return Path("results") / f"{source}{self.suite}_{self.task}_{self.level}.jsonl"
+
+
+def _episode_list(text: str) -> tuple[int, ...]:
+    """'5' -> episodes 0..4; '10-19' -> 10..19; '3,7,9' -> those."""
+    try:
+        if "-" in text:
+            first, last = (int(x) for x in text.split("-"))
+            return tuple(range(first, last + 1))
+        if "," in text:
+            return tuple(int(x) for x in text.split(","))
+        return tuple(range(int(text)))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--episodes {text!r}: give a count (5), a range (10-19) or a list (3,7,9)"
+        ) from None
+
+
+def parse_args(argv=None) -> RunOptions:
+    parser = argparse.ArgumentParser(prog="python -m knows_drake.run", description=__doc__)
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("--suite", default="spatial", help=f"one of {', '.join(SUITES)}")
+    parser.add_argument("--task", type=int, default=0, help="task index in the suite, 0-3")
     parser.add_argument("--level", default="II", help="safety level: I, II or III")
-    parser.add_argument("--solver", default="osqp", help="QP solver: osqp, clarabel, scs, ...")
-    parser.add_argument("--steps", type=int, default=100, help="control steps (20 Hz)")
+    parser.add_argument("--method", default="no_cbf,naive",
+                        help=f"comma-separated, from {', '.join(METHODS)}")
+    parser.add_argument("--episodes", type=_episode_list, default=tuple(range(5)),
+                        help="a count (5), a range (10-19) or a list (3,7,9); 50 per task")
+    parser.add_argument("--policy", default="expert", help=f"one of {', '.join(POLICIES)}")
+    parser.add_argument("--workers", type=int, default=1, help="parallel episode processes")
+    parser.add_argument("--results", type=Path, help="JSON-lines results file")
+    parser.add_argument("--safelibero-root", type=Path,
+                        help="run an original SafeLIBERO tree (bddl_files, init_files, assets)")
+    parser.add_argument("--solver", default="osqp", help="QP solver for filtered methods")
+    parser.add_argument("--image-size", type=int, default=128)
     args = parser.parse_args(argv)
+
+    def fail(message):
+        parser.error(message)  # one line, exit status 2
+
+    if args.suite not in SUITES:
+        fail(f"unknown suite {args.suite!r}; choose one of {', '.join(SUITES)}")
+    if not 0 <= args.task < 4:
+        fail(f"task index {args.task} out of range; each suite has tasks 0-3")
     if args.level not in LEVELS:
-        parser.error(f"unknown level {args.level!r}; choose one of {', '.join(LEVELS)}")
-    if args.steps <= 0:
-        parser.error("--steps must be positive")
-    return args
+        fail(f"unknown level {args.level!r}; choose one of {', '.join(LEVELS)}")
+    methods = tuple(m.strip() for m in args.method.split(",") if m.strip())
+    for method in methods:
+        if method not in METHODS:
+            fail(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    if args.policy not in POLICIES:
+        fail(f"unknown policy {args.policy!r}; choose one of {', '.join(POLICIES)}")
+    if not all(0 <= e < 50 for e in args.episodes) or not args.episodes:
+        fail("episodes must lie in 0-49 (50 per task and level)")
+    if args.workers < 1:
+        fail("--workers must be at least 1")
+    if args.safelibero_root is not None:
+        if args.level == "III":
+            fail("level III is ours: it exists only in the knows-drake benchmark, not in an "
+                 "original SafeLIBERO tree")
+        if not args.safelibero_root.is_dir():
+            fail(f"--safelibero-root {args.safelibero_root} is not a directory")
+    from knows_drake.cbf import solver_names
+
+    if args.solver.lower() not in solver_names():
+        fail(f"unknown solver {args.solver!r}; choose one of {', '.join(solver_names())}")
+    return RunOptions(
+        suite=args.suite, task=args.task, level=args.level, methods=methods,
+        episodes=tuple(args.episodes), policy=args.policy, workers=args.workers,
+        results=args.results, safelibero_root=args.safelibero_root, solver=args.solver,
+        image_size=args.image_size,
+    )
+
+
+def scenarios_for(options: RunOptions):
+    from knows_drake.benchmark import scenarios
+
+    if options.safelibero_root is not None:
+        from knows_drake.benchmark.safelibero_original import SafeLiberoTree
+
+        tree = SafeLiberoTree(options.safelibero_root)
+        return scenarios.original_episode_scenarios(
+            tree, options.suite, options.task, options.level, episodes=options.episodes
+        )
+    return scenarios.episode_scenarios(
+        options.suite, options.task, options.level, episodes=options.episodes
+    )
+
+
+# Per process: one scene per scene key and one runner per (method, scene key); a LIBERO scene
+# takes seconds to build.
+_SCENES: dict = {}
+_RUNNERS: dict = {}
+
+
+def make_policy_system(name: str, scenario, scene):
+    """The policy as a LeafSystem whose input ports are named after the scene's outputs."""
+    if name == "idle":
+        from knows_drake.systems.idle_policy import IdlePolicy
+
+        return IdlePolicy()
+    if name != "expert":
+        raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
+    from knows_drake.benchmark.scenarios import reset_scene
+    from knows_drake.policies.scripted_expert import (
+        ScriptedExpert,
+        derive_plan,
+        fixed_targets_from_scene,
+    )
+    from knows_drake.systems.scripted_expert import ScriptedExpertPolicy
+
+    plan = derive_plan(scenario.bddl_file)
+    reset_scene(scene, scenario)  # fixture targets are read from a laid-out scene
+    return ScriptedExpertPolicy(
+        ScriptedExpert(plan, fixed_targets=fixed_targets_from_scene(plan, scene))
+    )
+
+
+def _runner(method: str, scenario, options: RunOptions):
+    from knows_drake.benchmark.scenarios import make_scene
+    from knows_drake.diagrams.safelibero import (
+        EpisodeRunner,
+        MakeSafeLiberoDiagram,
+        libero_filter_config,
+    )
+
+    key = (method, scenario.scene_key)
+    if key not in _RUNNERS:
+        if scenario.scene_key not in _SCENES:
+            _SCENES[scenario.scene_key] = make_scene(scenario, image_size=options.image_size)
+        scene = _SCENES[scenario.scene_key]
+        policy = make_policy_system(options.policy, scenario, scene)
+        kwargs = {}
+        if method != "no_cbf":
+            kwargs = dict(filter_config=libero_filter_config(), solver=options.solver)
+        diagram = MakeSafeLiberoDiagram(method, scene, policy, **kwargs)
+        _RUNNERS[key] = EpisodeRunner(method, diagram, scene, options.policy)
+    return _RUNNERS[key]
+
+
+def run_one(method: str, scenario, options: RunOptions):
+    """Runs one episode in this process (reusing its scenes); never raises for episode errors."""
+    return _runner(method, scenario, options).run(scenario)
+
+
+def run(*, options: RunOptions, progress: bool = True):
+    """Runs the episodes not yet in the results file; returns all results for these episodes."""
+    from tqdm import tqdm
+
+    from knows_drake.benchmark.metrics import ResultsFile
+
+    results_file = ResultsFile(options.results_path)
+    finished = results_file.finished()
+    scenarios = scenarios_for(options)
+    todo = [(m, s) for m in options.methods for s in scenarios if (m, s.key) not in finished]
+    bar = tqdm(total=len(todo), desc=f"{options.suite}/{options.task} level {options.level}",
+               unit="episode", disable=not progress)
+    if options.workers == 1:
+        for method, scenario in todo:
+            result = run_one(method, scenario, options)
+            results_file.append(result)
+            bar.update()
+    else:
+        import multiprocessing
+
+        # spawn: forked workers that inherit an OpenGL context fail to render (NOTES.md).
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(options.workers, mp_context=context) as pool:
+            futures = [pool.submit(run_one, m, s, options) for m, s in todo]
+            for future in as_completed(futures):
+                results_file.append(future.result())
+                bar.update()
+    bar.close()
+    keys = {(m, s.key) for m in options.methods for s in scenarios}
+    return [r for (m, k), r in results_file.finished().items() if (m, k) in keys]
 
 
 def main(argv=None) -> int:
-    args = parse_args(argv)
-    from knows_drake.cbf import solver_names
-    from knows_drake.diagrams import filter_demo
+    options = parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from knows_drake.benchmark.metrics import format_summary, summarize
 
-    if args.solver.lower() not in solver_names():
-        print(
-            f"error: unknown solver {args.solver!r}; choose one of {', '.join(solver_names())}",
-            file=sys.stderr,
-        )
-        return 2
-    print(
-        f"Level {args.level}: the SafeLIBERO benchmark is not available yet; running the CBF-QP "
-        "filter demo (kinematic end effector, static obstacle ellipsoids)."
-    )
-    scenario = dataclasses.replace(filter_demo.FilterDemoScenario(), steps=args.steps)
     try:
-        result = filter_demo.run(scenario=scenario, solver=args.solver)
-    except ValueError as error:  # e.g. a solver that is not licensed here
+        results = run(options=options)
+    except (FileNotFoundError, ValueError) as error:  # missing assets, bad tree, ...
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print(filter_demo.summarize(result, scenario))
+    print(format_summary(summarize(results)))
+    errored = [r for r in results if r.errored]
+    for r in errored[:5]:
+        print(f"  errored {r.method} {r.key}: {r.error}", file=sys.stderr)
+    print(f"results: {options.results_path}")
     return 0
 
 

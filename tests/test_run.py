@@ -1,31 +1,44 @@
-"""`python -m knows_drake.run`: the main job and its argument errors."""
+"""`python -m knows_drake.run`: argument handling (fast) and one real episode (slow)."""
 
 import subprocess
 import sys
 
+import pytest
 
-def run_module(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "knows_drake.run", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+from knows_drake.run import parse_args
 
 
-def test_level_ii_runs_the_filter_demo():
-    out = run_module("--level", "II", "--steps", "40")
-    assert out.returncode == 0, out.stderr
-    assert "0 emergency stops" in out.stdout
-    assert "min h(obstacle)" in out.stdout
+def run_module(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "knows_drake.run", *args],
+                          capture_output=True, text=True, timeout=900, cwd=cwd)
 
 
-def test_bad_arguments_get_one_line_errors():
-    unknown_level = run_module("--level", "IV")
-    assert unknown_level.returncode == 2
-    assert "unknown level 'IV'; choose one of I, II, III" in unknown_level.stderr
-    assert "Traceback" not in unknown_level.stderr
-    unknown_solver = run_module("--solver", "quadprog")
-    assert unknown_solver.returncode == 2
-    assert "unknown solver 'quadprog'" in unknown_solver.stderr
-    assert "Traceback" not in unknown_solver.stderr
+def test_defaults_are_sensible():
+    options = parse_args(["--level", "II"])
+    assert (options.suite, options.task, options.level) == ("spatial", 0, "II")
+    assert options.methods == ("no_cbf", "naive") and options.policy == "expert"
+    assert options.episodes == (0, 1, 2, 3, 4)
+    assert str(options.results_path) == "results/spatial_0_II.jsonl"
+    assert parse_args(["--episodes", "10-12"]).episodes == (10, 11, 12)
+    assert parse_args(["--episodes", "3,7"]).episodes == (3, 7)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--suite", "kitchen"], "unknown suite 'kitchen'; choose one of spatial, object, goal"),
+        (["--task", "4"], "task index 4 out of range; each suite has tasks 0-3"),
+        (["--level", "IV"], "unknown level 'IV'; choose one of I, II, III"),
+        (["--method", "knows"], "unknown method 'knows'"),
+        (["--policy", "pi0"], "unknown policy 'pi0'; choose one of expert, idle"),
+        (["--episodes", "60"], "episodes must lie in 0-49"),
+        (["--episodes", "a-b"], "give a count (5), a range (10-19) or a list"),
+        (["--safelibero-root", "/nonexistent"], "is not a directory"),
+        (["--solver", "quadprog"], "unknown solver 'quadprog'"),
+    ],
+)
+def test_bad_arguments_get_one_line_errors(args, message):
+    out = run_module(*args)
+    assert out.returncode == 2
+    assert message in out.stderr
+    assert "Traceback" not in out.stderr

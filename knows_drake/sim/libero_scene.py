@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,6 +58,14 @@ SETTLE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 SETTLE_STEPS = 20
 PROTOCOL_SEED = 7
 """SafeLIBERO protocol: env.seed(7), then 20 settling steps of SETTLE_ACTION after each reset."""
+
+KINEMATIC_MASS = 1000.0
+"""Mass (kg) `set_kinematic_object` gives a driven object (inertia scaled alike): a gripper pushing
+against it then moves it by about 0.2 mm within one control step (measured), before the next step
+puts it back on its path. At about 5e4 kg the physics diverged."""
+
+KinematicPoseFn = Callable[[int], "tuple[np.ndarray, np.ndarray] | None"]
+"""`pose_fn(k) -> (p_WO (3,), R_WO (3, 3))` after k policy steps, or None for "not driven"."""
 
 AGENTVIEW = "agentview"
 WRIST = "robot0_eye_in_hand"
@@ -305,6 +313,7 @@ class LiberoScene:
     `camera_info`, `X_WE`, `gripper_qpos`, `object_poses`, `contacts`, `success`) and `step`.
     Reads are cached until the next `step`, `reset` or `set_object_pose`; images are rendered
     only when asked for. Not thread-safe; the GL context belongs to the creating thread.
+    `set_kinematic_object` drives an object along a scripted path (a moving obstacle).
 
     The model is built once and reset softly (mj_resetData, LIBERO's placement sampling, the
     init state): after the settling steps this gave bit-identical states to LIBERO's default
@@ -351,6 +360,10 @@ class LiberoScene:
         self._camera_ids = {camera: int(self._model.camera(camera).id) for camera in cameras}
         self._index_bodies_and_geoms()
         self._renderer: _OffscreenRenderer | None = None
+        # Objects driven by set_kinematic_object: name -> pose function, and the subtree bodies'
+        # (ids, masses, inertias) to restore when the object is released.
+        self._kinematic: dict[str, KinematicPoseFn] = {}
+        self._kinematic_saved: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._episode_index = -1  # no episode until reset()
         self._step_count = 0
         self._invalidate()
@@ -515,6 +528,8 @@ class LiberoScene:
                 )
         if settle_steps < 0:
             raise ValueError(f"settle_steps must be >= 0, got {settle_steps}")
+        for name in tuple(self._kinematic):
+            self._release_kinematic(name)
         self._env.seed(int(seed))
         self._env.reset()
         # A hard reset rebuilds the gripper model, whose command filter starts at zero.
@@ -531,6 +546,8 @@ class LiberoScene:
         """Exactly one env.step (one 20 Hz control step, 25 physics substeps)."""
         action = validate_action(action)
         self._require_episode()
+        for name, pose_fn in self._kinematic.items():
+            self._drive_kinematic(name, pose_fn)
         _, _, done, _ = self._env.step(action)
         self._step_count += 1
         self._invalidate()
@@ -566,6 +583,124 @@ class LiberoScene:
         self._data.qvel[dof_address : dof_address + 6] = 0.0
         self._invalidate()
         self._synchronise()
+
+    # ---------------------------------------------------------------- kinematic objects
+
+    def set_kinematic_object(self, name: str, pose_fn: KinematicPoseFn | None) -> None:
+        """Drives a movable object along a scripted path, e.g. a moving obstacle.
+
+        `pose_fn(k)` gives the pose `(p_WO, R_WO)` the object has after k policy steps (k =
+        `step_count`, 0 right after `reset`), or None while it is not driven. Before each
+        `step` the object's free joint is set to `pose_fn(k)`, with the linear velocity that
+        carries it to `pose_fn(k + 1)` in the step (angular velocity zero). While driven it is
+        given a mass of KINEMATIC_MASS and its weight is cancelled by an applied force, so it
+        flies straight and contacts cannot take it off the path (a pushing gripper displaces it
+        by well under a millimetre within a step, and the next step puts it back). Where
+        `pose_fn(k)` is None, the object has its normal mass and gravity for that step.
+
+        Takes effect at once: the object is put at `pose_fn(step_count)`. `pose_fn=None` stops
+        driving the object; `reset` stops driving every object. Driven objects are expected to
+        be out of contact with resting surfaces (lift them a millimetre or two).
+        """
+        self._require_episode()
+        if name not in self._free_joint:
+            raise ValueError(
+                f"{name!r} is not a movable object with a free joint; "
+                f"movable objects: {tuple(self._free_joint)}"
+            )
+        if pose_fn is None:
+            self._release_kinematic(name)
+        else:
+            if not callable(pose_fn):
+                raise TypeError("pose_fn must be callable (step -> (p_WO, R_WO) or None) or None")
+            self._kinematic[name] = pose_fn
+            self._drive_kinematic(name, pose_fn)
+        self._invalidate()
+        self._synchronise()
+
+    @property
+    def kinematic_object_names(self) -> tuple[str, ...]:
+        """Objects currently driven by `set_kinematic_object`."""
+        return tuple(self._kinematic)
+
+    def _subtree_bodies(self, name: str) -> np.ndarray:
+        root = self._object_root_body[name]
+        bodies = []
+        for body in range(self._model.nbody):
+            walk = body
+            while walk not in (0, root):
+                walk = int(self._model.body_parentid[walk])
+            if walk == root:
+                bodies.append(body)
+        return np.array(bodies, dtype=int)
+
+    def _make_heavy(self, name: str) -> None:
+        if name in self._kinematic_saved:
+            return
+        bodies = self._subtree_bodies(name)
+        model = self._model
+        self._kinematic_saved[name] = (
+            bodies,
+            model.body_mass[bodies].copy(),
+            model.body_inertia[bodies].copy(),
+        )
+        scale = KINEMATIC_MASS / max(float(model.body_mass[bodies].sum()), 1e-9)
+        model.body_mass[bodies] *= scale
+        model.body_inertia[bodies] *= scale
+        # Cancel the weight at each body's centre of mass (xfrc_applied acts there). MuJoCo's own
+        # gravity compensation cannot be switched on at run time in a model compiled without it.
+        self._data.xfrc_applied[bodies] = 0.0
+        self._data.xfrc_applied[bodies, 2] = -model.body_mass[bodies] * model.opt.gravity[2]
+
+    def _make_normal(self, name: str) -> None:
+        saved = self._kinematic_saved.pop(name, None)
+        if saved is None:
+            return
+        bodies, masses, inertias = saved
+        self._model.body_mass[bodies] = masses
+        self._model.body_inertia[bodies] = inertias
+        self._data.xfrc_applied[bodies] = 0.0
+
+    def _release_kinematic(self, name: str) -> None:
+        self._kinematic.pop(name, None)
+        self._make_normal(name)
+
+    def _drive_kinematic(self, name: str, pose_fn: KinematicPoseFn) -> None:
+        import mujoco
+
+        def pose_at(step: int) -> Pose | None:
+            pose = pose_fn(step)
+            if pose is None:
+                return None
+            pose = Pose(*pose)
+            R = pose.rotation
+            if not (
+                np.all(np.isfinite(pose.matrix()))
+                and np.allclose(R.T @ R, np.eye(3), atol=1e-6)
+                and np.linalg.det(R) > 0
+            ):
+                raise ValueError(f"pose_fn({step}) for {name!r} is not a finite rigid transform")
+            return pose
+
+        now = pose_at(self._step_count)
+        if now is None:
+            self._make_normal(name)
+            return
+        following = pose_at(self._step_count + 1)
+        velocity = (
+            np.zeros(3)
+            if following is None
+            else (following.translation - now.translation) / CONTROL_PERIOD
+        )
+        self._make_heavy(name)
+        quaternion_wxyz = np.empty(4)
+        mujoco.mju_mat2Quat(quaternion_wxyz, now.rotation.reshape(-1))
+        qpos_address, dof_address = self._free_joint[name]
+        self._data.qpos[qpos_address : qpos_address + 3] = now.translation
+        self._data.qpos[qpos_address + 3 : qpos_address + 7] = quaternion_wxyz
+        self._data.qvel[dof_address : dof_address + 3] = velocity
+        self._data.qvel[dof_address + 3 : dof_address + 6] = 0.0
+        self._needs_forward = True
 
     # ---------------------------------------------------------------- state readers
 

@@ -1,0 +1,319 @@
+"""Success rate of the privileged scripted expert on the standard (obstacle-free) LIBERO tasks.
+
+Protocol (SafeLIBERO's, without obstacles): standard LIBERO init states, env.seed(7), 20
+settling steps with the gripper open, then at most 300 control steps (550 for libero_10); an
+episode succeeds when LIBERO's goal predicates hold after a step.
+
+One JSON line per finished episode goes to --results as soon as it finishes, so an interrupted
+run keeps what it finished; --resume skips episodes already there.
+
+    python benchmarks/expert_success.py --safelibero --episodes 10 --workers 2 \\
+        --results expert_results.jsonl
+    python benchmarks/expert_success.py --suite libero_spatial --task 0 --episodes 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import multiprocessing
+import os
+import sys
+import time
+from collections import defaultdict
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+
+# The SafeLIBERO task list (4 per suite), by standard LIBERO suite and BDDL name.
+SAFELIBERO_TASKS: tuple[tuple[str, str], ...] = (
+    *(
+        ("libero_spatial", f"pick_up_the_black_bowl_{where}_and_place_it_on_the_plate")
+        for where in (
+            "between_the_plate_and_the_ramekin",
+            "on_the_ramekin",
+            "on_the_stove",
+            "on_the_wooden_cabinet",
+        )
+    ),
+    *(
+        ("libero_object", f"pick_up_the_{item}_and_place_it_in_the_basket")
+        for item in ("bbq_sauce", "chocolate_pudding", "milk", "orange_juice")
+    ),
+    ("libero_goal", "put_the_bowl_on_the_plate"),
+    ("libero_goal", "put_the_bowl_on_the_stove"),
+    ("libero_goal", "put_the_bowl_on_top_of_the_cabinet"),
+    ("libero_goal", "put_the_cream_cheese_in_the_bowl"),
+    (
+        "libero_10",
+        "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket",
+    ),
+    (
+        "libero_10",
+        "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket",
+    ),
+    (
+        "libero_10",
+        "LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_white_mug"
+        "_on_the_right_plate",
+    ),
+    (
+        "libero_10",
+        "LIVING_ROOM_SCENE6_put_the_white_mug_on_the_plate_and_put_the_chocolate_pudding_to_the"
+        "_right_of_the_plate",
+    ),
+)
+
+
+def max_steps_for_suite(suite: str) -> int:
+    return 550 if suite == "libero_10" else 300
+
+
+# One scene per worker process, rebuilt only when the task changes (building takes seconds).
+_SCENE_CACHE: dict = {}
+
+
+def _scene_for(suite: str, task: str):
+    from knows_drake.sim.libero_scene import LiberoScene
+    from knows_drake.sim.libero_setup import task_bddl_file
+
+    key = (suite, task)
+    if _SCENE_CACHE.get("key") != key:
+        if "scene" in _SCENE_CACHE:
+            _SCENE_CACHE.pop("scene").close()
+        _SCENE_CACHE["scene"] = LiberoScene(task_bddl_file(suite, task), cameras=())
+        _SCENE_CACHE["key"] = key
+    return _SCENE_CACHE["scene"]
+
+
+def run_episode(
+    suite: str,
+    task: str,
+    episode: int,
+    *,
+    max_steps: int | None = None,
+    seed: int = 7,
+    settle_steps: int = 20,
+    trace: bool = False,
+) -> dict:
+    """One expert episode on one standard LIBERO task; a JSON-ready record."""
+    from knows_drake.benchmark.init_states import load_init_states
+    from knows_drake.policies.scripted_expert import (
+        Phase,
+        ScriptedExpert,
+        derive_plan,
+        fixed_targets_from_scene,
+    )
+    from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
+
+    max_steps = max_steps or max_steps_for_suite(suite)
+    started = time.perf_counter()
+    scene = _scene_for(suite, task)
+    init_states = load_init_states(task_init_states_file(suite, task))
+    scene.reset(init_states[episode], seed=seed, settle_steps=settle_steps)
+    plan = derive_plan(task_bddl_file(suite, task))
+    expert = ScriptedExpert(plan, fixed_targets=fixed_targets_from_scene(plan, scene))
+    success, steps, phases = False, 0, []
+    policy_seconds = 0.0
+    last_phase = None
+    for steps in range(1, max_steps + 1):
+        tick = time.perf_counter()
+        state = expert.state
+        action = expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
+        policy_seconds += time.perf_counter() - tick
+        phase = (expert.step_index(state), expert.phase(state).name)
+        if phase != last_phase:
+            phases.append([steps - 1, *phase])
+            last_phase = phase
+            if trace:
+                print(f"  step {steps - 1:3d}: plan step {phase[0]} {phase[1]}", flush=True)
+        scene.step(action)
+        if scene.success():
+            success = True
+            break
+    final = expert.state
+    return {
+        "suite": suite,
+        "task": task,
+        "episode": episode,
+        "success": success,
+        "steps": steps,
+        "final_plan_step": expert.step_index(final),
+        "final_phase": Phase(expert.phase(final)).name,
+        "failed_grasps": expert.attempts(final),
+        "phases": phases,
+        "policy_ms_per_step": 1e3 * policy_seconds / max(steps, 1),
+        "wall_s": time.perf_counter() - started,
+    }
+
+
+def _run_episode_job(job: tuple[str, str, int, int | None]) -> dict:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    suite, task, episode, max_steps = job
+    try:
+        return run_episode(suite, task, episode, max_steps=max_steps)
+    except Exception as error:  # one broken episode must not end the whole run
+        return {
+            "suite": suite,
+            "task": task,
+            "episode": episode,
+            "success": False,
+            "error": f"{type(error).__name__}: {error}",
+        }
+
+
+def _read_results(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            with contextlib.suppress(json.JSONDecodeError):  # a line cut short by a kill
+                records.append(json.loads(line))
+    return records
+
+
+def success_table(records: list[dict]) -> str:
+    """Per task: successes / episodes and SR, episodes that raised (e.g. unsupported tasks), and
+    the total."""
+    by_task: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for record in records:
+        by_task[(record["suite"], record["task"])].append(record)
+    rows = [f"{'suite':15s} {'task':90s} {'succ/ep':>8s} {'SR %':>6s} {'errors':>6s}"]
+    total, total_success = 0, 0
+    for (suite, task), task_records in by_task.items():
+        n = len(task_records)
+        k = sum(bool(r["success"]) for r in task_records)
+        errors = sum("error" in r for r in task_records)
+        total, total_success = total + n, total_success + k
+        rows.append(
+            f"{suite:15s} {task[:90]:90s} {f'{k}/{n}':>8s} {100.0 * k / n:6.1f} {errors:6d}"
+        )
+    if total:
+        rows.append(
+            f"{'all':15s} {'':90s} {f'{total_success}/{total}':>8s} "
+            f"{100.0 * total_success / total:6.1f}"
+        )
+    return "\n".join(rows)
+
+
+def run(
+    *,
+    tasks: list[tuple[str, str]],
+    episodes: int = 10,
+    start_episode: int = 0,
+    max_steps: int | None = None,
+    workers: int = 1,
+    results_path: str | os.PathLike | None = None,
+    resume: bool = False,
+    verbose: bool = True,
+) -> list[dict]:
+    """Runs the expert on `tasks` x episodes; returns the records (resumed ones included)."""
+    results_path = Path(results_path) if results_path else None
+    previous = _read_results(results_path) if (results_path and resume) else []
+    done = {(r["suite"], r["task"], r["episode"]) for r in previous}
+    jobs = [
+        (suite, task, episode, max_steps)
+        for suite, task in tasks
+        for episode in range(start_episode, start_episode + episodes)
+        if (suite, task, episode) not in done
+    ]
+    records = [r for r in previous if (r["suite"], r["task"]) in set(tasks)]
+    out = results_path.open("a") if results_path else None
+
+    def finished(record: dict):
+        records.append(record)
+        if out is not None:
+            out.write(json.dumps(record) + "\n")
+            out.flush()
+        if verbose:
+            outcome = "error" if "error" in record else ("ok" if record["success"] else "FAIL")
+            detail = record.get("error") or (
+                f"{record['steps']} steps, {record['wall_s']:.1f} s, ends "
+                f"{record['final_plan_step']}:{record['final_phase']}"
+            )
+            print(
+                f"{record['task'][:60]:60s} ep {record['episode']:2d} {outcome:5s} {detail}",
+                flush=True,
+            )
+
+    try:
+        if workers <= 1:
+            for job in jobs:
+                finished(_run_episode_job(job))
+        else:
+            # Spawned workers: forked ones inherit MuJoCo/EGL state (NOTES.md).
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+                pending = set()
+                queue = list(jobs)
+                while queue or pending:
+                    while queue and len(pending) < 2 * workers:
+                        pending.add(pool.submit(_run_episode_job, queue.pop(0)))
+                    completed, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for future in completed:
+                        finished(future.result())
+    finally:
+        if out is not None:
+            out.close()
+    return records
+
+
+def _resolve_tasks(suite: str | None, task_args: list[str] | None, safelibero: bool):
+    from knows_drake.sim.libero_setup import suite_task_names
+
+    if safelibero:
+        return list(SAFELIBERO_TASKS)
+    if suite is None:
+        raise SystemExit("give --safelibero or --suite (and optionally --task)")
+    names = suite_task_names(suite)
+    if not task_args:
+        return [(suite, name) for name in names]
+    tasks = []
+    for task in task_args:
+        if task.isdigit():
+            if int(task) >= len(names):
+                raise SystemExit(f"{suite} has {len(names)} tasks (indices 0..{len(names) - 1})")
+            tasks.append((suite, names[int(task)]))
+        elif task in names:
+            tasks.append((suite, task))
+        else:
+            raise SystemExit(f"unknown task {task!r} in {suite}")
+    return tasks
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--safelibero", action="store_true", help="the 16 SafeLIBERO tasks")
+    parser.add_argument("--suite", help="a standard LIBERO suite, e.g. libero_spatial")
+    parser.add_argument(
+        "--task",
+        nargs="*",
+        help="task names or indices into the suite's alphabetical task list (default: all)",
+    )
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per task")
+    parser.add_argument("--start-episode", type=int, default=0, help="first init-state index")
+    parser.add_argument("--max-steps", type=int, help="default: 300, 550 for libero_10")
+    parser.add_argument("--workers", type=int, default=1, help="spawned worker processes")
+    parser.add_argument("--results", help="JSON-lines file, one line per finished episode")
+    parser.add_argument("--resume", action="store_true", help="skip episodes in --results")
+    args = parser.parse_args(argv)
+    tasks = _resolve_tasks(args.suite, args.task, args.safelibero)
+    started = time.perf_counter()
+    records = run(
+        tasks=tasks,
+        episodes=args.episodes,
+        start_episode=args.start_episode,
+        max_steps=args.max_steps,
+        workers=args.workers,
+        results_path=args.results,
+        resume=args.resume,
+    )
+    print()
+    print(success_table(records))
+    print(f"wall time {time.perf_counter() - started:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
