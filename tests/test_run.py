@@ -42,3 +42,18 @@ def test_bad_arguments_get_one_line_errors(args, message):
     assert out.returncode == 2
     assert message in out.stderr
     assert "Traceback" not in out.stderr
+
+
+@pytest.mark.slow
+def test_one_episode_end_to_end_and_resume(tmp_path):
+    results = tmp_path / "results.jsonl"
+    args = ["--level", "II", "--episodes", "1", "--method", "naive", "--results", str(results)]
+    first = run_module(*args, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "naive          spatial/0     II    1" in first.stdout
+    lines = results.read_text().splitlines()
+    assert len(lines) == 1 and '"key": "spatial/0/II/0"' in lines[0]
+    again = run_module(*args, cwd=tmp_path)  # resumes: nothing left to run
+    assert again.returncode == 0
+    assert results.read_text().splitlines() == lines
+    assert again.stdout.splitlines()[-2] == first.stdout.splitlines()[-2]
