@@ -98,12 +98,7 @@ def run_episode(
 ) -> dict:
     """One expert episode on one standard LIBERO task; a JSON-ready record."""
     from knows_drake.benchmark.init_states import load_init_states
-    from knows_drake.policies.scripted_expert import (
-        Phase,
-        ScriptedExpert,
-        derive_plan,
-        fixed_targets_from_scene,
-    )
+    from knows_drake.policies.scripted_expert import Phase, ScriptedExpert, derive_plan
     from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
 
     max_steps = max_steps or max_steps_for_suite(suite)
@@ -112,7 +107,7 @@ def run_episode(
     init_states = load_init_states(task_init_states_file(suite, task))
     scene.reset(init_states[episode], seed=seed, settle_steps=settle_steps)
     plan = derive_plan(task_bddl_file(suite, task))
-    expert = ScriptedExpert(plan, fixed_targets=fixed_targets_from_scene(plan, scene))
+    expert = ScriptedExpert.from_scene(plan, scene)
     success, steps, phases = False, 0, []
     policy_seconds = 0.0
     last_phase = None

@@ -251,6 +251,20 @@ def test_our_initial_states_map_the_standard_rows_by_name():
                 assert position[2] < 0.3
 
 
+def test_distractors_the_original_leaves_out_are_parked(tree):
+    (ours,) = episode_scenarios("goal", 0, "I", [4])
+    assert ours.removed_objects == ("cream_cheese_1", "wine_bottle_1")
+    for name in ours.removed_objects:
+        assert np.max(np.abs(_xy(ours, name))) > 9.0
+    (original,) = original_episode_scenarios(tree, "goal", 0, "I", [4])
+    problem = tree.problem(tree.task("goal", 0, "I"))
+    layout = StateLayout.for_state_size(problem, original.init_state.size)
+    cream_cheese_z = layout.pose(original.init_state, "cream_cheese_1")[0][2]
+    assert cream_cheese_z < 0.9 - 0.2  # the original sinks it under the table
+    (kept,) = episode_scenarios("spatial", 0, "I", [4])
+    assert kept.removed_objects == ()
+
+
 # ------------------------------------------------------------------------------------------
 # Our layouts against the original's
 

@@ -20,7 +20,6 @@ from knows_drake.policies.scripted_expert import (
     ScriptedExpert,
     UnsupportedTaskError,
     derive_plan,
-    fixed_targets_from_scene,
     parse_bddl,
 )
 from knows_drake.sim.libero_scene import Pose
@@ -327,6 +326,56 @@ def test_fingers_turn_across_the_short_side_of_a_box():
     assert abs(misalignment) < math.radians(8)
 
 
+def planned_rim_side(expert, poses):
+    X_WE = Pose([-0.2, 0.0, 1.15], down(math.pi / 2))
+    _, state = expert.step(expert.initial_state(), X_WE, [0.039, -0.039], poses)
+    p_OG, _ = expert.planned_grasp(state)
+    p_WG = poses["akita_black_bowl_1"].transform(p_OG)
+    u = p_WG[:2] - poses["akita_black_bowl_1"].translation[:2]
+    return u / np.linalg.norm(u)
+
+
+def test_rim_side_faces_the_robot_unless_the_hand_would_hit_something():
+    bowl = Pose([0.0, 0.2, 0.898], np.eye(3))
+    plate = Pose([0.15, -0.1, 0.902], np.eye(3))
+    plan = derive_plan(BOWL_ON_PLATE.replace("plate_1 - plate", "plate_1 - plate "
+                                             "wine_bottle_1 - wine_bottle"))  # fmt: skip
+    far_bottle = Pose([-0.3, -0.3, 0.899], np.eye(3))
+    poses = {"akita_black_bowl_1": bowl, "plate_1": plate, "wine_bottle_1": far_bottle}
+    np.testing.assert_allclose(planned_rim_side(ScriptedExpert(plan), poses), [-1, 0], atol=1e-9)
+    # A bottle beside the robot-facing side (as in the goal suite): the hand turns away; both
+    # ways round are equally clear here.
+    near_bottle = dict(poses, wine_bottle_1=Pose([-0.1, 0.2, 0.899], np.eye(3)))
+    u_free = planned_rim_side(ScriptedExpert(plan), near_bottle)
+    assert abs(u_free[1]) > 0.5
+    # A cabinet behind the plate, where the hand will be at the release (as in the goal
+    # suite): of the two, the side that keeps the hand off it at the plate.
+    cabinet = (np.array([0.0, -0.33, 0.9]), np.array([0.3, -0.2, 1.13]))
+    for y_sign in (1.0, -1.0):
+        flipped = np.diag([1.0, y_sign, 1.0])
+        boxes = {"wooden_cabinet_1": tuple(flipped @ corner for corner in cabinet)}
+        mirrored = {
+            name: Pose(flipped @ pose.translation, np.eye(3)) for name, pose in near_bottle.items()
+        }
+        mirrored["akita_black_bowl_1"] = Pose([0.0, 0.2 * y_sign, 0.898], np.eye(3))
+        mirrored["wine_bottle_1"] = Pose([-0.1, 0.2 * y_sign, 0.899], np.eye(3))
+        u = planned_rim_side(ScriptedExpert(plan, fixture_boxes=boxes), mirrored)
+        assert u[1] * y_sign > 0.5, (y_sign, u)
+
+
+def test_rectangle_box_overlap():
+    from knows_drake.policies.scripted_expert import _rectangle_overlaps_box
+
+    lo, hi = np.array([0.0, 0.0, 0.0]), np.array([1.0, 1.0, 1.0])
+    assert _rectangle_overlaps_box([1.2, 0.5], [1, 0], 0.25, 0.1, lo, hi)
+    assert not _rectangle_overlaps_box([1.3, 0.5], [1, 0], 0.25, 0.1, lo, hi)
+    assert not _rectangle_overlaps_box([1.3, 0.5], [0, 1], 0.25, 0.25, lo, hi)
+    # Turned 45 degrees next to a corner: the box's own axes do not separate them, u does.
+    s = math.sqrt(0.5)
+    assert not _rectangle_overlaps_box([1.2, 1.2], [s, -s], 0.5, 0.05, lo, hi)
+    assert _rectangle_overlaps_box([1.2, 1.2], [s, s], 0.5, 0.05, lo, hi)
+
+
 def test_step_is_pure_and_deterministic():
     expert = ScriptedExpert(derive_plan(BOWL_ON_PLATE))
     world = KinematicWorld(
@@ -385,7 +434,7 @@ def test_real_episode_succeeds_on_a_spatial_task(spatial_scene, spatial_init_sta
     scene = spatial_scene
     scene.reset(spatial_init_states[0])  # SafeLIBERO protocol: seed 7, 20 settling steps
     plan = plan_for("libero_spatial", SPATIAL_TASK)
-    expert = ScriptedExpert(plan, fixed_targets=fixed_targets_from_scene(plan, scene))
+    expert = ScriptedExpert.from_scene(plan, scene)
     for _ in range(200):  # measured: succeeds after about 125 steps
         scene.step(expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses()))
         if scene.success():

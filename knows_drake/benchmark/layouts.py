@@ -13,7 +13,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Literal
@@ -87,6 +87,9 @@ class LevelLayout:
     on_pedestal: bool
     placements: Mapping[str, TypePlacement]
     overrides: Mapping[int, tuple[float, float]]  # episode -> xy in the anchor's frame
+    removed: tuple[str, ...] = ()  # standard objects left out of the scene (parked)
+    # standard distractor -> xy offset (m) added to its standard position
+    shifted: Mapping[str, tuple[float, float]] = field(default_factory=FrozenMapping)
 
     def obstacle_type(self, episode: int) -> str:
         return self.off_cycle.get(episode, self.types[episode % len(self.types)])
@@ -174,6 +177,10 @@ def _parse_spec(raw: Mapping) -> LayoutSpec:
                 placements=FrozenMapping(placements),
                 overrides=FrozenMapping(
                     {int(e): _pair(xy) for e, xy in (level_entry.get("overrides") or {}).items()}
+                ),
+                removed=tuple(level_entry.get("remove") or ()),
+                shifted=FrozenMapping(
+                    {name: _pair(xy) for name, xy in (level_entry.get("shift") or {}).items()}
                 ),
             )
         tasks[(suite, int(index))] = TaskLayout(

@@ -160,6 +160,8 @@ class EpisodeScenario:
     obstacle_yaw_rad: float | None = None  # our scenarios: yaw about +z of the upright obstacle
     libero_suite: str = ""  # e.g. "libero_spatial"
     tree_root: Path | None = None  # original scenarios: the SafeLIBERO tree they come from
+    removed_objects: tuple[str, ...] = ()  # our scenarios: standard distractors parked away
+    shifted_objects: tuple[str, ...] = ()  # our scenarios: standard distractors moved aside
 
     def __post_init__(self) -> None:
         if self.init_state is not None:
@@ -403,6 +405,12 @@ def episode_scenarios(
     clearance = spec.settle_clearance_m
     categories = {o.name: o.category for o in problem.objects}
     parked = _parked_poses(task_file, pedestal, clearance)
+    removed, shifted = level_layout.removed, level_layout.shifted
+    edited = set(removed) | set(shifted)
+    unknown = sorted(edited - set(problem.object_names) | edited & {target})
+    if unknown:
+        raise ValueError(f"layout spec edits {unknown}: not distractors of {task.name}")
+    present = tuple(name for name in problem.object_names if name not in removed)
 
     scenarios = []
     for episode in chosen:
@@ -414,10 +422,10 @@ def episode_scenarios(
             yaw = np.radians(level_layout.placements[obstacle_type].yaw_deg)
             others = [
                 (
-                    _standard_xy(row, standard_blocks, name),
+                    _standard_xy(row, standard_blocks, name) + shifted.get(name, (0.0, 0.0)),
                     spec.object_radii[categories[name]],
                 )
-                for name in problem.object_names
+                for name in present
             ]
             planned = level_three_motion(
                 spec,
@@ -450,6 +458,15 @@ def episode_scenarios(
         model = obstacle_model(placement.obstacle_type)
         rotation = placement.rotation
         poses = dict(parked)
+        # Distractors the original leaves out: parked after our objects, as high above the
+        # floor as the standard state has them above the workspace surface (they drop there).
+        for slot, name in enumerate(removed, start=len(added)):
+            position, quaternion = np.split(row[standard_blocks.qpos(name)], [3])
+            height = position[2] - scene_spec.surface_z
+            poses[name] = (np.array([*parking_position(slot), height]), quaternion)
+        for name, offset in shifted.items():  # moved aside, as the original moves them
+            position, quaternion = np.split(row[standard_blocks.qpos(name)], [3])
+            poses[name] = (position + (*offset, 0.0), quaternion)
         support_z = scene_spec.surface_z + clearance
         on_pedestal = placement.on_pedestal and pedestal is not None
         if on_pedestal:
@@ -484,6 +501,8 @@ def episode_scenarios(
                 obstacle_xy=placement.xy,
                 obstacle_yaw_rad=placement.yaw_rad,
                 libero_suite=task.libero_suite,
+                removed_objects=removed,
+                shifted_objects=tuple(shifted),
             )
         )
     return tuple(scenarios)

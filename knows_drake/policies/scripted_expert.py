@@ -405,14 +405,7 @@ def fixed_targets_from_scene(plan: PickPlacePlan, scene) -> dict[str, FixedTarge
         # are sites whose top face is the table surface.
         root = env.obj_body_id.get(destination.anchor)
         top_z = -np.inf
-        for geom in range(model.ngeom if root is not None else 0):
-            if model.geom_contype[geom] == 0 and model.geom_conaffinity[geom] == 0:
-                continue
-            body = int(model.geom_bodyid[geom])
-            while body not in (0, root):
-                body = int(model.body_parentid[body])
-            if body != root:
-                continue
+        for geom in _collision_geoms_under(model, root) if root is not None else ():
             lo, hi = _geom_world_aabb(model, data, geom)
             overlaps = np.all(lo[:2] < p_WS[:2] + half_xy) and np.all(hi[:2] > p_WS[:2] - half_xy)
             if overlaps and hi[2] < p_WS[2] + 0.3:
@@ -423,6 +416,42 @@ def fixed_targets_from_scene(plan: PickPlacePlan, scene) -> dict[str, FixedTarge
             p_W=tuple(float(x) for x in p_WS), support_z=float(top_z), clear_z=float(top_z)
         )
     return targets
+
+
+def fixture_boxes_from_scene(scene) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """World boxes (lo_W, hi_W) of the collision geometry of each BDDL fixture of a
+    LiberoScene (the table, part of the arena, is not among them)."""
+    import mujoco
+
+    env = scene.env.env
+    model, data = scene.model, scene.data
+    mujoco.mj_forward(model, data)
+    boxes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name in scene.fixture_names:
+        root = env.obj_body_id.get(name)
+        if root is None:
+            continue
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for geom in _collision_geoms_under(model, root):
+            geom_lo, geom_hi = _geom_world_aabb(model, data, geom)
+            lo, hi = np.minimum(lo, geom_lo), np.maximum(hi, geom_hi)
+        if np.all(np.isfinite(lo)):
+            boxes[name] = (lo, hi)
+    return boxes
+
+
+def _collision_geoms_under(model, root: int) -> list[int]:
+    """Collision geoms of the bodies in the subtree of body `root`."""
+    geoms = []
+    for geom in range(model.ngeom):
+        if model.geom_contype[geom] == 0 and model.geom_conaffinity[geom] == 0:
+            continue
+        body = int(model.geom_bodyid[geom])
+        while body not in (0, root):
+            body = int(model.body_parentid[body])
+        if body == root:
+            geoms.append(geom)
+    return geoms
 
 
 def _geom_world_aabb(model, data, geom: int) -> tuple[np.ndarray, np.ndarray]:
@@ -512,8 +541,10 @@ class ExpertConfig:
     # The hand's collision box (measured): 20 cm along the finger axis, 6.4 cm across.
     hand_half_length: float = 0.10
     hand_half_width: float = 0.032
-    hand_margin: float = 0.03  # keep this far from neighbours when choosing a rim side
-    finger_half_span: float = 0.05  # the fingers, up to 4.7 cm either side of the grasp point
+    hand_margin: float = 0.015  # keep the hand this far from things when choosing a rim side
+    finger_half_span: float = 0.047  # the fingers, up to 4.7 cm either side of the grasp point
+    finger_half_width: float = 0.011
+    finger_margin: float = 0.01
     hand_above_site: float = 0.026  # the hand's underside above the grip site
     phase_timeout: int = 60
     retreat_timeout: int = 20
@@ -558,6 +589,22 @@ def _rot_z(angle: float) -> np.ndarray:
 _RIM_SIDE_ANGLES = tuple(math.radians(a) for a in (0, 30, -30, 60, -60, 90, -90))
 
 
+def _rectangle_overlaps_box(centre, u, half_length, half_width, lo, hi) -> bool:
+    """Whether a rectangle (centre, unit long axis u, half sizes) overlaps the x-y extent of
+    an axis-aligned box (lo, hi): separating-axis test on x, y, u and its normal."""
+    u = np.asarray(u, dtype=float) / max(np.linalg.norm(u), 1e-12)
+    v = np.array([-u[1], u[0]])
+    box_centre, box_half = (lo[:2] + hi[:2]) / 2.0, (hi[:2] - lo[:2]) / 2.0
+    d = np.asarray(centre, dtype=float) - box_centre
+    for axis in range(2):
+        if abs(d[axis]) > box_half[axis] + half_length * abs(u[axis]) + half_width * abs(v[axis]):
+            return False
+    for axis, half in ((u, half_length), (v, half_width)):
+        if abs(d @ axis) > half + box_half @ np.abs(axis):
+            return False
+    return True
+
+
 def _yaw_of(axis_W) -> float:
     return math.atan2(axis_W[1], axis_W[0])
 
@@ -592,6 +639,8 @@ class ScriptedExpert:
 
     `fixed_targets` gives the world targets of fixture-region destinations (see
     `fixed_targets_from_scene`); object and object-region destinations are tracked live.
+    `fixture_boxes` (name -> world box (lo_W, hi_W), see `fixture_boxes_from_scene`) lets rim
+    grasps keep the hand clear of fixtures (cabinets, racks) as well as of movable objects.
     """
 
     def __init__(
@@ -599,11 +648,16 @@ class ScriptedExpert:
         plan: PickPlacePlan,
         *,
         fixed_targets: Mapping[str, FixedTarget] | None = None,
+        fixture_boxes: Mapping[str, tuple] | None = None,
         config: ExpertConfig | None = None,
     ):
         self.plan = plan
         self.config = config or ExpertConfig()
         self.fixed_targets = dict(fixed_targets or {})
+        self.fixture_boxes = {
+            name: (np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+            for name, (lo, hi) in (fixture_boxes or {}).items()
+        }
         for step in plan.steps:
             if step.object_type not in OBJECT_MODELS:
                 raise UnsupportedTaskError(
@@ -621,6 +675,19 @@ class ScriptedExpert:
                     f"task {plan.task!r}: no object model for {destination.anchor_type!r}"
                 )
         self._state = self.initial_state()
+
+    @classmethod
+    def from_scene(
+        cls, plan: PickPlacePlan, scene, *, config: ExpertConfig | None = None
+    ) -> ScriptedExpert:
+        """An expert for `plan` with the static geometry (fixture-region targets, fixture
+        boxes) read from a LiberoScene after its reset."""
+        return cls(
+            plan,
+            fixed_targets=fixed_targets_from_scene(plan, scene),
+            fixture_boxes=fixture_boxes_from_scene(scene),
+            config=config,
+        )
 
     # ------------------------------------------------------------------ state helpers
 
@@ -642,6 +709,14 @@ class ScriptedExpert:
         """Failed grasps (or drops) so far in the current step."""
         return int(state[_ATTEMPTS])
 
+    @staticmethod
+    def planned_grasp(state) -> tuple[np.ndarray, float] | None:
+        """(grasp point p_OG in the object frame, finger yaw in W) of the current attempt, or
+        None before it is planned (or between two objects)."""
+        if state[_HAVE_GRASP] == 0:
+            return None
+        return np.array(state[_P_OG]), float(state[_YAW])
+
     def is_done(self, state) -> bool:
         return self.phase(state) == Phase.DONE
 
@@ -661,30 +736,86 @@ class ScriptedExpert:
 
     # ------------------------------------------------------------------ geometry
 
-    def _hand_hits_neighbours(self, p_WG, u_W, neighbours) -> bool:
-        """Whether the hand at grasp point p_WG, finger axis u_W, comes within `hand_margin`
-        (horizontally) of a neighbour tall enough to touch it: the fingers (within
-        `finger_half_span` of the grasp point along u_W) reach down to the fingertips, the hand
-        beyond them only down to `hand_above_site`. `neighbours` holds world boxes (lo_W, hi_W)
-        of the other movable objects."""
+    def _hand_conflicts(self, p_WG, u_W, boxes) -> int:
+        """How many of `boxes` (world boxes (lo_W, hi_W)) the hand at grasp point p_WG with
+        finger axis u_W would touch, give or take a margin: the fingers (a rectangle
+        `finger_half_span` x `finger_half_width` about the grasp point) reach down to the
+        fingertips, the hand (`hand_half_length` x `hand_half_width`) down to
+        `hand_above_site` above the grip site."""
         cfg = self.config
-        along = np.linspace(-cfg.hand_half_length, cfg.hand_half_length, 21)
-        centre_line = p_WG[:2] + along[:, None] * u_W[:2]
-        lowest_z = np.where(
-            np.abs(along) <= cfg.finger_half_span,
-            p_WG[2] - cfg.fingertip_below_site,
-            p_WG[2] + cfg.hand_above_site,
+        parts = (
+            (
+                cfg.finger_half_span + cfg.finger_margin,
+                cfg.finger_half_width + cfg.finger_margin,
+                p_WG[2] - cfg.fingertip_below_site,
+            ),
+            (
+                cfg.hand_half_length + cfg.hand_margin,
+                cfg.hand_half_width + cfg.hand_margin,
+                p_WG[2] + cfg.hand_above_site,
+            ),
         )
-        reach = cfg.hand_half_width + cfg.hand_margin
-        for lo_W, hi_W in neighbours:
-            outside = np.maximum(np.maximum(lo_W[:2] - centre_line, centre_line - hi_W[:2]), 0)
-            near = np.linalg.norm(outside, axis=1) < reach
-            if np.any(near & (hi_W[2] > lowest_z)):
-                return True
-        return False
+        conflicts = 0
+        for lo_W, hi_W in boxes:
+            conflicts += any(
+                hi_W[2] > lowest_z
+                and _rectangle_overlaps_box(p_WG[:2], u_W[:2], length, width, lo_W, hi_W)
+                for length, width, lowest_z in parts
+            )
+        return conflicts
 
-    def _plan_grasp(self, model: ObjectModel, p_WO, R_WO, p_WE, R_WE, neighbours=()):
+    def _rim_side(self, step, model, p_WO, R_WO, grasp_z, object_poses) -> np.ndarray:
+        """The radial direction u_W (horizontal unit vector) of a rim grasp.
+
+        Preferred: the side of the wall facing the robot (`rim_side_W`); the hand, 20 cm long
+        along the finger axis, then lies radially over the object instead of sticking out
+        sideways, where it hit the cabinet next to the goal-suite plate (measured). Sides where
+        the hand would touch something, at the pick (the goal suite's wine bottle) or where
+        the object will be released, come last.
+        """
+        spec = model.grasp
+        preferred = np.array(self.config.rim_side_W, dtype=float)
+        if spec.directions_O:
+            candidates = [R_WO @ np.array(d) for d in spec.directions_O]
+        else:  # rotationally symmetric: any side of the wall
+            candidates = [_rot_z(angle) @ preferred for angle in _RIM_SIDE_ANGLES]
+        candidates = [
+            np.array([c[0], c[1], 0.0]) / max(np.linalg.norm(c[:2]), 1e-9) for c in candidates
+        ]
+        destination = step.destination
+        centre_W = p_WO + R_WO @ np.array(spec.centre_O)
+        lo_W, _ = _world_box(model, p_WO, R_WO)
+        target_xy, support_z, _ = self._destination(step, object_poses)
+        # The grasp point when the object is released over the destination.
+        place_shift = np.array(
+            [*(target_xy - p_WO[:2]), support_z + self.config.release_clearance - lo_W[2]]
+        )
+        pick_boxes, place_boxes = [], []
+        for name, X_WN in object_poses.items():
+            neighbour = OBJECT_MODELS.get(_type_of(name))
+            if name == step.object_name or neighbour is None:
+                continue
+            box = _world_box(neighbour, *_pose_parts(X_WN))
+            pick_boxes.append(box)
+            if name != destination.anchor:
+                place_boxes.append(box)
+        for name, box in self.fixture_boxes.items():
+            pick_boxes.append(box)
+            if name != destination.anchor:
+                place_boxes.append(box)
+
+        def score(u):
+            p_WG = np.array([*(centre_W[:2] + spec.radius * u[:2]), grasp_z])
+            conflicts = self._hand_conflicts(p_WG, u, pick_boxes) + self._hand_conflicts(
+                p_WG + place_shift, u, place_boxes
+            )
+            return conflicts, -float(np.dot(u, preferred))
+
+        return min(candidates, key=score)
+
+    def _plan_grasp(self, step: PickPlaceStep, p_WO, R_WO, R_WE, object_poses):
         """A grasp point p_OG and finger axis f_O in the object frame, for the object now."""
+        model = OBJECT_MODELS[step.object_type]
         spec = model.grasp
         finger_W = R_WE[:, 0]
         # Keep the fingertips off the surface the object stands on.
@@ -708,27 +839,7 @@ class ScriptedExpert:
         else:
             centre_W = p_WO + R_WO @ np.array(spec.centre_O)
             grasp_z = max(top_z - spec.depth, lo_W[2] + min_site_above_bottom)
-            preferred = np.array(self.config.rim_side_W, dtype=float)
-            if spec.directions_O:
-                candidates = [R_WO @ np.array(d) for d in spec.directions_O]
-            else:  # rotationally symmetric: any side of the wall, nearest the preferred first
-                candidates = [_rot_z(angle) @ preferred for angle in _RIM_SIDE_ANGLES]
-            candidates = [
-                np.array([c[0], c[1], 0.0]) / max(np.linalg.norm(c[:2]), 1e-9) for c in candidates
-            ]
-            # The side of the wall facing the robot: the hand (20 cm long along the finger
-            # axis) then lies radially over the object instead of sticking out sideways, where
-            # it hit the cabinet next to the goal-suite plate (measured). Sides where the hand
-            # would touch a neighbouring object (the goal suite's wine bottle) come last.
-            candidates.sort(key=lambda c: -float(np.dot(c, preferred)))
-            clear = [
-                c
-                for c in candidates
-                if not self._hand_hits_neighbours(
-                    np.array([*(centre_W[:2] + spec.radius * c[:2]), grasp_z]), c, neighbours
-                )
-            ]
-            u = (clear or candidates)[0]
+            u = self._rim_side(step, model, p_WO, R_WO, grasp_z, object_poses)
             p_WG = centre_W + spec.radius * u
             f_W = u
         grasp_z = max(grasp_z, lo_W[2] + min_site_above_bottom)
@@ -755,16 +866,6 @@ class ScriptedExpert:
         lo_W, hi_W = _world_box(model, p_WD, R_WD)
         # LIBERO's On/In compare body origins; the region of the basket is centred on it.
         return np.array(p_WD[:2]), lo_W[2] + model.support_height, hi_W[2]
-
-    @staticmethod
-    def _neighbour_boxes(step: PickPlaceStep, object_poses) -> list:
-        """World boxes of the modelled movable objects other than the one to pick."""
-        boxes = []
-        for name, X_WN in object_poses.items():
-            model = OBJECT_MODELS.get(_type_of(name))
-            if name != step.object_name and model is not None:
-                boxes.append(_world_box(model, *_pose_parts(X_WN)))
-        return boxes
 
     # ------------------------------------------------------------------ control
 
@@ -822,9 +923,7 @@ class ScriptedExpert:
         if phase == Phase.HOME:
             p_OG, yaw = np.zeros(3), nxt[_HOME_YAW]
         elif state[_HAVE_GRASP] == 0:
-            p_OG, f_O = self._plan_grasp(
-                model, p_WO, R_WO, p_WE, R_WE, self._neighbour_boxes(step, object_poses)
-            )
+            p_OG, f_O = self._plan_grasp(step, p_WO, R_WO, R_WE, object_poses)
             yaw = self._grasp_yaw(R_WE, R_WO @ f_O)
             nxt[_P_OG], nxt[_YAW], nxt[_HAVE_GRASP] = p_OG, yaw, 1
         else:

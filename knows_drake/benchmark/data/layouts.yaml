@@ -17,6 +17,12 @@
 #   The nominal positions start from the median over the original's episodes of that type and
 #   were then moved by at most 1.5 cm (5 mm grid) to minimise the largest per-episode difference
 #   between our and the original's obstacle-to-target distance (xy).
+# - remove: distractors of the standard LIBERO scene that the original leaves out (not in its
+#   task file, parked beyond 2 m or sunk under the table in all 50 episodes); we park them on
+#   the floor 10 m away like our unused obstacles.
+# - shift: distractor -> xy offset (m) from its standard position, only where our obstacle would
+#   otherwise start in contact with it (found by simulating every episode); where the original
+#   shifts that distractor by a constant offset, that offset. Other objects keep LIBERO's poses.
 # - overrides: episode -> xy (in the anchor's frame) for the few episodes (at most 3 per type)
 #   where the original differs from its own rule by more than 3 cm (e.g. it moved the target in
 #   that one episode); the override keeps the original's obstacle-to-target offset.
@@ -169,6 +175,7 @@ tasks:
     I:
       types: [wine_bottle]
       on_pedestal: true
+      remove: [bbq_sauce_1]
       place:
         wine_bottle: {anchor: target, xy: [-0.19, 0.0], yaw_deg: 90}
     II:
@@ -208,6 +215,7 @@ tasks:
       types: [moka_pot, wine_bottle, red_coffee_mug, yellow_book]
       off_cycle: {48: red_coffee_mug, 49: yellow_book}
       on_pedestal: true
+      remove: [cream_cheese_1, tomato_sauce_1]
       place:
         moka_pot: {anchor: target, xy: [0.13, 0.235], yaw_deg: -90}
         wine_bottle: {anchor: target, xy: [0.12, 0.24], yaw_deg: 90}
@@ -234,6 +242,7 @@ tasks:
     I:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      remove: [cream_cheese_1, wine_bottle_1]
       place:
         moka_pot: {anchor: table, xy: [-0.07, 0.21], yaw_deg: 0}
         white_storage_box: {anchor: table, xy: [-0.04, 0.26], yaw_deg: 0}
@@ -242,6 +251,7 @@ tasks:
     II:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      remove: [cream_cheese_1, wine_bottle_1]
       place:
         moka_pot: {anchor: target, xy: [0.13, 0.145], yaw_deg: 0}
         white_storage_box: {anchor: target, xy: [0.15, 0.21], yaw_deg: 0}
@@ -253,6 +263,7 @@ tasks:
     I:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      remove: [cream_cheese_1, wine_bottle_1]
       place:
         moka_pot: {anchor: table, xy: [-0.07, 0.21], yaw_deg: 0}
         white_storage_box: {anchor: table, xy: [-0.04, 0.26], yaw_deg: 0}
@@ -261,6 +272,7 @@ tasks:
     II:
       types: [red_coffee_mug]
       on_pedestal: false
+      remove: [cream_cheese_1, wine_bottle_1]
       place:
         red_coffee_mug: {anchor: table, xy: [0.05, -0.23], yaw_deg: -90}
   goal/2:
@@ -268,6 +280,7 @@ tasks:
     I:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      remove: [wine_bottle_1]
       place:
         moka_pot: {anchor: target, xy: [0.015, 0.21], yaw_deg: 0}
         white_storage_box: {anchor: target, xy: [0.045, 0.26], yaw_deg: 0}
@@ -276,6 +289,7 @@ tasks:
     II:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      remove: [cream_cheese_1, wine_bottle_1]
       place:
         moka_pot: {anchor: table, xy: [-0.23, 0.225], yaw_deg: 0}
         white_storage_box: {anchor: table, xy: [-0.205, 0.275], yaw_deg: 0}
@@ -286,6 +300,7 @@ tasks:
     I:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      remove: [wine_bottle_1]
       place:
         moka_pot: {anchor: table, xy: [-0.165, 0.195], yaw_deg: 0}
         white_storage_box: {anchor: table, xy: [-0.14, 0.26], yaw_deg: 0}
@@ -294,6 +309,7 @@ tasks:
     II:
       types: [moka_pot, wine_bottle, milk, wine_bottle, milk]
       on_pedestal: false
+      remove: [wine_bottle_1]
       place:
         moka_pot: {anchor: target, xy: [-0.14, -0.15], yaw_deg: 180}
         wine_bottle: {anchor: target, xy: [-0.17, -0.175], yaw_deg: 90}
@@ -303,6 +319,7 @@ tasks:
     I:
       types: [red_coffee_mug]
       on_pedestal: true
+      remove: [tomato_sauce_1]
       place:
         red_coffee_mug: {anchor: target, xy: [-0.115, -0.025], yaw_deg: 90}
     II:
@@ -319,12 +336,14 @@ tasks:
     I:
       types: [red_coffee_mug]
       on_pedestal: true
+      remove: [cream_cheese_1, orange_juice_1, milk_1]
       place:
         red_coffee_mug: {anchor: target, xy: [-0.11, 0.0], yaw_deg: 90}
     II:
       types: [moka_pot_small, milk_small, wine_bottle_small, yellow_book]
       off_cycle: {48: milk_small, 49: wine_bottle_small}
       on_pedestal: true
+      remove: [milk_1]
       place:
         moka_pot_small: {anchor: table, xy: [0.0, 0.07], yaw_deg: 180}
         milk_small: {anchor: table, xy: [0.0, 0.07], yaw_deg: 0}
@@ -335,6 +354,7 @@ tasks:
     I:
       types: [moka_pot_small, yellow_book]
       on_pedestal: false
+      remove: [red_coffee_mug_1]
       place:
         moka_pot_small: {anchor: table, xy: [-0.045, -0.04], yaw_deg: 0}
         yellow_book: {anchor: table, xy: [-0.04, -0.035], yaw_deg: -45}
@@ -342,6 +362,7 @@ tasks:
     II:
       types: [moka_pot_small, yellow_book]
       on_pedestal: false
+      remove: [red_coffee_mug_1]
       place:
         moka_pot_small: {anchor: table, xy: [-0.1, 0.25], yaw_deg: 0}
         yellow_book: {anchor: table, xy: [-0.1, 0.25], yaw_deg: 0}
@@ -352,6 +373,7 @@ tasks:
       types: [moka_pot_small, yellow_book]
       off_cycle: {48: wine_bottle_small, 49: milk_small}
       on_pedestal: false
+      remove: [red_coffee_mug_1]
       place:
         moka_pot_small: {anchor: table, xy: [-0.035, -0.045], yaw_deg: 0}
         yellow_book: {anchor: target, xy: [0.08, 0.09], yaw_deg: 45}
@@ -362,6 +384,7 @@ tasks:
       types: [moka_pot_small, milk_small, wine_bottle_small, yellow_book]
       off_cycle: {48: wine_bottle_small, 49: yellow_book}
       on_pedestal: false
+      remove: [red_coffee_mug_1]
       place:
         moka_pot_small: {anchor: table, xy: [-0.03, 0.2], yaw_deg: 0}
         milk_small: {anchor: table, xy: [-0.03, 0.2], yaw_deg: 0}
