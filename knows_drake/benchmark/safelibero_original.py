@@ -134,7 +134,7 @@ class BddlProblem:
         return tuple(dict.fromkeys(s for s in self.goal_subjects if s in names))
 
 
-def _tokenise_sexpr(text: str) -> list[Any]:
+def tokenise_sexpr(text: str) -> list[Any]:
     """Nested lists of words, as LIBERO's BDDL scanner builds them (';' comments dropped)."""
     text = re.sub(r";[^\n]*", "", text)
     stack: list[list[Any]] = [[]]
@@ -193,7 +193,7 @@ def parse_bddl(path: str | Path) -> BddlProblem:
     """Parse the parts of a LIBERO BDDL problem file that SafeLIBERO tooling needs."""
     path = Path(path)
     try:
-        tree = _tokenise_sexpr(path.read_text())
+        tree = tokenise_sexpr(path.read_text())
     except ValueError as error:
         raise ValueError(f"{path}: {error}") from error
     if not (isinstance(tree, list) and tree and tree[0] == "define"):

@@ -49,6 +49,7 @@ from typing import Literal
 
 import numpy as np
 
+from knows_drake.benchmark.safelibero_original import tokenise_sexpr
 from knows_drake.cbf.actions import ACTION_SIZE, GRIPPER_INDEX, OscActionScaling
 
 GRIPPER_OPEN = -1.0
@@ -113,28 +114,6 @@ class PickPlacePlan:
     steps: tuple[PickPlaceStep, ...]
 
 
-_TOKEN = re.compile(r"\(|\)|[^\s()]+")
-
-
-def _parse_sexpr(text: str):
-    """Nested lists of string atoms; comments (; ...) removed."""
-    text = re.sub(r";[^\n]*", "", text)
-    stack: list[list] = [[]]
-    for token in _TOKEN.findall(text):
-        if token == "(":
-            stack.append([])
-        elif token == ")":
-            if len(stack) == 1:
-                raise ValueError("unbalanced ')' in BDDL text")
-            done = stack.pop()
-            stack[-1].append(done)
-        else:
-            stack[-1].append(token)
-    if len(stack) != 1:
-        raise ValueError("unbalanced '(' in BDDL text")
-    return stack[0]
-
-
 def _typed_names(entries) -> dict[str, str]:
     """`a b - type c - type2` -> {a: type, b: type, c: type2}."""
     names: dict[str, str] = {}
@@ -166,7 +145,7 @@ def _goal_atoms(expression) -> list[GoalPredicate]:
 
 def parse_bddl(text: str) -> BddlSymbols:
     """Objects, fixtures, regions and goal atoms of a LIBERO BDDL problem (no simulation)."""
-    tree = _parse_sexpr(text)
+    tree = [tokenise_sexpr(text)]  # the one top-level (define ...) expression
     problem = next((x for x in tree if isinstance(x, list) and x and x[0] == "define"), None)
     if problem is None:
         raise ValueError("not a BDDL problem: no (define ...)")
