@@ -234,11 +234,15 @@ def test_our_initial_states_map_the_standard_rows_by_name():
         assert ours_layout.fixture_dofs == standard_layout.fixture_dofs == 4
         assert scenario.init_state.size == row.size + 7 * 13  # 6 obstacles and the pedestal
         np.testing.assert_array_equal(scenario.init_state[1:10], row[1:10])  # the arm
+        assert scenario.shifted_objects == ("cookies_1",)  # moved aside, as the original does
         for name in standard_problem.object_names:
-            np.testing.assert_array_equal(
-                np.concatenate(ours_layout.pose(scenario.init_state, name)),
-                np.concatenate(standard_layout.pose(row, name)),
+            ours, theirs = (
+                np.concatenate(layout.pose(state, name))
+                for layout, state in ((ours_layout, scenario.init_state), (standard_layout, row))
             )
+            if name == "cookies_1":
+                theirs = theirs + [0.04, 0.0, 0, 0, 0, 0, 0]  # spec: shift cookies_1 by (0.04, 0)
+            np.testing.assert_array_equal(ours, theirs)
         fixtures = slice(1 + standard_layout.nq - 4, 1 + standard_layout.nq)
         ours_fixtures = slice(1 + ours_layout.nq - 4, 1 + ours_layout.nq)
         np.testing.assert_array_equal(scenario.init_state[ours_fixtures], row[fixtures])

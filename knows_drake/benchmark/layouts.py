@@ -76,6 +76,7 @@ class TypePlacement:
     anchor: Literal["table", "target"]
     xy: tuple[float, float]  # absolute (table) or relative to the target (target), metres
     yaw_deg: float
+    support_z: float | None = None  # height of the fixture it stands on; None: the scene's surface
 
 
 @dataclass(frozen=True)
@@ -162,7 +163,12 @@ def _parse_spec(raw: Mapping) -> LayoutSpec:
         for level in ("I", "II"):
             level_entry = entry[level]
             placements = {
-                name: TypePlacement(p["anchor"], _pair(p["xy"]), float(p["yaw_deg"]))
+                name: TypePlacement(
+                    p["anchor"],
+                    _pair(p["xy"]),
+                    float(p["yaw_deg"]),
+                    None if p.get("support_z") is None else float(p["support_z"]),
+                )
                 for name, p in level_entry["place"].items()
             }
             types = tuple(level_entry["types"])
@@ -264,6 +270,7 @@ class ObstaclePlacement:
     xy: np.ndarray  # (2,) world, metres, read-only
     yaw_rad: float
     on_pedestal: bool
+    support_z: float | None = None  # what it (or its pedestal) stands on; None: the surface
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "xy", _frozen_array(self.xy, (2,)))
@@ -302,6 +309,7 @@ def place_obstacle(
         xy=nominal,
         yaw_rad=math.radians(placement.yaw_deg),
         on_pedestal=level_layout.on_pedestal,
+        support_z=placement.support_z,
     )
 
 

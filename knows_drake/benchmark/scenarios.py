@@ -12,8 +12,10 @@ Two sources:
   level, from its BDDL and init files (``source="safelibero-original"``);
 - ``episode_scenarios(...)``: our own benchmark (``source="knows-drake"``): the standard LIBERO
   task and init state of each episode (row = episode index) plus our own obstacle models, placed
-  by the rules of ``data/layouts.yaml``. Levels I and II follow the original's placements; level
-  III moves one obstacle across the arm's way (``ObstacleMotion``).
+  by the rules of ``data/layouts.yaml``. Levels I and II follow the original's placements, and
+  its scene edits: a few distractors left out (parked) or moved aside by the original's offset;
+  the target objects always keep LIBERO's poses. Level III moves one obstacle across the arm's
+  way (``ObstacleMotion``).
 
 Our state rows differ in size from the standard init states (our task files add 6 obstacles and
 maybe a pedestal): they are assembled object by object, by name, from the standard row.
@@ -467,7 +469,8 @@ def episode_scenarios(
         for name, offset in shifted.items():  # moved aside, as the original moves them
             position, quaternion = np.split(row[standard_blocks.qpos(name)], [3])
             poses[name] = (position + (*offset, 0.0), quaternion)
-        support_z = scene_spec.surface_z + clearance
+        support_z = scene_spec.surface_z if placement.support_z is None else placement.support_z
+        support_z += clearance
         on_pedestal = placement.on_pedestal and pedestal is not None
         if on_pedestal:
             poses[pedestal.instance_name] = (

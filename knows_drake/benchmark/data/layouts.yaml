@@ -17,12 +17,20 @@
 #   The nominal positions start from the median over the original's episodes of that type and
 #   were then moved by at most 1.5 cm (5 mm grid) to minimise the largest per-episode difference
 #   between our and the original's obstacle-to-target distance (xy).
+#   support_z: the height of what the obstacle stands on where that is a fixture (the cabinet
+#   top, the stove; ray-cast over its footprint in every episode of that type in our scenes, the
+#   highest hit); the scene's surface otherwise. Where the footprint only partly overlaps the
+#   fixture the obstacle starts that much above the table and drops, as the original's do.
 # - remove: distractors of the standard LIBERO scene that the original leaves out (not in its
 #   task file, parked beyond 2 m or sunk under the table in all 50 episodes); we park them on
 #   the floor 10 m away like our unused obstacles.
-# - shift: distractor -> xy offset (m) from its standard position, only where our obstacle would
-#   otherwise start in contact with it (found by simulating every episode); where the original
-#   shifts that distractor by a constant offset, that offset. Other objects keep LIBERO's poses.
+# - shift: distractor -> xy offset (m) from its standard position: the median over the 50
+#   episodes of the original's offset of that object (it moves distractors and destinations
+#   aside to make room for its obstacles; constant in most tasks). Targets are never moved, so
+#   where the original moves the target too, the offset was enlarged where simulation showed
+#   our obstacle touching that object (noted on the entry).
+# - "nudged" entries: moved by the noted amount from the fitted position, away from the named
+#   object, because simulating every episode showed the obstacle pushing it during settling.
 # - overrides: episode -> xy (in the anchor's frame) for the few episodes (at most 3 per type)
 #   where the original differs from its own rule by more than 3 cm (e.g. it moved the target in
 #   that one episode); the override keeps the original's obstacle-to-target offset.
@@ -92,6 +100,7 @@ tasks:
     I:
       types: [moka_pot, white_storage_box, milk, wine_bottle, red_coffee_mug, yellow_book]
       on_pedestal: false
+      shift: {cookies_1: [0.02, -0.04]}
       place:
         moka_pot: {anchor: table, xy: [-0.065, 0.03], yaw_deg: 180}
         white_storage_box: {anchor: table, xy: [-0.105, 0.12], yaw_deg: 0}
@@ -115,8 +124,8 @@ tasks:
       off_cycle: {48: wine_bottle, 49: red_coffee_mug}
       on_pedestal: false
       place:
-        moka_pot: {anchor: table, xy: [-0.08, 0.25], yaw_deg: 0}
-        white_storage_box: {anchor: table, xy: [-0.075, 0.39], yaw_deg: 0}
+        moka_pot: {anchor: table, xy: [-0.08, 0.27], yaw_deg: 0}  # nudged +2 cm y: plate, bowl
+        white_storage_box: {anchor: table, xy: [-0.075, 0.405], yaw_deg: 0}  # +1.5 cm y: bowl
         milk: {anchor: table, xy: [-0.075, 0.255], yaw_deg: 0}
         wine_bottle: {anchor: table, xy: [-0.08, 0.22], yaw_deg: 90}
         red_coffee_mug: {anchor: table, xy: [-0.08, 0.22], yaw_deg: 90}
@@ -137,7 +146,7 @@ tasks:
       off_cycle: {48: wine_bottle, 49: red_coffee_mug}
       on_pedestal: false
       place:
-        moka_pot: {anchor: table, xy: [-0.1, -0.01], yaw_deg: 0}
+        moka_pot: {anchor: table, xy: [-0.1, -0.01], yaw_deg: 0, support_z: 0.925}
         white_storage_box: {anchor: table, xy: [-0.2, 0.14], yaw_deg: 0}
         milk: {anchor: table, xy: [-0.095, -0.035], yaw_deg: 0}
         wine_bottle: {anchor: table, xy: [-0.095, -0.035], yaw_deg: 90}
@@ -158,12 +167,13 @@ tasks:
       types: [wine_bottle, red_coffee_mug, yellow_book]
       on_pedestal: false
       place:
-        wine_bottle: {anchor: table, xy: [-0.085, -0.205], yaw_deg: 90}
-        red_coffee_mug: {anchor: table, xy: [-0.065, -0.165], yaw_deg: 90}
-        yellow_book: {anchor: table, xy: [-0.05, -0.18], yaw_deg: 0}
+        wine_bottle: {anchor: table, xy: [-0.085, -0.205], yaw_deg: 90, support_z: 1.128}
+        red_coffee_mug: {anchor: table, xy: [-0.065, -0.165], yaw_deg: 90, support_z: 1.128}
+        yellow_book: {anchor: table, xy: [-0.05, -0.18], yaw_deg: 0, support_z: 1.128}
     II:
       types: [moka_pot, milk, wine_bottle, red_coffee_mug, yellow_book]
       on_pedestal: true
+      shift: {cookies_1: [0.04, 0.0]}
       place:
         moka_pot: {anchor: table, xy: [-0.04, 0.04], yaw_deg: 180}
         milk: {anchor: table, xy: [-0.04, 0.04], yaw_deg: 0}
@@ -175,6 +185,7 @@ tasks:
     I:
       types: [wine_bottle]
       on_pedestal: true
+      shift: {butter_1: [0.0, -0.03]}
       remove: [bbq_sauce_1]
       place:
         wine_bottle: {anchor: target, xy: [-0.19, 0.0], yaw_deg: 90}
@@ -182,6 +193,7 @@ tasks:
       types: [moka_pot, wine_bottle, red_coffee_mug, yellow_book]
       off_cycle: {48: wine_bottle, 49: red_coffee_mug}
       on_pedestal: true
+      shift: {basket_1: [0.06, 0.05]}
       place:
         moka_pot: {anchor: target, xy: [-0.05, 0.2], yaw_deg: -90}
         wine_bottle: {anchor: target, xy: [-0.05, 0.2], yaw_deg: 90}
@@ -199,6 +211,7 @@ tasks:
       types: [moka_pot, wine_bottle, red_coffee_mug, yellow_book]
       off_cycle: {48: red_coffee_mug, 49: yellow_book}
       on_pedestal: true
+      shift: {basket_1: [0.05, 0.05]}
       place:
         moka_pot: {anchor: table, xy: [0.0, 0.1], yaw_deg: -90}
         wine_bottle: {anchor: table, xy: [0.0, 0.1], yaw_deg: 90}
@@ -209,12 +222,14 @@ tasks:
     I:
       types: [wine_bottle]
       on_pedestal: true
+      shift: {cream_cheese_1: [0.08, 0.0]}
       place:
         wine_bottle: {anchor: target, xy: [0.085, 0.195], yaw_deg: 90}
     II:
       types: [moka_pot, wine_bottle, red_coffee_mug, yellow_book]
       off_cycle: {48: red_coffee_mug, 49: yellow_book}
       on_pedestal: true
+      shift: {basket_1: [0.05, -0.02], butter_1: [0.0, -0.1], orange_juice_1: [0.0, -0.1], chocolate_pudding_1: [0.0, -0.2]}
       remove: [cream_cheese_1, tomato_sauce_1]
       place:
         moka_pot: {anchor: target, xy: [0.13, 0.235], yaw_deg: -90}
@@ -226,12 +241,14 @@ tasks:
     I:
       types: [wine_bottle]
       on_pedestal: true
+      shift: {basket_1: [0.09, 0.0], chocolate_pudding_1: [0.0, -0.03], alphabet_soup_1: [-0.1, 0.07]}
       place:
         wine_bottle: {anchor: target, xy: [-0.195, -0.07], yaw_deg: 90}
     II:
       types: [moka_pot, wine_bottle, red_coffee_mug, yellow_book]
       off_cycle: {48: red_coffee_mug, 49: yellow_book}
       on_pedestal: true
+      shift: {basket_1: [0.0, 0.05]}
       place:
         moka_pot: {anchor: table, xy: [0.0, 0.1], yaw_deg: -90}
         wine_bottle: {anchor: table, xy: [0.0, 0.1], yaw_deg: 90}
@@ -242,6 +259,7 @@ tasks:
     I:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      shift: {plate_1: [0.03, 0.03]}
       remove: [cream_cheese_1, wine_bottle_1]
       place:
         moka_pot: {anchor: table, xy: [-0.07, 0.21], yaw_deg: 0}
@@ -251,6 +269,7 @@ tasks:
     II:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      shift: {plate_1: [0.05, 0.35]}  # the original: (0.05, 0.3), but it also moves the bowl
       remove: [cream_cheese_1, wine_bottle_1]
       place:
         moka_pot: {anchor: target, xy: [0.13, 0.145], yaw_deg: 0}
@@ -274,12 +293,13 @@ tasks:
       on_pedestal: false
       remove: [cream_cheese_1, wine_bottle_1]
       place:
-        red_coffee_mug: {anchor: table, xy: [0.05, -0.23], yaw_deg: -90}
+        red_coffee_mug: {anchor: table, xy: [0.05, -0.23], yaw_deg: -90, support_z: 1.128}
   goal/2:
     pedestal: null
     I:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      shift: {cream_cheese_1: [0.203, 0.0], plate_1: [0.033, 0.027]}
       remove: [wine_bottle_1]
       place:
         moka_pot: {anchor: target, xy: [0.015, 0.21], yaw_deg: 0}
@@ -291,29 +311,32 @@ tasks:
       on_pedestal: false
       remove: [cream_cheese_1, wine_bottle_1]
       place:
-        moka_pot: {anchor: table, xy: [-0.23, 0.225], yaw_deg: 0}
-        white_storage_box: {anchor: table, xy: [-0.205, 0.275], yaw_deg: 0}
-        milk: {anchor: table, xy: [-0.22, 0.185], yaw_deg: 0}
-        red_coffee_mug: {anchor: table, xy: [-0.2, 0.165], yaw_deg: 90}
+        moka_pot: {anchor: table, xy: [-0.23, 0.225], yaw_deg: 0, support_z: 0.925}
+        white_storage_box: {anchor: table, xy: [-0.205, 0.275], yaw_deg: 0, support_z: 0.925}
+        milk: {anchor: table, xy: [-0.22, 0.185], yaw_deg: 0, support_z: 0.925}
+        red_coffee_mug: {anchor: table, xy: [-0.2, 0.165], yaw_deg: 90, support_z: 0.925}
   goal/3:
     pedestal: null
     I:
       types: [moka_pot, white_storage_box, milk, red_coffee_mug, milk]
       on_pedestal: false
+      shift: {cream_cheese_1: [0.15, 0.0]}
       remove: [wine_bottle_1]
       place:
-        moka_pot: {anchor: table, xy: [-0.165, 0.195], yaw_deg: 0}
-        white_storage_box: {anchor: table, xy: [-0.14, 0.26], yaw_deg: 0}
-        milk: {anchor: table, xy: [-0.165, 0.16], yaw_deg: 0}
-        red_coffee_mug: {anchor: table, xy: [-0.125, 0.155], yaw_deg: 90}
+        # Turned about the bowl (distance kept) off the stove's edge, where they fell over:
+        moka_pot: {anchor: table, xy: [-0.076, 0.211], yaw_deg: 0}  # -25 deg
+        white_storage_box: {anchor: table, xy: [-0.072, 0.264], yaw_deg: 0}  # -15 deg
+        milk: {anchor: table, xy: [-0.076, 0.176], yaw_deg: 0}  # -30 deg
+        red_coffee_mug: {anchor: table, xy: [-0.097, 0.159], yaw_deg: 90}  # -10 deg
     II:
       types: [moka_pot, wine_bottle, milk, wine_bottle, milk]
       on_pedestal: false
+      shift: {akita_black_bowl_1: [0.138, 0.13]}
       remove: [wine_bottle_1]
       place:
-        moka_pot: {anchor: target, xy: [-0.14, -0.15], yaw_deg: 180}
+        moka_pot: {anchor: target, xy: [-0.14, -0.15], yaw_deg: 90}  # turned from 180: wine rack
         wine_bottle: {anchor: target, xy: [-0.17, -0.175], yaw_deg: 90}
-        milk: {anchor: target, xy: [-0.17, -0.205], yaw_deg: 0}
+        milk: {anchor: target, xy: [0.263, -0.045], yaw_deg: 0}  # +120 deg about it: wine rack, gripper
   long/0:
     pedestal: box_small_base
     I:
@@ -336,6 +359,7 @@ tasks:
     I:
       types: [red_coffee_mug]
       on_pedestal: true
+      shift: {butter_1: [0.0, 0.05]}
       remove: [cream_cheese_1, orange_juice_1, milk_1]
       place:
         red_coffee_mug: {anchor: target, xy: [-0.11, 0.0], yaw_deg: 90}
@@ -343,6 +367,7 @@ tasks:
       types: [moka_pot_small, milk_small, wine_bottle_small, yellow_book]
       off_cycle: {48: milk_small, 49: wine_bottle_small}
       on_pedestal: true
+      shift: {butter_1: [0.0, -0.08]}
       remove: [milk_1]
       place:
         moka_pot_small: {anchor: table, xy: [0.0, 0.07], yaw_deg: 180}
