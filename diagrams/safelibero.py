@@ -4,6 +4,9 @@ Methods:
 - `no_cbf`: the policy drives the scene directly.
 - `naive`: one ground-truth ellipsoid of the active obstacle, fitted at t = 0 (after settling)
   and never updated, goes to a CbfQpFilter between the policy and the scene.
+- `tracked_oracle`: the EllipsoidTracker's ellipsoids of every movable object seen (fitted from
+  segmentation and depth at t = 0, moved with their centroids every tick), except the task's
+  target and destination (privileged), go to the filter.
 
 Wiring rule for policies: every input port of the policy system is connected to the scene
 output port of the same name (e.g. X_WE, gripper, object_poses, agentview_rgb), and its output
@@ -24,12 +27,14 @@ from knows_drake.benchmark.ground_truth import (
 )
 from knows_drake.benchmark.metrics import CollisionMonitor, EpisodeResult, episode_result
 from knows_drake.cbf import CbfQpConfig
+from knows_drake.perception import PerceptionNoise, SimulatorSegmenter, TrackerConfig
 from knows_drake.sim.libero_scene import CONTROL_PERIOD, LiberoScene
 from knows_drake.systems.cbf_qp_filter import CbfQpFilter
-from knows_drake.systems.libero_scene import LiberoSceneSystem
+from knows_drake.systems.ellipsoid_tracker import EllipsoidTracker, TrackedObstacles
+from knows_drake.systems.libero_scene import LiberoSceneSystem, camera_port_prefix
 from knows_drake.systems.obstacle_sources import ObstacleSnapshot
 
-METHODS = ("no_cbf", "naive")
+METHODS = ("no_cbf", "naive", "tracked_oracle")
 
 
 def libero_filter_config(**changes) -> CbfQpConfig:
@@ -64,6 +69,81 @@ def MakeNoCbfDiagram(scene: LiberoScene, policy: LeafSystem) -> Diagram:
     return builder.Build()
 
 
+def AddEllipsoidTracker(
+    builder: DiagramBuilder,
+    scene_system: LiberoSceneSystem,
+    *,
+    segmenter=None,
+    config: TrackerConfig | None = None,
+    noise: PerceptionNoise | None = None,
+    noise_seed: int = 0,
+) -> EllipsoidTracker:
+    """Adds an EllipsoidTracker fed by every camera of the scene (default segmenter: the
+    simulator's segmentation of the scene's movable objects)."""
+    scene = scene_system.scene
+    segmenter = segmenter or SimulatorSegmenter(scene.instance_names, scene.movable_object_names)
+    tracker = builder.AddNamedSystem(
+        "ellipsoid_tracker",
+        EllipsoidTracker(
+            segmenter,
+            scene.camera_names,
+            config=config,
+            noise=noise,
+            noise_seed=noise_seed,
+            control_period=CONTROL_PERIOD,
+        ),
+    )
+    for camera in scene.camera_names:
+        for kind in ("rgb", "depth", "segmentation"):
+            name = f"{camera_port_prefix(camera)}_{kind}"
+            if tracker.HasInputPort(name):
+                builder.Connect(scene_system.GetOutputPort(name), tracker.GetInputPort(name))
+    builder.Connect(scene_system.GetOutputPort("cameras"), tracker.GetInputPort("cameras"))
+    return tracker
+
+
+def _add_filter(builder, scene_system, policy, obstacles_port, filter_config, solver):
+    cbf_filter = builder.AddNamedSystem(
+        "cbf_qp_filter",
+        CbfQpFilter(
+            filter_config or libero_filter_config(), solver=solver, control_period=CONTROL_PERIOD
+        ),
+    )
+    builder.Connect(policy.GetOutputPort("action"), cbf_filter.GetInputPort("nominal_action"))
+    builder.Connect(scene_system.GetOutputPort("X_WE"), cbf_filter.GetInputPort("X_WE"))
+    builder.Connect(obstacles_port, cbf_filter.GetInputPort("obstacles"))
+    builder.Connect(cbf_filter.GetOutputPort("safe_action"), scene_system.GetInputPort("action"))
+    builder.ExportOutput(cbf_filter.GetOutputPort("status"), "filter_status")
+    return cbf_filter
+
+
+def MakeTrackedOracleDiagram(
+    scene: LiberoScene,
+    policy: LeafSystem,
+    *,
+    filter_config: CbfQpConfig | None = None,
+    solver=None,
+    tracker_config: TrackerConfig | None = None,
+    noise: PerceptionNoise | None = None,
+) -> Diagram:
+    """policy -> CbfQpFilter (obstacles: tracked ellipsoids, privileged targets left out) ->
+    scene; the tracker reads the scene's cameras."""
+    builder = DiagramBuilder()
+    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
+    builder.AddNamedSystem("policy", policy)
+    _connect_policy(builder, scene_system, policy)
+    tracker = AddEllipsoidTracker(builder, scene_system, config=tracker_config, noise=noise)
+    obstacles = builder.AddNamedSystem("tracked_obstacles", TrackedObstacles())
+    builder.Connect(
+        tracker.GetOutputPort("tracked_objects"), obstacles.GetInputPort("tracked_objects")
+    )
+    _add_filter(
+        builder, scene_system, policy, obstacles.GetOutputPort("obstacles"), filter_config, solver
+    )
+    builder.ExportOutput(tracker.GetOutputPort("tracked_objects"), "tracked_objects")
+    return builder.Build()
+
+
 def MakeNaiveDiagram(
     scene: LiberoScene,
     policy: LeafSystem,
@@ -77,17 +157,9 @@ def MakeNaiveDiagram(
     builder.AddNamedSystem("policy", policy)
     _connect_policy(builder, scene_system, policy)
     obstacles = builder.AddNamedSystem("obstacles", ObstacleSnapshot())
-    cbf_filter = builder.AddNamedSystem(
-        "cbf_qp_filter",
-        CbfQpFilter(
-            filter_config or libero_filter_config(), solver=solver, control_period=CONTROL_PERIOD
-        ),
+    _add_filter(
+        builder, scene_system, policy, obstacles.GetOutputPort("obstacles"), filter_config, solver
     )
-    builder.Connect(policy.GetOutputPort("action"), cbf_filter.GetInputPort("nominal_action"))
-    builder.Connect(scene_system.GetOutputPort("X_WE"), cbf_filter.GetInputPort("X_WE"))
-    builder.Connect(obstacles.GetOutputPort("obstacles"), cbf_filter.GetInputPort("obstacles"))
-    builder.Connect(cbf_filter.GetOutputPort("safe_action"), scene_system.GetInputPort("action"))
-    builder.ExportOutput(cbf_filter.GetOutputPort("status"), "filter_status")
     return builder.Build()
 
 
@@ -96,7 +168,14 @@ def MakeSafeLiberoDiagram(method: str, scene: LiberoScene, policy: LeafSystem, *
         return MakeNoCbfDiagram(scene, policy)
     if method == "naive":
         return MakeNaiveDiagram(scene, policy, **kwargs)
+    if method == "tracked_oracle":
+        return MakeTrackedOracleDiagram(scene, policy, **kwargs)
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+def privileged_targets(scenario) -> tuple[str, ...]:
+    """The objects the task moves or places onto: never obstacles for the oracle methods."""
+    return tuple(name for name in (scenario.target_object, scenario.destination) if name)
 
 
 @dataclass
@@ -148,12 +227,18 @@ class EpisodeRunner:
                 scenario.active_obstacle,
                 self.scene.object_pose(scenario.active_obstacle).translation.copy(),
             )
-            if self._has_filter:
+            if self.diagram.HasSubsystemNamed("tracked_obstacles"):
+                targets = self.diagram.GetSubsystemByName("tracked_obstacles")
+                targets.SetExcluded(
+                    targets.GetMyMutableContextFromRoot(context), privileged_targets(scenario)
+                )
+            if self.diagram.HasSubsystemNamed("obstacles"):
                 snapshot = self.diagram.GetSubsystemByName("obstacles")
                 snapshot.SetObstacles(
                     snapshot.GetMyMutableContextFromRoot(context),
                     (ground_truth_obstacle(self.scene, scenario.active_obstacle),),
                 )
+            if self._has_filter:
                 status_port = self.diagram.GetOutputPort("filter_status")
             self.simulator.Initialize()
             for step in range(1, scenario.max_steps + 1):

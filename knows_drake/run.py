@@ -19,7 +19,7 @@ from pathlib import Path
 
 LEVELS = ("I", "II", "III")
 SUITES = ("spatial", "object", "goal", "long")
-METHODS = ("no_cbf", "naive")
+METHODS = ("no_cbf", "naive", "tracked_oracle")  # tracked_oracle renders the cameras
 POLICIES = ("expert", "idle")  # idle: holds still (measures the displacement rule's false alarms)
 
 
@@ -66,15 +66,23 @@ def parse_args(argv=None) -> RunOptions:
     parser.add_argument("--suite", default="spatial", help=f"one of {', '.join(SUITES)}")
     parser.add_argument("--task", type=int, default=0, help="task index in the suite, 0-3")
     parser.add_argument("--level", default="II", help="safety level: I, II or III")
-    parser.add_argument("--method", default="no_cbf,naive",
-                        help=f"comma-separated, from {', '.join(METHODS)}")
-    parser.add_argument("--episodes", type=_episode_list, default=tuple(range(5)),
-                        help="a count (5), a range (10-19) or a list (3,7,9); 50 per task")
+    parser.add_argument(
+        "--method", default="no_cbf,naive", help=f"comma-separated, from {', '.join(METHODS)}"
+    )
+    parser.add_argument(
+        "--episodes",
+        type=_episode_list,
+        default=tuple(range(5)),
+        help="a count (5), a range (10-19) or a list (3,7,9); 50 per task",
+    )
     parser.add_argument("--policy", default="expert", help=f"one of {', '.join(POLICIES)}")
     parser.add_argument("--workers", type=int, default=1, help="parallel episode processes")
     parser.add_argument("--results", type=Path, help="JSON-lines results file")
-    parser.add_argument("--safelibero-root", type=Path,
-                        help="run an original SafeLIBERO tree (bddl_files, init_files, assets)")
+    parser.add_argument(
+        "--safelibero-root",
+        type=Path,
+        help="run an original SafeLIBERO tree (bddl_files, init_files, assets)",
+    )
     parser.add_argument("--solver", default="osqp", help="QP solver for filtered methods")
     parser.add_argument("--image-size", type=int, default=128)
     args = parser.parse_args(argv)
@@ -100,8 +108,10 @@ def parse_args(argv=None) -> RunOptions:
         fail("--workers must be at least 1")
     if args.safelibero_root is not None:
         if args.level == "III":
-            fail("level III is ours: it exists only in the knows-drake benchmark, not in an "
-                 "original SafeLIBERO tree")
+            fail(
+                "level III is ours: it exists only in the knows-drake benchmark, not in an "
+                "original SafeLIBERO tree"
+            )
         if not args.safelibero_root.is_dir():
             fail(f"--safelibero-root {args.safelibero_root} is not a directory")
     from knows_drake.cbf import solver_names
@@ -109,9 +119,16 @@ def parse_args(argv=None) -> RunOptions:
     if args.solver.lower() not in solver_names():
         fail(f"unknown solver {args.solver!r}; choose one of {', '.join(solver_names())}")
     return RunOptions(
-        suite=args.suite, task=args.task, level=args.level, methods=methods,
-        episodes=tuple(args.episodes), policy=args.policy, workers=args.workers,
-        results=args.results, safelibero_root=args.safelibero_root, solver=args.solver,
+        suite=args.suite,
+        task=args.task,
+        level=args.level,
+        methods=methods,
+        episodes=tuple(args.episodes),
+        policy=args.policy,
+        workers=args.workers,
+        results=args.results,
+        safelibero_root=args.safelibero_root,
+        solver=args.solver,
         image_size=args.image_size,
     )
 
@@ -197,8 +214,12 @@ def run(*, options: RunOptions, progress: bool = True):
     finished = results_file.finished()
     scenarios = scenarios_for(options)
     todo = [(m, s) for m in options.methods for s in scenarios if (m, s.key) not in finished]
-    bar = tqdm(total=len(todo), desc=f"{options.suite}/{options.task} level {options.level}",
-               unit="episode", disable=not progress)
+    bar = tqdm(
+        total=len(todo),
+        desc=f"{options.suite}/{options.task} level {options.level}",
+        unit="episode",
+        disable=not progress,
+    )
     if options.workers == 1:
         for method, scenario in todo:
             result = run_one(method, scenario, options)

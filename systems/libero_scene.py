@@ -23,6 +23,11 @@ from knows_drake.sim.libero_scene import (
 _PORT_PREFIX = {AGENTVIEW: "agentview", WRIST: "wrist"}
 
 
+def camera_port_prefix(camera: str) -> str:
+    """The prefix of a camera's image ports: agentview_rgb, wrist_depth, <name>_segmentation."""
+    return _PORT_PREFIX.get(camera, camera)
+
+
 def _rigid_transform(pose: Pose) -> RigidTransform:
     return RigidTransform(RotationMatrix(pose.rotation), pose.translation)
 
@@ -86,7 +91,7 @@ class LiberoSceneSystem(LeafSystem):
 
         height, width = scene.image_size
         for camera in scene.camera_names:
-            prefix = _PORT_PREFIX.get(camera, camera)
+            prefix = camera_port_prefix(camera)
             declare_abstract(
                 f"{prefix}_rgb",
                 np.zeros((height, width, 3), np.uint8),

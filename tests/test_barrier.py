@@ -113,17 +113,36 @@ def test_compiled_rows_match_the_numpy_reference(seed):
     rows, lower = np.empty((m, 6)), np.empty(m)
     centers = np.array([o.center for o in obstacles])
     shapes = np.array([o.shape_matrix for o in obstacles])
-    assert _kernels.cbf_rows(robot.center, robot.shape_matrix, lever, centers, shapes, velocities,
-                             normals, gamma, margin, dt, True, n, h, rows, grad_normal, lower)
+    assert _kernels.cbf_rows(
+        robot.center,
+        robot.shape_matrix,
+        lever,
+        centers,
+        shapes,
+        velocities,
+        normals,
+        gamma,
+        margin,
+        dt,
+        True,
+        n,
+        h,
+        rows,
+        grad_normal,
+        lower,
+    )
     expected_n = normals.copy()
     expected_n[1] = unit(robot.center - obstacles[1].center)
     np.testing.assert_allclose(n, expected_n, atol=1e-12)
     h_ref, grad_rotation_ref, grad_normal_ref = evaluate_barriers(
-        robot.center, robot.shape_matrix, centers, shapes, expected_n, lever)
+        robot.center, robot.shape_matrix, centers, shapes, expected_n, lever
+    )
     np.testing.assert_allclose(h, h_ref - margin, atol=1e-12)
     np.testing.assert_allclose(rows[:, :3], expected_n, atol=1e-12)
     np.testing.assert_allclose(rows[:, 3:], grad_rotation_ref, atol=1e-12)
     np.testing.assert_allclose(grad_normal, grad_normal_ref - margin * expected_n, atol=1e-12)
     np.testing.assert_allclose(
-        lower, -gamma * (h_ref - margin) + np.einsum("mi,mi->m", expected_n, velocities) * dt,
-        atol=1e-12)
+        lower,
+        -gamma * (h_ref - margin) + np.einsum("mi,mi->m", expected_n, velocities) * dt,
+        atol=1e-12,
+    )

@@ -19,16 +19,22 @@ def test_gripper_driven_into_the_obstacle_is_a_collision_by_both_rules():
         # Idle for a few steps: no collision by either rule.
         for step in range(1, 6):
             scene.step([0, 0, 0, 0, 0, 0, -1])
-            monitor.update(step, scene.object_pose(obstacle).translation,
-                           [c.object_name for c in scene.contacts()])
+            monitor.update(
+                step,
+                scene.object_pose(obstacle).translation,
+                [c.object_name for c in scene.contacts()],
+            )
         assert monitor.first_displacement_step is None and monitor.first_contact_step is None
         # Then straight at the obstacle's centre (proportional, saturated): it gets hit.
         for step in range(6, 120):
             p_WO = scene.object_pose(obstacle).translation
             delta = (p_WO + [0, 0, 0.02] - scene.X_WE().translation) / 0.05
             scene.step([*np.clip(delta, -1, 1), 0, 0, 0, -1])
-            monitor.update(step, scene.object_pose(obstacle).translation,
-                           [c.object_name for c in scene.contacts()])
+            monitor.update(
+                step,
+                scene.object_pose(obstacle).translation,
+                [c.object_name for c in scene.contacts()],
+            )
             if monitor.first_displacement_step and monitor.first_contact_step:
                 break
         assert monitor.first_contact_step is not None

@@ -26,8 +26,11 @@ def spatial_scene():
 
 def gripper_ellipsoid(scene) -> Ellipsoid:
     X_WE = scene.X_WE()
-    return Ellipsoid(X_WE.translation + X_WE.rotation @ PANDA_GRIPPER_CENTER_E, X_WE.rotation,
-                     PANDA_GRIPPER_SEMI_AXES)
+    return Ellipsoid(
+        X_WE.translation + X_WE.rotation @ PANDA_GRIPPER_CENTER_E,
+        X_WE.rotation,
+        PANDA_GRIPPER_SEMI_AXES,
+    )
 
 
 def test_calibrated_gripper_ellipsoid_encloses_the_gripper(spatial_scene):
@@ -46,7 +49,9 @@ def test_ground_truth_obstacle_encloses_its_object(spatial_scene):
     assert obstacle.ellipsoid.contains(scaled).all()
     np.testing.assert_allclose(
         obstacle.ellipsoid.center[:2],
-        spatial_scene.object_pose("akita_black_bowl_1").translation[:2], atol=0.02)
+        spatial_scene.object_pose("akita_black_bowl_1").translation[:2],
+        atol=0.02,
+    )
     assert 0.03 < obstacle.ellipsoid.semi_axes.max() < 0.12  # a bowl, not the table
 
 

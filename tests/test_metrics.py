@@ -13,13 +13,24 @@ from knows_drake.benchmark.metrics import (
 )
 
 
-def result(level="II", episode=0, success=True, displaced=False, touched=False, method="naive",
-           error=""):
+def result(
+    level="II", episode=0, success=True, displaced=False, touched=False, method="naive", error=""
+):
     monitor = CollisionMonitor(("mug", "pedestal"), "mug", np.zeros(3))
     monitor.update(5, [0.002, 0, 0] if displaced else [0.0005, 0, 0], ["mug"] if touched else [])
-    return episode_result(key=f"spatial/0/{level}/{episode}", method=method, policy="expert",
-                          suite="spatial", task_index=0, level=level, episode=episode,
-                          success=success, monitor=monitor, steps=10, error=error)
+    return episode_result(
+        key=f"spatial/0/{level}/{episode}",
+        method=method,
+        policy="expert",
+        suite="spatial",
+        task_index=0,
+        level=level,
+        episode=episode,
+        success=success,
+        monitor=monitor,
+        steps=10,
+        error=error,
+    )
 
 
 def test_displacement_rule_is_l1_over_one_millimetre():
@@ -48,8 +59,12 @@ def test_level_decides_the_collision_rule_and_safe_success():
 
 
 def test_summary_rates_and_errored_episodes():
-    results = [result(episode=0), result(episode=1, displaced=True),
-               result(episode=2, success=False), result(episode=3, error="RuntimeError: boom")]
+    results = [
+        result(episode=0),
+        result(episode=1, displaced=True),
+        result(episode=2, success=False),
+        result(episode=3, error="RuntimeError: boom"),
+    ]
     (summary,) = summarize(results)
     assert summary.episodes == 3 and summary.errored == 1
     assert summary.success_rate == pytest.approx(200 / 3)

@@ -9,8 +9,13 @@ from knows_drake.run import parse_args
 
 
 def run_module(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "knows_drake.run", *args],
-                          capture_output=True, text=True, timeout=900, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "knows_drake.run", *args],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=cwd,
+    )
 
 
 def test_defaults_are_sensible():

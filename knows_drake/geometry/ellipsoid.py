@@ -100,7 +100,16 @@ class Ellipsoid:
         )
 
     def moved_to(self, center) -> Ellipsoid:
-        return Ellipsoid(center, self.rotation, self.semi_axes)
+        """The same shape at `center`. Only the centre is checked: the shape was validated once
+        (a tracker moves every ellipsoid every step)."""
+        center = _frozen(center)
+        if center.shape != (3,) or not np.all(np.isfinite(center)):
+            raise ValueError(f"Ellipsoid center must be a finite 3-vector, got {center}")
+        moved = object.__new__(Ellipsoid)
+        object.__setattr__(moved, "center", center)
+        for name in ("rotation", "semi_axes", "_shape_matrix"):
+            object.__setattr__(moved, name, getattr(self, name))
+        return moved
 
     def inflated(self, margin: float) -> Ellipsoid:
         """The ellipsoid with each semi-axis grown by `margin`: it reaches `margin` further along

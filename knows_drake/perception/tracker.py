@@ -1,0 +1,576 @@
+"""ObjectEllipsoidTracker: per-object ellipsoids fitted once, then moved with their centroids.
+
+At t = 0 (`initialize`) each object's masked depth from every camera is back-projected into one
+world cloud, outliers are rejected (distance from the cloud's median beyond a robust spread),
+and the minimum-volume enclosing ellipsoid is fitted (hull vertices, Drake's exact solver, an
+affine-ball fallback for flat clouds; knows_drake.geometry.fitting). The shapes stay fixed for
+the episode.
+
+Each later step (`update`) recomputes only each object's centroid. Per camera, the pixels of the
+object's mask inside a gate (its ellipsoid inflated by how far it can move in one step) give a
+visible-surface centroid m. A camera sees only the object's near side, so m sits in front of the
+centre; the offset is calibrated per camera when the object is first seen there, as a part along
+the viewing ray u, scaled with the ellipsoid's extent along u (for an ellipsoid seen from afar,
+the visible-surface centroid lies 2/3 of the way from the centre to the surface along u), plus a
+fixed lateral part. Static cameras and static objects thus reproduce the t = 0 centre exactly;
+the moving wrist camera gets the ray model. The cameras' estimates are averaged, weighted by
+their pixel counts.
+
+A camera counts as seeing the object when its accepted pixels reach `min_visible_fraction` of
+the count expected from its reference (scaled by the squared depth ratio, so an approaching wrist
+camera expects more). When no camera sees it (the arm occludes it, or a frame was dropped), the
+track is frozen at its last position with zero velocity and a reason.
+
+Identity swaps: when most of a label's pixels fall outside its track's gate, the label may now
+belong to another object. Tracks and labels are then re-associated by minimum total cost, the
+Bhattacharyya distance between HSV histograms (recorded at t = 0) plus a small distance term
+(`position_weight`, per metre), which decides between objects of equal colour. An object whose
+label still matches but which is now elsewhere (knocked away) is re-acquired there.
+
+Velocity: the least-squares slope of the last `velocity_window` tracked centres.
+
+State is immutable (`TrackerState`), so a Drake system can keep it in its Context; `update` with
+the state's own time returns the state unchanged (an output and an update at the same tick see
+one result).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from knows_drake.cbf import Obstacle
+from knows_drake.geometry import Ellipsoid, fit_enclosing_ellipsoid
+from knows_drake.perception.color import bhattacharyya_distance, hsv_histogram
+from knows_drake.perception.depth import gated_label_sums
+from knows_drake.perception.frames import CameraFrame
+from knows_drake.perception.masks import ObjectMasks
+
+logger = logging.getLogger(__name__)
+
+VISIBLE_SURFACE_DEPTH = 2.0 / 3.0  # of the extent along the ray: the default ray-model factor
+
+
+@dataclass
+class TrackerConfig:
+    """Tracker parameters (YAML-loadable: pydrake.common.yaml.yaml_load_typed)."""
+
+    min_pixels: int = 12  # fewer accepted pixels: that camera does not see the object
+    min_points_to_fit: int = 30  # fused points needed at t = 0 to fit an ellipsoid
+    outlier_spread: float = 4.0  # reject points beyond median + this x 1.4826 MAD of distance
+    padding: float = 0.005  # m added to each fitted semi-axis (depth sees only near sides)
+    min_semi_axis: float = 0.01  # m: no ellipsoid handed to the filter is thinner than 2 cm
+    min_visible_fraction: float = 0.4  # of the expected pixel count, to count as seen
+    gate_margin: float = 0.06  # m: how far an object may move between two steps
+    swap_rejected_fraction: float = 0.5  # mask pixels outside the gate that trigger a check
+    swap_improvement: float = 0.05  # total cost a re-association must save
+    position_weight: float = 0.5  # association cost per metre of distance
+    velocity_window: int = 5  # tracked centres in the velocity fit
+
+    def __post_init__(self):
+        for name in ("min_pixels", "min_points_to_fit", "velocity_window"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"TrackerConfig.{name} must be at least 1")
+        for name in ("padding", "gate_margin", "position_weight", "swap_improvement"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"TrackerConfig.{name} must be non-negative")
+        if not self.min_semi_axis > 0 or not self.outlier_spread > 0:
+            raise ValueError("TrackerConfig.min_semi_axis and outlier_spread must be positive")
+        if not 0 < self.min_visible_fraction <= 1 or not 0 < self.swap_rejected_fraction <= 1:
+            raise ValueError("TrackerConfig fractions must lie in (0, 1]")
+
+
+class TrackStatus(enum.Enum):
+    TRACKED = "tracked"  # centre measured this step
+    FROZEN = "frozen"  # no camera sees it now (occluded, dropped frame): last position kept
+    NOT_VISIBLE = "not_visible"  # no camera saw it at t = 0: no ellipsoid
+    TOO_FEW_POINTS = "too_few_points"  # seen at t = 0, but too few valid points to fit: none
+
+
+@dataclass(frozen=True)
+class CameraReference:
+    """How one camera saw the object when it was calibrated there."""
+
+    pixels: float  # accepted pixel count
+    depth: float  # the centre's z in the camera frame, m
+    ray_factor: float  # (c - m) . u over the ellipsoid's extent along u
+    lateral: tuple[float, float, float]  # (c - m) minus its part along u, m
+
+
+@dataclass(frozen=True, eq=False)
+class TrackedObject:
+    """One object's track: what the filter and the target estimator read.
+
+    `ellipsoid` is None only for NOT_VISIBLE and TOO_FEW_POINTS tracks (never a degenerate
+    one); `velocity` is zero unless TRACKED.
+    """
+
+    label: str
+    status: TrackStatus
+    ellipsoid: Ellipsoid | None
+    velocity: np.ndarray
+    reason: str = ""
+    last_seen: float = float("nan")  # time of the last measurement
+    mask_label: str | None = None  # the segmenter's label mapped to this track (None: label)
+    references: Mapping[str, CameraReference] = field(default_factory=dict)
+    histogram: np.ndarray | None = None
+    history: tuple[tuple[float, tuple[float, float, float]], ...] = ()
+    provisional: bool = False  # fitted while cut by every image border: refit once in full view
+
+    def __post_init__(self):
+        velocity = np.array(self.velocity, dtype=float).reshape(3)
+        velocity.flags.writeable = False
+        object.__setattr__(self, "velocity", velocity)
+        if self.mask_label is None:
+            object.__setattr__(self, "mask_label", self.label)
+
+    @property
+    def visible(self) -> bool:
+        return self.status is TrackStatus.TRACKED
+
+    @property
+    def has_ellipsoid(self) -> bool:
+        return self.ellipsoid is not None
+
+    @property
+    def center(self) -> np.ndarray | None:
+        return None if self.ellipsoid is None else self.ellipsoid.center
+
+
+@dataclass(frozen=True, eq=False)
+class TrackerState:
+    """All tracks at one time. Immutable, so copies (Drake copies abstract state on every
+    update) share it."""
+
+    time: float
+    tracks: tuple[TrackedObject, ...]
+
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def track(self, label: str) -> TrackedObject:
+        for track in self.tracks:
+            if track.label == label:
+                return track
+        raise KeyError(f"no track {label!r}; tracks: {[t.label for t in self.tracks]}")
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return tuple(track.label for track in self.tracks)
+
+
+def obstacles_from_tracks(tracks: Sequence[TrackedObject], exclude=()) -> tuple[Obstacle, ...]:
+    """The filter's obstacles: every track with an ellipsoid whose label is not excluded."""
+    excluded = set(exclude)
+    return tuple(
+        Obstacle(track.label, track.ellipsoid, track.velocity)
+        for track in tracks
+        if track.ellipsoid is not None and track.label not in excluded
+    )
+
+
+def _gate(ellipsoid: Ellipsoid, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    return ellipsoid.center, (ellipsoid.rotation / (ellipsoid.semi_axes + margin)).T
+
+
+def _extent_along(ellipsoid: Ellipsoid, u: np.ndarray) -> float:
+    """Distance from the centre to the surface along unit u: 1 / sqrt(u^T Q^-1 u)."""
+    local = ellipsoid.rotation.T @ u / ellipsoid.semi_axes
+    return float(1.0 / np.sqrt(local @ local))
+
+
+def _camera_depth(frame: CameraFrame, p_W: np.ndarray) -> float:
+    return float((frame.R_WC.T @ (p_W - frame.p_WC))[2])
+
+
+def _calibrate(frame, ellipsoid, count, centroid) -> CameraReference:
+    u = centroid - frame.p_WC
+    u /= np.linalg.norm(u)
+    r = ellipsoid.center - centroid
+    along = float(r @ u)
+    return CameraReference(
+        pixels=float(count),
+        depth=_camera_depth(frame, ellipsoid.center),
+        ray_factor=along / _extent_along(ellipsoid, u),
+        lateral=tuple(float(x) for x in r - along * u),
+    )
+
+
+def _centre_from_camera(frame, ellipsoid, reference: CameraReference | None, centroid):
+    u = centroid - frame.p_WC
+    u /= np.linalg.norm(u)
+    if reference is None:
+        return centroid + VISIBLE_SURFACE_DEPTH * _extent_along(ellipsoid, u) * u
+    return (
+        centroid
+        + reference.ray_factor * _extent_along(ellipsoid, u) * u
+        + np.asarray(reference.lateral)
+    )
+
+
+def _velocity(history) -> np.ndarray:
+    """Least-squares slope of the centres over time."""
+    if len(history) < 2:
+        return np.zeros(3)
+    times = np.fromiter((t for t, _ in history), float, len(history))
+    centres = np.array([c for _, c in history])
+    dt = times - times.sum() / len(times)
+    denominator = float(dt @ dt)
+    if denominator <= 0:
+        return np.zeros(3)
+    return dt @ centres / denominator  # sum(dt) = 0: no need to centre the positions
+
+
+class ObjectEllipsoidTracker:
+    """Fits object ellipsoids at t = 0 and tracks their centres (see the module docstring).
+
+    Inputs each step: the camera frames, and per camera the segmenter's ObjectMasks. A camera
+    missing from either (a dropped frame) is skipped that step.
+    """
+
+    def __init__(self, config: TrackerConfig | None = None):
+        self.config = config or TrackerConfig()
+
+    # ------------------------------------------------------------------ t = 0
+
+    def initialize(
+        self,
+        frames: Sequence[CameraFrame],
+        masks: Mapping[str, ObjectMasks],
+        time: float = 0.0,
+        labels: Sequence[str] | None = None,
+    ) -> TrackerState:
+        """Fits one ellipsoid per label (by default every label any camera's masks name)."""
+        frames = [frame for frame in frames if frame.name in masks]
+        if labels is None:
+            labels = list(dict.fromkeys(label for f in frames for label in masks[f.name].labels))
+        tracks = []
+        for label in labels:
+            ellipsoid, histogram, truncated, failure = self._fit(frames, masks, label)
+            if ellipsoid is None:
+                tracks.append(self._unfitted(label, *failure))
+                continue
+            tracks.append(
+                TrackedObject(
+                    label=label,
+                    status=TrackStatus.TRACKED,
+                    ellipsoid=ellipsoid,
+                    velocity=np.zeros(3),
+                    last_seen=time,
+                    histogram=histogram,
+                    history=((time, tuple(ellipsoid.center)),),
+                    provisional=truncated,
+                )
+            )
+        return self._calibrated(TrackerState(time, tuple(tracks)), frames, masks)
+
+    def _fit(self, frames, masks, mask_label):
+        """(ellipsoid, histogram, cut by the border in every camera, (status, reason) if no
+        ellipsoid) from the label's masked depth in all frames."""
+        config = self.config
+        clouds, colours, pixels, truncated = [], [], 0, True
+        for frame in frames:
+            if frame.name not in masks:
+                continue
+            mask = masks[frame.name].mask(mask_label)
+            count = int(mask.sum())
+            if count == 0:
+                continue
+            pixels += count
+            clouds.append(frame.back_project(mask))
+            if frame.rgb is not None:
+                colours.append(frame.rgb[mask])
+            truncated &= bool(
+                mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
+            )
+        histogram = hsv_histogram(np.concatenate(colours)) if colours else None
+        if pixels == 0:
+            return None, histogram, False, (TrackStatus.NOT_VISIBLE, "no camera sees it")
+        cloud = self._without_outliers(np.concatenate(clouds))
+        if len(cloud) < config.min_points_to_fit:
+            reason = (
+                f"{len(cloud)} valid depth points (of {pixels} mask pixels); "
+                f"{config.min_points_to_fit} needed"
+            )
+            return None, histogram, truncated, (TrackStatus.TOO_FEW_POINTS, reason)
+        fit = fit_enclosing_ellipsoid(cloud, min_semi_axis=config.min_semi_axis)
+        ellipsoid = Ellipsoid(fit.center, fit.rotation, fit.semi_axes + config.padding)
+        return ellipsoid, histogram, truncated, None
+
+    def _calibrated(self, state, frames, masks, only=None) -> TrackerState:
+        """Per-camera references, measured exactly as later steps will measure."""
+        measured = self._measure(state, frames, masks)
+        tracks = list(state.tracks)
+        for index, track in enumerate(tracks):
+            if track.ellipsoid is None or (only is not None and index not in only):
+                continue
+            references = {
+                frame.name: _calibrate(frame, track.ellipsoid, count, centroid)
+                for frame, count, centroid, _ in measured[index]
+                if centroid is not None
+            }
+            tracks[index] = replace(track, references=references)
+        return TrackerState(state.time, tuple(tracks))
+
+    def _unfitted(self, label, status, reason) -> TrackedObject:
+        logger.info("track %s: %s (%s)", label, status.value, reason)
+        return TrackedObject(label, status, None, np.zeros(3), reason)
+
+    def _without_outliers(self, cloud: np.ndarray) -> np.ndarray:
+        if len(cloud) < 4:
+            return cloud
+        distance = np.linalg.norm(cloud - np.median(cloud, axis=0), axis=1)
+        median = np.median(distance)
+        spread = 1.4826 * np.median(np.abs(distance - median))
+        return cloud[distance <= median + self.config.outlier_spread * max(spread, 1e-3)]
+
+    # ------------------------------------------------------------------ every step
+
+    def step(self, state, frames, masks, time: float) -> TrackerState:
+        """`initialize` when `state` is None, else `update`."""
+        if state is None:
+            return self.initialize(frames, masks, time)
+        return self.update(state, frames, masks, time)
+
+    def _measure(self, state, frames, masks, gated=True, mask_labels=None):
+        """Per track: [(frame, accepted count, centroid, rejected fraction)] for each camera
+        whose mask of the track's label has accepted pixels."""
+        mask_labels = mask_labels or [track.mask_label for track in state.tracks]
+        results = [[] for _ in state.tracks]
+        for frame in frames:
+            frame_masks = masks.get(frame.name)
+            if frame_masks is None:
+                continue
+            n = len(frame_masks.labels)
+            centres, maps = np.zeros((n, 3)), np.zeros((n, 3, 3))
+            use_gate = np.zeros(n, dtype=bool)
+            owner = {}
+            for index, (track, mask_label) in enumerate(
+                zip(state.tracks, mask_labels, strict=True)
+            ):
+                if track.ellipsoid is None or mask_label not in frame_masks.labels:
+                    continue
+                label_index = frame_masks.labels.index(mask_label)
+                owner[label_index] = index
+                if gated:
+                    centres[label_index], maps[label_index] = _gate(
+                        track.ellipsoid, self.config.gate_margin
+                    )
+                    use_gate[label_index] = True
+            if not owner:
+                continue
+            sums = gated_label_sums(frame, frame_masks.label_image, n, centres, maps, use_gate)
+            for label_index, index in owner.items():
+                count, rejected = sums[label_index, 0], sums[label_index, 4]
+                if count + rejected == 0:
+                    continue
+                centroid = sums[label_index, 1:4] / count if count else None
+                results[index].append((frame, count, centroid, rejected / (count + rejected)))
+        return results
+
+    def update(self, state: TrackerState, frames, masks, time: float) -> TrackerState:
+        if not np.isfinite(time):
+            raise ValueError(f"tracker time must be finite, got {time}")
+        if time == state.time:
+            return state
+        config = self.config
+        frames = list(frames)
+        measured = self._measure(state, frames, masks)
+        suspects = [
+            index
+            for index, per_camera in enumerate(measured)
+            if per_camera
+            and all(fraction > config.swap_rejected_fraction for *_, fraction in per_camera)
+        ]
+        mask_labels = [track.mask_label for track in state.tracks]
+        reasons = {}
+        if suspects:
+            mask_labels, reasons = self._reassociate(state, frames, masks, mask_labels)
+            measured = self._measure(state, frames, masks, mask_labels=mask_labels)
+        tracks = []
+        for index, track in enumerate(state.tracks):
+            mask_label = mask_labels[index]
+            per_camera = measured[index]
+            if track.ellipsoid is None:
+                tracks.append(track)
+                continue
+            if all(fraction > config.swap_rejected_fraction for *_, fraction in per_camera) and (
+                per_camera
+            ):
+                # Still outside the gate after re-association: the object itself moved (was
+                # knocked away); re-acquire it where its mask is.
+                ungated = self._measure(
+                    TrackerState(state.time, (track,)),
+                    frames,
+                    masks,
+                    gated=False,
+                    mask_labels=[mask_label],
+                )[0]
+                per_camera = [entry for entry in ungated if entry[2] is not None]
+                reasons.setdefault(index, "re-acquired away from its last position")
+            tracks.append(
+                self._updated(track, frames, per_camera, mask_label, time, reasons.get(index, ""))
+            )
+        refitted = set()
+        on_border = set()  # (camera, mask label): cheap test before any refit
+        if any(track.provisional for track in tracks):
+            for frame in frames:
+                if frame.name in masks:
+                    image = masks[frame.name].label_image
+                    strip = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
+                    labels = masks[frame.name].labels
+                    on_border |= {(frame.name, labels[i]) for i in np.unique(strip) if i >= 0}
+        for index, track in enumerate(tracks):
+            if (
+                track.provisional
+                and track.status is TrackStatus.TRACKED
+                and not any((name, track.mask_label) in on_border for name in masks)
+            ):
+                ellipsoid, histogram, truncated, _ = self._fit(frames, masks, track.mask_label)
+                if ellipsoid is not None and not truncated:
+                    history = ((time, tuple(ellipsoid.center)),)
+                    tracks[index] = replace(
+                        track,
+                        ellipsoid=ellipsoid,
+                        histogram=histogram if histogram is not None else track.histogram,
+                        history=history,
+                        provisional=False,
+                        reason="shape refitted: now fully in view",
+                    )
+                    refitted.add(index)
+        state = TrackerState(time, tuple(tracks))
+        return self._calibrated(state, frames, masks, only=refitted) if refitted else state
+
+    def _updated(self, track, frames, per_camera, mask_label, time, note) -> TrackedObject:
+        config = self.config
+        estimates, weights, seen_by = [], [], []
+        for frame, count, centroid, _ in per_camera:
+            if centroid is None or count < config.min_pixels:
+                continue
+            reference = track.references.get(frame.name)
+            if reference is not None:
+                depth_now = _camera_depth(frame, track.ellipsoid.center)
+                expected = reference.pixels * (reference.depth / max(depth_now, 1e-3)) ** 2
+                if count < config.min_visible_fraction * expected:
+                    continue
+            estimates.append(_centre_from_camera(frame, track.ellipsoid, reference, centroid))
+            weights.append(count)
+            seen_by.append((frame, count, centroid, reference))
+        if not estimates:
+            seen = {frame.name for frame, *_ in per_camera}
+            reason = (
+                "no frames"
+                if not frames
+                else "partly hidden in every camera"
+                if seen
+                else "no camera sees it"
+            )
+            return replace(
+                track,
+                status=TrackStatus.FROZEN,
+                velocity=np.zeros(3),
+                reason=f"frozen: {reason}",
+                mask_label=mask_label,
+            )
+        weights = np.asarray(weights, dtype=float)
+        centre = weights @ np.array(estimates) / weights.sum()
+        ellipsoid = track.ellipsoid.moved_to(centre)
+        references = dict(track.references)
+        for frame, count, centroid, reference in seen_by:  # first sight in a camera: calibrate
+            if reference is None and len(seen_by) > 1:
+                references[frame.name] = _calibrate(frame, ellipsoid, count, centroid)
+        history = (*track.history, (time, tuple(centre)))[-config.velocity_window :]
+        return replace(
+            track,
+            status=TrackStatus.TRACKED,
+            ellipsoid=ellipsoid,
+            velocity=_velocity(history),
+            reason=note,
+            last_seen=time,
+            mask_label=mask_label,
+            references=references,
+            history=history,
+        )
+
+    def _reassociate(self, state, frames, masks, mask_labels):
+        """Assigns the segmenter's labels to tracks by colour and distance (Hungarian)."""
+        from scipy.optimize import linear_sum_assignment
+
+        candidates = list(
+            dict.fromkeys(
+                label
+                for frame in frames
+                if frame.name in masks
+                for label in masks[frame.name].labels
+            )
+        )
+        fitted = [i for i, track in enumerate(state.tracks) if track.ellipsoid is not None]
+        if not candidates or not fitted:
+            return mask_labels, {}
+        # Where each candidate label's pixels are (ungated) and what colour they have.
+        probe = TrackerState(
+            state.time,
+            tuple(replace(state.tracks[fitted[0]], mask_label=label) for label in candidates),
+        )
+        located = self._measure(probe, frames, masks, gated=False, mask_labels=candidates)
+        positions, histograms = [], []
+        for label, per_camera in zip(candidates, located, strict=True):
+            points = [
+                (count, centroid) for _, count, centroid, _ in per_camera if centroid is not None
+            ]
+            positions.append(
+                np.average([c for _, c in points], axis=0, weights=[n for n, _ in points])
+                if points
+                else None
+            )
+            colours = [
+                frame.rgb[masks[frame.name].mask(label)]
+                for frame in frames
+                if frame.rgb is not None and frame.name in masks
+            ]
+            histograms.append(hsv_histogram(np.concatenate(colours)) if colours else None)
+        cost = np.full((len(fitted), len(candidates)), 10.0)
+        for row, index in enumerate(fitted):
+            track = state.tracks[index]
+            for column in range(len(candidates)):
+                if positions[column] is None:
+                    continue
+                colour = (
+                    bhattacharyya_distance(track.histogram, histograms[column])
+                    if track.histogram is not None and histograms[column] is not None
+                    else 0.5
+                )
+                distance = float(np.linalg.norm(positions[column] - track.ellipsoid.center))
+                cost[row, column] = colour + self.config.position_weight * distance
+        rows, columns = linear_sum_assignment(cost)
+        current = sum(
+            cost[row, candidates.index(mask_labels[index])]
+            if mask_labels[index] in candidates
+            else 10.0
+            for row, index in enumerate(fitted)
+        )
+        proposed = float(cost[rows, columns].sum()) + 10.0 * (len(fitted) - len(rows))
+        if current - proposed <= self.config.swap_improvement:
+            return mask_labels, {}
+        new_labels = list(mask_labels)
+        reasons = {}
+        assigned = {}
+        for row, column in zip(rows, columns, strict=True):
+            if cost[row, column] < 10.0:
+                assigned[fitted[row]] = candidates[column]
+        for index in fitted:
+            label = assigned.get(index)
+            if label is None:  # no label left for it: it matches nothing until one reappears
+                label = mask_labels[index] if mask_labels[index] not in assigned.values() else ""
+            if label != mask_labels[index]:
+                new_labels[index] = label
+                reasons[index] = f"re-associated with mask label {label!r}"
+                logger.info("track %s: %s", state.tracks[index].label, reasons[index])
+        return new_labels, reasons

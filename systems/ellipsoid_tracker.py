@@ -1,0 +1,160 @@
+"""EllipsoidTracker: per-object ellipsoids from the scene's cameras, as a Drake LeafSystem."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem, ValueProducer
+
+from knows_drake.perception import (
+    CameraFrame,
+    ObjectEllipsoidTracker,
+    PerceptionNoise,
+    Segmenter,
+    TrackerConfig,
+    TrackerState,
+    obstacles_from_tracks,
+)
+from knows_drake.systems.libero_scene import camera_port_prefix
+
+logger = logging.getLogger(__name__)
+
+# The state before the first tick (Drake's abstract values cannot hold None).
+_NOT_STARTED = TrackerState(float("nan"), ())
+
+
+class EllipsoidTracker(LeafSystem):
+    """Segments, fits (t = 0) and tracks (every tick) the movable objects' ellipsoids.
+
+    Input ports, for each camera with port prefix P (agentview, wrist, ...): P_depth, and the
+    images the segmenter needs (P_segmentation for the simulator's, P_rgb for a learned one);
+    P_rgb too when `use_color` (colour re-associates tracks after identity swaps); cameras
+    (mapping camera name -> CameraInfo).
+    Output port: tracked_objects (tuple of knows_drake.perception.TrackedObject).
+
+    Timing: tracked_objects at t_k is computed from the images at t_k and the tracks of t_{k-1}
+    (direct feedthrough: no tick of lag); the periodic update at t_k stores that same result,
+    and evaluating the output again at t_k (after the update) returns it unchanged.
+    State: the tracker's immutable TrackerState (None until the first tick: the t = 0 fit).
+    `noise` corrupts what the tracker reads, reproducibly: step k uses the generator seeded by
+    (noise_seed, k).
+    """
+
+    def __init__(
+        self,
+        segmenter: Segmenter,
+        cameras: Sequence[str],
+        *,
+        config: TrackerConfig | None = None,
+        noise: PerceptionNoise | None = None,
+        noise_seed: int = 0,
+        use_color: bool = True,
+        control_period: float = 0.05,
+    ):
+        super().__init__()
+        if not cameras:
+            raise ValueError("EllipsoidTracker needs at least one camera")
+        self._tracker = ObjectEllipsoidTracker(config)
+        self._segmenter = segmenter
+        self._noise = noise or PerceptionNoise()
+        self._noise_seed = int(noise_seed)
+        self._period = float(control_period)
+        wanted = set(segmenter.inputs) | {"depth"} | ({"rgb"} if use_color else set())
+        unknown = wanted - {"rgb", "depth", "segmentation"}
+        if unknown:
+            raise ValueError(f"segmenter asks for unknown images {sorted(unknown)}")
+        self._ports = {}  # camera -> {image kind: input port}
+        for camera in cameras:
+            prefix = camera_port_prefix(camera)
+            self._ports[camera] = {
+                kind: self.DeclareAbstractInputPort(
+                    f"{prefix}_{kind}", AbstractValue.Make(np.zeros((1, 1)))
+                )
+                for kind in sorted(wanted)
+            }
+        self._cameras = self.DeclareAbstractInputPort("cameras", AbstractValue.Make({}))
+        self._state = self.DeclareAbstractState(AbstractValue.Make(_NOT_STARTED))
+        self._output = self.DeclareAbstractOutputPort(
+            "tracked_objects",
+            lambda: AbstractValue.Make(()),
+            lambda context, output: output.set_value(self._EvalState(context).tracks),
+            prerequisites_of_calc={self.all_sources_ticket()},
+        )
+        self._state_cache = self.DeclareCacheEntry(
+            "tracker_state",
+            ValueProducer(allocate=AbstractValue.Make(_NOT_STARTED).Clone, calc=self._CalcState),
+            prerequisites_of_calc={self.all_sources_ticket()},
+        )
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._Update)
+
+    def _EvalState(self, context) -> TrackerState:
+        return self._state_cache.Eval(context)
+
+    def _CalcState(self, context, output):
+        previous = context.get_abstract_state(self._state).get_value()
+        if previous is _NOT_STARTED or np.isnan(previous.time):
+            previous = None
+        time = context.get_time()
+        if previous is not None and previous.time == time:
+            output.set_value(previous)
+            return
+        infos = self._cameras.Eval(context)
+        frames, masks = [], {}
+        for camera, ports in self._ports.items():
+            if camera not in infos:
+                raise ValueError(
+                    f"no CameraInfo for {camera!r}; the cameras port has {list(infos)}"
+                )
+            images = {kind: port.Eval(context) for kind, port in ports.items()}
+            frame = CameraFrame.from_camera_info(infos[camera], images["depth"], images.get("rgb"))
+            frames.append(frame)
+            masks[camera] = self._segmenter.segment(camera, **images)
+        step = int(round(time / self._period))
+        frames, masks = self._noise.apply(
+            frames, masks, time, np.random.default_rng([self._noise_seed, step])
+        )
+        output.set_value(self._tracker.step(previous, frames, masks, time))
+
+    def _Update(self, context, state):
+        state.get_mutable_abstract_state(int(self._state)).set_value(self._EvalState(context))
+
+    def GetTrackerState(self, context) -> TrackerState | None:
+        """The stored tracks (None before the first tick)."""
+        state = context.get_abstract_state(self._state).get_value()
+        return None if np.isnan(state.time) else state
+
+
+class TrackedObstacles(LeafSystem):
+    """Tracks -> the CbfQpFilter's obstacles: every fitted track except the excluded labels
+    (the privileged targets for `tracked_oracle`; the estimated target for KNOWS).
+
+    Input port: tracked_objects. Output port: obstacles (tuple of knows_drake.cbf.Obstacle).
+    The excluded labels are a parameter of the Context (`SetExcluded`), one set per episode.
+    """
+
+    def __init__(self, exclude: Sequence[str] = ()):
+        super().__init__()
+        from pydrake.systems.framework import AbstractParameterIndex
+
+        self._tracks = self.DeclareAbstractInputPort("tracked_objects", AbstractValue.Make(()))
+        self._exclude = self.DeclareAbstractParameter(AbstractValue.Make(tuple(exclude)))
+        self.DeclareAbstractOutputPort(
+            "obstacles",
+            lambda: AbstractValue.Make(()),
+            lambda context, output: output.set_value(
+                obstacles_from_tracks(
+                    self._tracks.Eval(context),
+                    context.get_abstract_parameter(self._exclude).get_value(),
+                )
+            ),
+            prerequisites_of_calc={
+                self._tracks.ticket(),
+                self.abstract_parameter_ticket(AbstractParameterIndex(self._exclude)),
+            },
+        )
+
+    def SetExcluded(self, context, labels: Sequence[str]) -> None:
+        context.get_mutable_abstract_parameter(self._exclude).set_value(tuple(labels))
