@@ -196,7 +196,8 @@ class EpisodeRunner:
     def run(self, scenario, *, on_step=None) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
 
-        `on_step(step, scene)`, if given, is called after every control step (e.g. for video).
+        `on_step(step, scene, context)`, if given, is called after every control step (e.g. for
+        video, or to read a subsystem through `context`).
         Any exception inside the episode ends it as errored, with the reason; the caller's sweep
         goes on.
         """
@@ -255,7 +256,7 @@ class EpisodeRunner:
                     (contact.object_name for contact in scene.contacts()),
                 )
                 if on_step is not None:
-                    on_step(step, scene)
+                    on_step(step, scene, context)
                 if scene.success():
                     success = True
                     break

@@ -148,8 +148,8 @@ def scenarios_for(options: RunOptions):
     )
 
 
-# Per process: one scene per scene key and one runner per (method, scene key); a LIBERO scene
-# takes seconds to build.
+# Per process: one scene per (scene key, image size) and one runner per (method, policy, solver,
+# image size, scene key); a LIBERO scene takes seconds to build.
 _SCENES: dict = {}
 _RUNNERS: dict = {}
 
@@ -185,11 +185,12 @@ def _runner(method: str, scenario, options: RunOptions):
         libero_filter_config,
     )
 
-    key = (method, scenario.scene_key)
+    key = (method, options.policy, options.solver, options.image_size, scenario.scene_key)
     if key not in _RUNNERS:
-        if scenario.scene_key not in _SCENES:
-            _SCENES[scenario.scene_key] = make_scene(scenario, image_size=options.image_size)
-        scene = _SCENES[scenario.scene_key]
+        scene_key = (scenario.scene_key, options.image_size)
+        if scene_key not in _SCENES:
+            _SCENES[scene_key] = make_scene(scenario, image_size=options.image_size)
+        scene = _SCENES[scene_key]
         policy = make_policy_system(options.policy, scenario, scene)
         kwargs = {}
         if method != "no_cbf":

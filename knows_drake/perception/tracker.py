@@ -419,22 +419,28 @@ class ObjectEllipsoidTracker:
                 self._updated(track, frames, per_camera, mask_label, time, reasons.get(index, ""))
             )
         refitted = set()
-        on_border = set()  # (camera, mask label): cheap test before any refit
+        in_full_view = set()  # mask labels some camera sees whole (off every border)
         if any(track.provisional for track in tracks):
             for frame in frames:
                 if frame.name in masks:
-                    image = masks[frame.name].label_image
+                    frame_masks = masks[frame.name]
+                    image = frame_masks.label_image
                     strip = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
-                    labels = masks[frame.name].labels
-                    on_border |= {(frame.name, labels[i]) for i in np.unique(strip) if i >= 0}
+                    counts = np.bincount(image.ravel() + 1, minlength=len(frame_masks.labels) + 1)
+                    cut = set(np.unique(strip).tolist())
+                    in_full_view |= {
+                        label
+                        for i, label in enumerate(frame_masks.labels)
+                        if i not in cut and counts[i + 1] >= config.min_points_to_fit
+                    }
         for index, track in enumerate(tracks):
             if (
                 track.provisional
                 and track.status is TrackStatus.TRACKED
-                and not any((name, track.mask_label) in on_border for name in masks)
+                and track.mask_label in in_full_view
             ):
-                ellipsoid, histogram, truncated, _ = self._fit(frames, masks, track.mask_label)
-                if ellipsoid is not None and not truncated:
+                ellipsoid, histogram, _, _ = self._fit(frames, masks, track.mask_label)
+                if ellipsoid is not None:
                     history = ((time, tuple(ellipsoid.center)),)
                     tracks[index] = replace(
                         track,
