@@ -313,6 +313,30 @@ def place_obstacle(
     )
 
 
+def push_clear(
+    lo: np.ndarray, hi: np.ndarray, centre: np.ndarray, radius: float, clearance: float
+) -> np.ndarray:
+    """The smallest xy offset, straight away from the box [lo, hi]'s centre, that moves the
+    disc (centre, radius) at least ``clearance`` clear of the box; zero if it already is."""
+    lo, hi, centre = (np.asarray(x, dtype=float) for x in (lo, hi, centre))
+
+    def gap(c):
+        return float(np.linalg.norm(c - np.clip(c, lo, hi))) - radius
+
+    if gap(centre) >= clearance and not np.all((centre >= lo) & (centre <= hi)):
+        return np.zeros(2)
+    away = centre - (lo + hi) / 2
+    away = away / np.linalg.norm(away) if np.linalg.norm(away) > 1e-9 else np.array([1.0, 0.0])
+    low, high = 0.0, float(np.linalg.norm(hi - lo)) + radius + clearance  # high always clears
+    for _ in range(30):  # bisection to well under a millimetre
+        middle = (low + high) / 2
+        if gap(centre + middle * away) >= clearance:
+            high = middle
+        else:
+            low = middle
+    return high * away
+
+
 # --------------------------------------------------------------------------------------------
 # Level III: a straight-line motion across the gripper's way to the target
 
@@ -370,6 +394,10 @@ _SWEEP_SAMPLES = 33  # boxes checked along each candidate's sweep (about 1 cm ap
 _APPROACH_SCALES = (1.0, 0.5, 0.25)
 _MIN_TRAVEL_M = 0.05  # shorter motions are not tried: the obstacle must visibly move
 _BATCHES = 4  # batches of `candidates` draws tried before settling for the best gap
+# The open gripper starts with its fingertips about 0.254 m above the workspace surface (tabletop
+# scenes, after the settling steps): an obstacle taller than this must not start under it.
+_GRIPPER_START_HEIGHT_M = 0.25
+_GRIPPER_START_RADIUS_M = 0.06  # the fingers' reach about the grip point, xy
 
 
 def level_three_motion(
@@ -410,6 +438,9 @@ def level_three_motion(
     lower, upper = (np.array([f[i] for f in footprints]) for i in (0, 1))
     z = scene.surface_z + shape.bottom_below_origin(obstacle_rotation(obstacle_type, 0.0))
     z += rule.lift_m  # driven just clear of the surface it stands on
+    tall = shape.height(obstacle_rotation(obstacle_type, 0.0)) + rule.lift_m
+    gripper = np.array([[*scene.gripper_start_xy, _GRIPPER_START_RADIUS_M]])
+    unbounded = (-np.inf, -np.inf, np.inf, np.inf)
     target = np.asarray(target_xy, dtype=float)
     towards_gripper = np.asarray(scene.gripper_start_xy, dtype=float) - target
     length = float(np.linalg.norm(towards_gripper))
@@ -456,6 +487,18 @@ def level_three_motion(
                         along, starts[promising], ends[chosen][promising], turn[promising]
                     )
                     gaps[promising] = full
+                if tall > _GRIPPER_START_HEIGHT_M:  # it rests at its start while the arm waits
+                    at_start = starts[:, None, :]
+                    gaps = np.minimum(
+                        gaps,
+                        _sweep_gaps(
+                            at_start + lower[turn][:, None, :],
+                            at_start + upper[turn][:, None, :],
+                            gripper,
+                            np.zeros((0, 4)),
+                            unbounded,
+                        ),
+                    )
                 clear = gaps >= rule.clearance_m
                 pick = int(np.argmax(clear)) if clear.any() else int(np.argmax(gaps))
                 if best is None or clear[pick] or gaps[pick] > best[0]:

@@ -46,6 +46,7 @@ from knows_drake.benchmark.layouts import (
     level_three_motion,
     obstacle_rotation,
     place_obstacle,
+    push_clear,
 )
 from knows_drake.benchmark.obstacles import (
     collision_shape,
@@ -459,6 +460,20 @@ def episode_scenarios(
             obstacle_position = None
         model = obstacle_model(placement.obstacle_type)
         rotation = placement.rotation
+        pushed = {}
+        if obstacle_position is None:  # levels I and II: nothing may start inside the obstacle
+            pushed = _clear_footprint(
+                spec,
+                placement,
+                model,
+                pedestal,
+                row,
+                standard_blocks,
+                categories,
+                target,
+                [name for name in present if name not in removed],
+                shifted,
+            )
         poses = dict(parked)
         # Distractors the original leaves out: parked after our objects, as high above the
         # floor as the standard state has them above the workspace surface (they drop there).
@@ -466,7 +481,8 @@ def episode_scenarios(
             position, quaternion = np.split(row[standard_blocks.qpos(name)], [3])
             height = position[2] - scene_spec.surface_z
             poses[name] = (np.array([*parking_position(slot), height]), quaternion)
-        for name, offset in shifted.items():  # moved aside, as the original moves them
+        for name in {*shifted, *pushed}:  # moved aside, as the original moves them
+            offset = np.add(shifted.get(name, (0.0, 0.0)), pushed.get(name, (0.0, 0.0)))
             position, quaternion = np.split(row[standard_blocks.qpos(name)], [3])
             poses[name] = (position + (*offset, 0.0), quaternion)
         support_z = scene_spec.surface_z if placement.support_z is None else placement.support_z
@@ -505,7 +521,7 @@ def episode_scenarios(
                 obstacle_yaw_rad=placement.yaw_rad,
                 libero_suite=task.libero_suite,
                 removed_objects=removed,
-                shifted_objects=tuple(shifted),
+                shifted_objects=tuple(dict.fromkeys([*shifted, *pushed])),
             )
         )
     return tuple(scenarios)
@@ -557,6 +573,32 @@ def _check_scene_layout(scene: LiberoScene, scenario: EpisodeScenario) -> None:
             raise RuntimeError(
                 f"scene joint layout differs from the assembled state: {name} at qpos {address}"
             )
+
+
+def _clear_footprint(
+    spec, placement, model, pedestal, row, blocks, categories, target, distractors, shifted
+) -> dict[str, tuple[float, float]]:
+    """Keeps distractors from starting inside the obstacle (or its pedestal): every distractor
+    whose disc (``object_radii``) overlaps the footprint is pushed straight away from it until
+    ``clearance_m`` clear, as the original moves distractors aside to make room. The target
+    stays put (the placements keep clear of it; see layouts.yaml). Returns the distractors'
+    pushes (name -> xy offset).
+    """
+    clearance = spec.motion.clearance_m
+    corners = collision_shape(model).posed(placement.rotation)[:, :2]
+    lo, hi = corners.min(axis=0) + placement.xy, corners.max(axis=0) + placement.xy
+    if placement.on_pedestal and pedestal is not None:
+        half = np.asarray(pedestal.half_extents[:2])
+        lo, hi = np.minimum(lo, placement.xy - half), np.maximum(hi, placement.xy + half)
+    pushed = {}
+    for name in distractors:
+        if name == target:
+            continue
+        centre = _standard_xy(row, blocks, name) + shifted.get(name, (0.0, 0.0))
+        push = push_clear(lo, hi, centre, spec.object_radii[categories[name]], clearance)
+        if push.any():
+            pushed[name] = tuple(push)
+    return pushed
 
 
 def reset_scene(scene: LiberoScene, scenario: EpisodeScenario) -> None:

@@ -169,7 +169,9 @@ tasks:
       place:
         wine_bottle: {anchor: table, xy: [-0.085, -0.205], yaw_deg: 90, support_z: 1.128}
         red_coffee_mug: {anchor: table, xy: [-0.065, -0.165], yaw_deg: 90, support_z: 1.128}
-        yellow_book: {anchor: table, xy: [-0.05, -0.18], yaw_deg: 0, support_z: 1.128}
+        # nudged 1.1 cm away from the bowl (it overlapped the bowl in episodes 20 and 35)
+        yellow_book: {anchor: table, xy: [-0.056, -0.171], yaw_deg: 0, support_z: 1.128}
+      overrides: {44: [-0.05, -0.18]}  # the nudge would take it 5.1 cm off the original's
     II:
       types: [moka_pot, milk, wine_bottle, red_coffee_mug, yellow_book]
       on_pedestal: true
@@ -188,7 +190,10 @@ tasks:
       shift: {butter_1: [0.0, -0.03]}
       remove: [bbq_sauce_1]
       place:
-        wine_bottle: {anchor: target, xy: [-0.19, 0.0], yaw_deg: 90}
+        # The original moves the target and obstacle together by (0.05, -0.05); we keep the
+        # target, so the original's offset (-0.19, 0) would put the bottle into the robot's
+        # base: rotated about the target instead (distance 0.18 m, the original's x).
+        wine_bottle: {anchor: target, xy: [-0.14, -0.12], yaw_deg: 90}
     II:
       types: [moka_pot, wine_bottle, red_coffee_mug, yellow_book]
       off_cycle: {48: wine_bottle, 49: red_coffee_mug}
