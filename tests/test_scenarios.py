@@ -18,7 +18,7 @@ import pytest
 from knows_drake.benchmark import obstacles
 from knows_drake.benchmark.bddl import PARKING_REGION_PREFIX, write_benchmark_bddl
 from knows_drake.benchmark.init_states import load_init_states
-from knows_drake.benchmark.layouts import layout_spec, obstacle_rotation
+from knows_drake.benchmark.layouts import layout_spec, obstacle_rotation, push_clear
 from knows_drake.benchmark.safelibero_original import (
     WORKSPACE_HALF_WIDTH_M,
     SafeLiberoTree,
@@ -32,6 +32,7 @@ from knows_drake.benchmark.scenarios import (
     ObstacleMotion,
     default_safelibero_root,
     episode_scenarios,
+    initial_overlaps,
     make_scene,
     original_episode_scenarios,
     reset_scene,
@@ -473,3 +474,32 @@ def test_moving_obstacle_follows_its_line_and_cannot_be_pushed(spatial_scene):
     (static,) = episode_scenarios("spatial", 0, "II", [0])
     reset_scene(scene, static)
     assert scene.kinematic_object_names == ()
+
+
+@pytest.mark.parametrize(
+    "cell, episodes",
+    [
+        (("object", 0, "I"), range(10)),
+        (("spatial", 3, "I"), [20, 35, 44]),
+        (("spatial", 0, "III"), [36]),
+    ],
+)
+def test_no_obstacle_starts_inside_anything(cell, episodes):
+    """Episodes whose first layouts did (found by benchmarks/layout_overlaps.py, which checks
+    all 2400): the obstacle and its pedestal start clear of the robot and of every object."""
+    scenarios = episode_scenarios(*cell, episodes)
+    scene = make_scene(scenarios[0])
+    try:
+        overlapping = {s.episode: initial_overlaps(scene, s) for s in scenarios}
+    finally:
+        scene.close()
+    assert {e: o for e, o in overlapping.items() if o} == {}
+
+
+def test_push_clear_moves_a_disc_just_clear_of_a_box():
+    lo, hi = np.array([0.0, 0.0]), np.array([0.1, 0.1])
+    np.testing.assert_array_equal(push_clear(lo, hi, [0.3, 0.05], 0.05, 0.01), [0.0, 0.0])
+    push = push_clear(lo, hi, [0.12, 0.05], 0.05, 0.01)  # 2 cm from the box, needs 6
+    np.testing.assert_allclose(push, [0.04, 0.0], atol=1e-6)
+    inside = push_clear(lo, hi, [0.05, 0.05], 0.02, 0.01)  # centre inside: pushed out
+    assert np.linalg.norm(inside) > 0.05

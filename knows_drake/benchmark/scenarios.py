@@ -601,6 +601,34 @@ def _clear_footprint(
     return pushed
 
 
+def initial_overlaps(
+    scene: LiberoScene, scenario: EpisodeScenario, *, tolerance: float = 1e-3
+) -> list[tuple[str, str, float]]:
+    """(obstacle or pedestal, other body, depth in m) for every contact deeper than
+    `tolerance` at the scenario's initial state, before any settling step: a layout must not
+    start its obstacle inside something (it would be thrown out while settling)."""
+    import mujoco
+
+    scene.reset(scenario.init_state, seed=ENV_SEED, settle_steps=0)
+    model, data = scene.model, scene.data
+    mujoco.mj_forward(model, data)
+    watched = {name for name in (scenario.active_obstacle, scenario.pedestal) if name}
+
+    def root_name(geom: int) -> str:
+        body = int(model.geom_bodyid[geom])
+        while model.body_parentid[body] != 0:
+            body = int(model.body_parentid[body])
+        return model.body(body).name.removesuffix("_main")
+
+    overlaps = {}
+    for contact in data.contact[: data.ncon]:
+        a, b = root_name(contact.geom1), root_name(contact.geom2)
+        if contact.dist < -tolerance and (a in watched or b in watched):
+            key = (a, b) if a in watched else (b, a)
+            overlaps[key] = max(overlaps.get(key, 0.0), -float(contact.dist))
+    return [(a, b, depth) for (a, b), depth in sorted(overlaps.items())]
+
+
 def reset_scene(scene: LiberoScene, scenario: EpisodeScenario) -> None:
     """Start the episode: env.seed(7), the initial state, 20 settling steps (open gripper).
 

@@ -319,7 +319,8 @@ tasks:
         moka_pot: {anchor: table, xy: [-0.23, 0.225], yaw_deg: 0, support_z: 0.925}
         white_storage_box: {anchor: table, xy: [-0.205, 0.275], yaw_deg: 0, support_z: 0.925}
         milk: {anchor: table, xy: [-0.22, 0.185], yaw_deg: 0, support_z: 0.925}
-        red_coffee_mug: {anchor: table, xy: [-0.2, 0.165], yaw_deg: 90, support_z: 0.925}
+        # 5 mm above the stove's top: at 0.925 it started 3.5 mm inside a burner
+        red_coffee_mug: {anchor: table, xy: [-0.2, 0.165], yaw_deg: 90, support_z: 0.93}
   goal/3:
     pedestal: null
     I:
@@ -340,7 +341,7 @@ tasks:
       remove: [wine_bottle_1]
       place:
         moka_pot: {anchor: target, xy: [-0.14, -0.15], yaw_deg: 90}  # turned from 180: wine rack
-        wine_bottle: {anchor: target, xy: [-0.17, -0.175], yaw_deg: 90}
+        wine_bottle: {anchor: target, xy: [-0.17, -0.195], yaw_deg: 90}  # nudged 2 cm: gripper
         milk: {anchor: target, xy: [0.263, -0.045], yaw_deg: 0}  # +120 deg about it: wine rack, gripper
   long/0:
     pedestal: box_small_base

@@ -1,0 +1,143 @@
+"""A sweep over SafeLIBERO cells (suite, task, level) x methods in one process pool.
+
+`python -m knows_drake.run` runs one cell; this runs many, sharing the workers (a 16-core host
+runs a whole table in minutes). Episodes go in chunks of one (cell, method) to a worker, which
+keeps its scenes, so scenes are built once per worker and cell. Results are appended to one
+JSON-lines file as chunks finish; a re-run skips the episodes already there. The table printed
+at the end (and by --table-only) is markdown: SR / CR / SSR per cell and method, with the two
+collision rules apart.
+
+    python benchmarks/safelibero_sweep.py --cells spatial:0:I,spatial:0:II,spatial:0:III \\
+        --methods no_cbf,naive,tracked_oracle --episodes 20 --workers 16 --results sweep.jsonl
+    python benchmarks/safelibero_sweep.py --policy idle --cells all:I,all:II --methods no_cbf \\
+        --episodes 10 --results idle.jsonl        # the displacement rule's false positives
+    python benchmarks/safelibero_sweep.py --table-only --results sweep.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing
+import os
+import sys
+import time
+from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+SUITES = ("spatial", "object", "goal", "long")
+
+
+def parse_cells(text: str) -> list[tuple[str, int, str]]:
+    """'spatial:0:II,all:I' -> [(suite, task, level)]; 'all' stands for the 16 tasks."""
+    cells = []
+    for item in filter(None, text.split(",")):
+        parts = item.split(":")
+        if parts[0] == "all" and len(parts) == 2:
+            cells += [(suite, task, parts[1]) for suite in SUITES for task in range(4)]
+        elif len(parts) == 3:
+            cells.append((parts[0], int(parts[1]), parts[2]))
+        else:
+            raise SystemExit(f"--cells: {item!r} is neither suite:task:level nor all:level")
+    return cells
+
+
+def run_chunk(options, method: str, episodes: tuple[int, ...]) -> list[str]:
+    from knows_drake import run as knows_run
+
+    options = dataclasses.replace(options, episodes=episodes, methods=(method,))
+    return [
+        knows_run.run_one(method, scenario, options).to_json()
+        for scenario in knows_run.scenarios_for(options)
+    ]
+
+
+def table(rows: list[dict]) -> str:
+    groups = defaultdict(list)
+    for row in rows:
+        groups[
+            (row["suite"], row["task_index"], row["level"], row["method"], row["policy"])
+        ].append(row)
+    lines = [
+        "| task | level | method | policy | episodes | SR | CR | SSR | CR displacement | "
+        "CR contact | errored |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (suite, task, level, method, policy), group in sorted(groups.items()):
+        ran = [r for r in group if not r["error"]]
+
+        def rate(key, ran=ran):
+            return f"{100.0 * sum(bool(r[key]) for r in ran) / len(ran):.0f}" if ran else "-"
+
+        lines.append(
+            f"| {suite}/{task} | {level} | {method} | {policy} | {len(ran)} | {rate('success')} | "
+            f"{rate('collision')} | {rate('safe_success')} | {rate('collision_displacement')} | "
+            f"{rate('collision_contact')} | {len(group) - len(ran)} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--cells", default="spatial:0:I,spatial:0:II,spatial:0:III")
+    parser.add_argument("--methods", default="no_cbf,naive")
+    parser.add_argument("--policy", default="expert")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes 0..N-1 per cell")
+    parser.add_argument("--chunk", type=int, default=5, help="episodes per worker job")
+    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
+    parser.add_argument("--results", type=Path, default=Path("results/sweep.jsonl"))
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--table-only", action="store_true")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from knows_drake.run import RunOptions
+
+    rows = []
+    if args.results.exists():
+        rows = [json.loads(line) for line in args.results.read_text().splitlines() if line]
+    if not args.table_only:
+        done = {(r["method"], r["policy"], r["key"]) for r in rows}
+        jobs = []
+        for suite, task, level in parse_cells(args.cells):
+            options = RunOptions(
+                suite=suite, task=task, level=level, policy=args.policy, image_size=args.image_size
+            )
+            for method in args.methods.split(","):
+                todo = [
+                    e
+                    for e in range(args.episodes)
+                    if (method, args.policy, f"{suite}/{task}/{level}/{e}") not in done
+                ]
+                for start in range(0, len(todo), args.chunk):
+                    jobs.append((options, method, tuple(todo[start : start + args.chunk])))
+        args.results.parent.mkdir(parents=True, exist_ok=True)
+        start_time, finished = time.perf_counter(), 0
+        # spawn: forked workers that inherit an OpenGL context fail to render (NOTES.md).
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(args.workers, mp_context=context) as pool:
+            futures = [pool.submit(run_chunk, *job) for job in jobs]
+            with open(args.results, "a") as results:
+                for future in as_completed(futures):
+                    try:
+                        lines = future.result()
+                    except Exception as error:  # noqa: BLE001 - a lost chunk must not end it
+                        print(f"chunk failed: {type(error).__name__}: {error}", file=sys.stderr)
+                        continue
+                    for line in lines:
+                        results.write(line + "\n")
+                        rows.append(json.loads(line))
+                    results.flush()
+                    finished += len(lines)
+                    print(
+                        f"{time.perf_counter() - start_time:7.0f} s  {finished} episodes",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+    print(table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
