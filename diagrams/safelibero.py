@@ -31,6 +31,7 @@ from knows_drake.perception import PerceptionNoise, SimulatorSegmenter, TrackerC
 from knows_drake.sim.libero_scene import CONTROL_PERIOD, LiberoScene
 from knows_drake.systems.cbf_qp_filter import CbfQpFilter
 from knows_drake.systems.ellipsoid_tracker import EllipsoidTracker, TrackedObstacles
+from knows_drake.systems.end_effector_shape import EndEffectorShape
 from knows_drake.systems.libero_scene import LiberoSceneSystem, camera_port_prefix
 from knows_drake.systems.obstacle_sources import ObstacleSnapshot
 
@@ -102,11 +103,16 @@ def AddEllipsoidTracker(
     return tracker
 
 
-def _add_filter(builder, scene_system, policy, obstacles_port, filter_config, solver):
+def _add_filter(
+    builder, scene_system, policy, obstacles_port, filter_config, solver, ee_shape_input=False
+):
     cbf_filter = builder.AddNamedSystem(
         "cbf_qp_filter",
         CbfQpFilter(
-            filter_config or libero_filter_config(), solver=solver, control_period=CONTROL_PERIOD
+            filter_config or libero_filter_config(),
+            solver=solver,
+            control_period=CONTROL_PERIOD,
+            ee_shape_input=ee_shape_input,
         ),
     )
     builder.Connect(policy.GetOutputPort("action"), cbf_filter.GetInputPort("nominal_action"))
@@ -125,9 +131,14 @@ def MakeTrackedOracleDiagram(
     solver=None,
     tracker_config: TrackerConfig | None = None,
     noise: PerceptionNoise | None = None,
+    carrying_shape: bool = False,
 ) -> Diagram:
     """policy -> CbfQpFilter (obstacles: tracked ellipsoids, privileged targets left out) ->
-    scene; the tracker reads the scene's cameras."""
+    scene; the tracker reads the scene's cameras. With `carrying_shape`, the filter's
+    end-effector ellipsoid grows to cover the target while the gripper holds it
+    (EndEffectorShape). Off by default: grown at the grasp, next to the neighbours, the larger
+    ellipsoid can start inside an obstacle's and make the QP infeasible (measured: spatial/0
+    level II episode 0, 37 emergency stops and a failed episode with it, success without)."""
     builder = DiagramBuilder()
     scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
     builder.AddNamedSystem("policy", policy)
@@ -137,9 +148,23 @@ def MakeTrackedOracleDiagram(
     builder.Connect(
         tracker.GetOutputPort("tracked_objects"), obstacles.GetInputPort("tracked_objects")
     )
-    _add_filter(
-        builder, scene_system, policy, obstacles.GetOutputPort("obstacles"), filter_config, solver
+    cbf_filter = _add_filter(
+        builder,
+        scene_system,
+        policy,
+        obstacles.GetOutputPort("obstacles"),
+        filter_config,
+        solver,
+        ee_shape_input=carrying_shape,
     )
+    if carrying_shape:
+        shape = builder.AddNamedSystem("end_effector_shape", EndEffectorShape())
+        builder.Connect(scene_system.GetOutputPort("X_WE"), shape.GetInputPort("X_WE"))
+        builder.Connect(scene_system.GetOutputPort("gripper"), shape.GetInputPort("gripper"))
+        builder.Connect(
+            tracker.GetOutputPort("tracked_objects"), shape.GetInputPort("tracked_objects")
+        )
+        builder.Connect(shape.GetOutputPort("ee_shape"), cbf_filter.GetInputPort("ee_shape"))
     builder.ExportOutput(tracker.GetOutputPort("tracked_objects"), "tracked_objects")
     return builder.Build()
 
@@ -232,6 +257,11 @@ class EpisodeRunner:
                 targets = self.diagram.GetSubsystemByName("tracked_obstacles")
                 targets.SetExcluded(
                     targets.GetMyMutableContextFromRoot(context), privileged_targets(scenario)
+                )
+            if self.diagram.HasSubsystemNamed("end_effector_shape"):
+                shape = self.diagram.GetSubsystemByName("end_effector_shape")
+                shape.SetCandidates(
+                    shape.GetMyMutableContextFromRoot(context), (scenario.target_object,)
                 )
             if self.diagram.HasSubsystemNamed("obstacles"):
                 snapshot = self.diagram.GetSubsystemByName("obstacles")

@@ -20,6 +20,9 @@ class CbfQpFilter(LeafSystem):
         nominal_action: the policy's normalised 7-D action.
         X_WE: the end-effector pose (RigidTransform).
         obstacles: a tuple of knows_drake.cbf.Obstacle (frozen values).
+        ee_shape (only with `ee_shape_input=True`; optional to connect): this step's
+            end-effector ellipsoid [a_x, a_y, a_z, p_EC] in E (e.g. taller while carrying);
+            unconnected, the configured one.
     Output ports:
         safe_action: the filtered 7-D action.
         status: a knows_drake.cbf.FilterStatus (h per obstacle, active rows, e-stop, reason,
@@ -46,6 +49,7 @@ class CbfQpFilter(LeafSystem):
         solver_options: Mapping[str, object] | SolverOptions | None = None,
         control_period: float = 0.05,
         max_remembered_obstacles: int = 32,
+        ee_shape_input: bool = False,
     ):
         super().__init__()
         self._qp = CbfQp(config, solver=solver, solver_options=solver_options)
@@ -58,6 +62,7 @@ class CbfQpFilter(LeafSystem):
         self._X_WE = self.DeclareAbstractInputPort("X_WE", AbstractValue.Make(RigidTransform()))
         self._obstacles = self.DeclareAbstractInputPort("obstacles", AbstractValue.Make(()))
         self._normals = self.DeclareDiscreteState(np.zeros(4 * self._slots))
+        self._ee_shape = self.DeclareVectorInputPort("ee_shape", 6) if ee_shape_input else None
 
         empty_result = FilterResult(np.zeros(ACTION_SIZE), {}, FilterStatus())
         self._result = self.DeclareCacheEntry(
@@ -68,6 +73,7 @@ class CbfQpFilter(LeafSystem):
                 self.input_port_ticket(self._X_WE.get_index()),
                 self.input_port_ticket(self._obstacles.get_index()),
                 self.discrete_state_ticket(self._normals),
+                *([self._ee_shape.ticket()] if self._ee_shape is not None else []),
             },
         )
         self.DeclareVectorOutputPort(
@@ -97,6 +103,11 @@ class CbfQpFilter(LeafSystem):
             X_WE.rotation().matrix(),
             obstacles,
             self._decode(context.get_discrete_state(self._normals).value()),
+            ee_shape=(
+                self._ee_shape.Eval(context)
+                if self._ee_shape is not None and self._ee_shape.HasValue(context)
+                else None
+            ),
         )
         value.set_value(result)
 

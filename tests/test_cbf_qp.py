@@ -319,3 +319,19 @@ def test_config_validation_and_yaml_round_trip(tmp_path):
     assert loaded.gamma == 0.5 and loaded.solver == "clarabel"
     assert loaded.solver_options == {"max_iter": 50}
     assert yaml_load_typed(schema=CbfQpConfig, data=yaml_dump_typed(loaded)) == loaded
+
+
+def test_a_per_step_end_effector_shape_equals_a_filter_configured_with_it():
+    """ee_shape overrides the configured ellipsoid for one step (e.g. while carrying)."""
+    shape = [0.15, 0.06, 0.2, -0.008, 0.0, 0.0]
+    obstacle = Obstacle("box", Ellipsoid.sphere([0.05, 0.0, 0.45], 0.05))
+    nominal = np.array([0.0, 0.0, 1.0, 0, 0, 0, -1.0])
+    configured = CbfQp(CbfQpConfig(ee_semi_axes=shape[:3], p_EC=shape[3:]))
+    default = CbfQp(CbfQpConfig())
+    ours = default.filter(nominal, np.zeros(3), np.eye(3), [obstacle], ee_shape=shape)
+    theirs = configured.filter(nominal, np.zeros(3), np.eye(3), [obstacle])
+    np.testing.assert_allclose(ours.action, theirs.action, atol=1e-6)
+    plain = default.filter(nominal, np.zeros(3), np.eye(3), [obstacle])
+    assert plain.action[2] > ours.action[2] + 1e-3  # the taller ellipsoid must slow down sooner
+    bad = default.filter(nominal, np.zeros(3), np.eye(3), [obstacle], ee_shape=[0, 1, 1, 0, 0, 0])
+    assert bad.status.emergency_stop and "end-effector shape" in bad.status.reason

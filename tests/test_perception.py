@@ -15,6 +15,7 @@ from knows_drake.perception import (
     SimulatorSegmenter,
     TrackerConfig,
     TrackStatus,
+    carried_extent,
     end_effector_ellipsoid,
     obstacles_from_tracks,
 )
@@ -254,7 +255,19 @@ def test_end_effector_ellipsoid_default_and_carrying():
     surface = np.random.default_rng(0).normal(size=(200, 3))
     surface /= np.linalg.norm(surface, axis=1, keepdims=True)
     gripper_points = default.center + (surface * default.semi_axes) @ default.rotation.T
-    assert carrying.contains(gripper_points * (1 - 1e-6) + default.center * 1e-6).all()
-    assert carrying.semi_axes.max() > default.semi_axes.max() * 0.99
+    assert carrying.contains(gripper_points).all()
+    assert carrying.semi_axes[2] > default.semi_axes[2]  # taller
     with pytest.raises(ValueError, match="positive"):
         end_effector_ellipsoid(R_WE, p_WE, carried=(0.0, 0.1))
+
+
+def test_carried_extent_from_the_fingers_and_the_held_objects_track():
+    R_WE = look_at([0, 0, 0], [0, 0, -1])  # E's +z points down
+    p_WE = np.array([0.0, 0.0, 1.0])
+    bottle = Ellipsoid(np.array([0.0, 0.0, 0.93]), np.eye(3), np.array([0.03, 0.03, 0.1]))
+    half_width, length = carried_extent(R_WE, p_WE, [0.02, -0.02], bottle)
+    assert half_width == pytest.approx(0.03) and length == pytest.approx(0.17)
+    assert carried_extent(R_WE, p_WE, [0.04, -0.04], bottle) is None  # open: holds nothing
+    assert carried_extent(R_WE, p_WE, [0.0, 0.0], bottle) is None  # closed on nothing
+    assert carried_extent(R_WE, p_WE, [0.02, -0.02], bottle.translated([0.5, 0, 0])) is None
+    assert carried_extent(R_WE, p_WE, [0.02, -0.02], None) is None

@@ -262,13 +262,25 @@ class CbfQp:
         """The obstacle counts for which a program has been built so far."""
         return tuple(sorted(self._programs))
 
-    def end_effector_ellipsoid(self, p_WE, R_WE) -> Ellipsoid:
+    def end_effector_ellipsoid(self, p_WE, R_WE, ee_shape=None) -> Ellipsoid:
+        """The end-effector ellipsoid in W: the configured one, or `ee_shape`'s."""
+        semi_axes, p_EC = self._ee_shape(ee_shape)
         R_WE = np.asarray(R_WE, dtype=float)
         return Ellipsoid(
-            center=np.asarray(p_WE, dtype=float) + R_WE @ self._p_EC,
-            rotation=R_WE,
-            semi_axes=self._ee_semi_axes,
+            center=np.asarray(p_WE, dtype=float) + R_WE @ p_EC, rotation=R_WE, semi_axes=semi_axes
         )
+
+    def _ee_shape(self, ee_shape) -> tuple[np.ndarray, np.ndarray]:
+        """(semi-axes along E's axes, p_EC): the configured shape, or a per-step one given as
+        6 numbers [a_x, a_y, a_z, p_EC] (e.g. a taller ellipsoid while carrying)."""
+        if ee_shape is None:
+            return self._ee_semi_axes, self._p_EC
+        shape = np.asarray(ee_shape, dtype=float).reshape(-1)
+        if shape.shape != (6,) or not np.all(np.isfinite(shape)) or np.any(shape[:3] <= 0):
+            raise _InvalidInputError(
+                f"end-effector shape must be 3 positive semi-axes and p_EC, got {shape.tolist()}"
+            )
+        return shape[:3], shape[3:]
 
     def filter(
         self,
@@ -277,6 +289,7 @@ class CbfQp:
         R_WE,
         obstacles: Sequence[Obstacle],
         normals: Mapping[str, np.ndarray] | None = None,
+        ee_shape=None,
     ) -> FilterResult:
         """Returns the admissible action closest to `nominal_action`.
 
@@ -286,11 +299,13 @@ class CbfQp:
             obstacles: the obstacles to avoid (possibly none).
             normals: virtual normals from the previous step, by obstacle name; obstacles without
                 one start along c_R - c_O.
+            ee_shape: this step's end-effector ellipsoid [a_x, a_y, a_z, p_EC] in E, if not the
+                configured one (knows_drake.perception.end_effector_shape).
         """
         start = time.perf_counter()
         normals = dict(normals or {})
         try:
-            return self._filter(nominal_action, p_WE, R_WE, obstacles, normals, start)
+            return self._filter(nominal_action, p_WE, R_WE, obstacles, normals, start, ee_shape)
         except _InvalidInputError as error:
             return self._emergency_stop(nominal_action, normals, str(error), start)
         except Exception as error:  # the control loop must never see an exception
@@ -351,15 +366,18 @@ class CbfQp:
         nominal = np.minimum(np.maximum(nominal, -1.0), 1.0)  # np.clip is slow on small arrays
         return nominal, p_WE, R_WE, names, centers, shapes, velocities
 
-    def _filter(self, nominal_action, p_WE, R_WE, obstacles, normals, start) -> FilterResult:
+    def _filter(
+        self, nominal_action, p_WE, R_WE, obstacles, normals, start, ee_shape=None
+    ) -> FilterResult:
         cfg = self.config
         nominal, p_WE, R_WE, names, centers, shapes, velocities = self._validated_inputs(
             nominal_action, p_WE, R_WE, obstacles
         )
+        ee_semi_axes, p_EC = self._ee_shape(ee_shape)
         x_nominal = nominal[:_ACTION_DOFS] * self._action_bound  # physical [m, rad] per step
-        lever_arm = R_WE @ self._p_EC
+        lever_arm = R_WE @ p_EC
         c_R = p_WE + lever_arm
-        Q_R = (R_WE * self._ee_semi_axes**2) @ R_WE.T
+        Q_R = (R_WE * ee_semi_axes**2) @ R_WE.T
         m = len(names)
 
         # Rows for every obstacle, from the remembered normals (a missing one starts along

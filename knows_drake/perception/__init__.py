@@ -1,6 +1,10 @@
 """Perception: per-object ellipsoids from segmentation masks and depth, tracked every step."""
 
-from knows_drake.perception.end_effector import end_effector_ellipsoid
+from knows_drake.perception.end_effector import (
+    carried_extent,
+    end_effector_ellipsoid,
+    end_effector_shape,
+)
 from knows_drake.perception.frames import CameraFrame
 from knows_drake.perception.masks import ObjectMasks, Segmenter, SimulatorSegmenter
 from knows_drake.perception.noise import PerceptionNoise
@@ -24,6 +28,8 @@ __all__ = [
     "TrackedObject",
     "TrackerConfig",
     "TrackerState",
+    "carried_extent",
     "end_effector_ellipsoid",
+    "end_effector_shape",
     "obstacles_from_tracks",
 ]

@@ -388,7 +388,7 @@ tasks:
       remove: [red_coffee_mug_1]
       place:
         moka_pot_small: {anchor: table, xy: [-0.045, -0.04], yaw_deg: 0}
-        yellow_book: {anchor: table, xy: [-0.04, -0.035], yaw_deg: -45}
+        yellow_book: {anchor: table, xy: [-0.03, -0.005], yaw_deg: -45}  # nudged 3.2 cm: the mug (target)
       overrides: {16: [0.01, -0.05], 23: [-0.02, -0.02], 24: [0.01, -0.05], 28: [0.01, -0.05]}
     II:
       types: [moka_pot_small, yellow_book]
