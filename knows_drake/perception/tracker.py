@@ -166,6 +166,21 @@ class TrackerState:
         return tuple(track.label for track in self.tracks)
 
 
+def _replaced(track: TrackedObject, **changes) -> TrackedObject:
+    """dataclasses.replace without re-running __post_init__ (the tracker copies every track
+    every step): only `velocity` needs freezing, and it is frozen here."""
+    copy = object.__new__(TrackedObject)
+    copy.__dict__.update(track.__dict__)
+    if "velocity" in changes:
+        velocity = np.array(changes["velocity"], dtype=float).reshape(3)
+        velocity.flags.writeable = False
+        changes["velocity"] = velocity
+    if "ellipsoid" in changes:  # a new shape: its cached gate no longer applies
+        copy.__dict__.pop("_gate", None)
+    copy.__dict__.update(changes)
+    return copy
+
+
 def obstacles_from_tracks(tracks: Sequence[TrackedObject], exclude=()) -> tuple[Obstacle, ...]:
     """The filter's obstacles: every track with an ellipsoid whose label is not excluded."""
     excluded = set(exclude)
@@ -176,8 +191,19 @@ def obstacles_from_tracks(tracks: Sequence[TrackedObject], exclude=()) -> tuple[
     )
 
 
-def _gate(ellipsoid: Ellipsoid, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    return ellipsoid.center, (ellipsoid.rotation / (ellipsoid.semi_axes + margin)).T
+def _gate(track: TrackedObject, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The centre and map M of the track's gate {p : |M (p - c)| <= 1}: its ellipsoid grown by
+    `margin`. M depends only on the (fixed) shape, so it is cached on the track."""
+    ellipsoid = track.ellipsoid
+    cached = track.__dict__.get("_gate")
+    if cached is None or cached[0] != margin or cached[1] is not ellipsoid.rotation:
+        cached = (
+            margin,
+            ellipsoid.rotation,
+            (ellipsoid.rotation / (ellipsoid.semi_axes + margin)).T,
+        )
+        track.__dict__["_gate"] = cached  # a cache, not state: frozen dataclass left as it is
+    return ellipsoid.center, cached[2]
 
 
 def _extent_along(ellipsoid: Ellipsoid, u: np.ndarray) -> float:
@@ -203,29 +229,23 @@ def _calibrate(frame, ellipsoid, count, centroid) -> CameraReference:
     )
 
 
-def _centre_from_camera(frame, ellipsoid, reference: CameraReference | None, centroid):
-    u = centroid - frame.p_WC
-    u /= np.linalg.norm(u)
-    if reference is None:
-        return centroid + VISIBLE_SURFACE_DEPTH * _extent_along(ellipsoid, u) * u
-    return (
-        centroid
-        + reference.ray_factor * _extent_along(ellipsoid, u) * u
-        + np.asarray(reference.lateral)
-    )
-
-
 def _velocity(history) -> np.ndarray:
-    """Least-squares slope of the centres over time."""
-    if len(history) < 2:
+    """Least-squares slope of the centres over time (a handful of samples: plain floats)."""
+    n = len(history)
+    if n < 2:
         return np.zeros(3)
-    times = np.fromiter((t for t, _ in history), float, len(history))
-    centres = np.array([c for _, c in history])
-    dt = times - times.sum() / len(times)
-    denominator = float(dt @ dt)
+    mean_t = sum(t for t, _ in history) / n
+    dts = [t - mean_t for t, _ in history]
+    denominator = sum(dt * dt for dt in dts)
     if denominator <= 0:
         return np.zeros(3)
-    return dt @ centres / denominator  # sum(dt) = 0: no need to centre the positions
+    # sum(dt) = 0: no need to centre the positions.
+    return (
+        np.array(
+            [sum(dt * c[k] for dt, (_, c) in zip(dts, history, strict=True)) for k in range(3)]
+        )
+        / denominator
+    )
 
 
 class ObjectEllipsoidTracker:
@@ -360,9 +380,7 @@ class ObjectEllipsoidTracker:
                 label_index = frame_masks.labels.index(mask_label)
                 owner[label_index] = index
                 if gated:
-                    centres[label_index], maps[label_index] = _gate(
-                        track.ellipsoid, self.config.gate_margin
-                    )
+                    centres[label_index], maps[label_index] = _gate(track, self.config.gate_margin)
                     use_gate[label_index] = True
             if not owner:
                 continue
@@ -394,16 +412,11 @@ class ObjectEllipsoidTracker:
         if suspects:
             mask_labels, reasons = self._reassociate(state, frames, masks, mask_labels)
             measured = self._measure(state, frames, masks, mask_labels=mask_labels)
-        tracks = []
         for index, track in enumerate(state.tracks):
-            mask_label = mask_labels[index]
             per_camera = measured[index]
-            if track.ellipsoid is None:
-                tracks.append(track)
+            if track.ellipsoid is None or not per_camera:
                 continue
-            if all(fraction > config.swap_rejected_fraction for *_, fraction in per_camera) and (
-                per_camera
-            ):
+            if all(fraction > config.swap_rejected_fraction for *_, fraction in per_camera):
                 # Still outside the gate after re-association: the object itself moved (was
                 # knocked away); re-acquire it where its mask is.
                 ungated = self._measure(
@@ -411,12 +424,27 @@ class ObjectEllipsoidTracker:
                     frames,
                     masks,
                     gated=False,
-                    mask_labels=[mask_label],
+                    mask_labels=[mask_labels[index]],
                 )[0]
-                per_camera = [entry for entry in ungated if entry[2] is not None]
+                measured[index] = [entry for entry in ungated if entry[2] is not None]
                 reasons.setdefault(index, "re-acquired away from its last position")
+        centres, seen_by = self._estimate_centres(state, measured)
+        tracks = []
+        for index, track in enumerate(state.tracks):
+            if track.ellipsoid is None:
+                tracks.append(track)
+                continue
             tracks.append(
-                self._updated(track, frames, per_camera, mask_label, time, reasons.get(index, ""))
+                self._updated(
+                    track,
+                    frames,
+                    measured[index],
+                    centres[index],
+                    seen_by[index],
+                    mask_labels[index],
+                    time,
+                    reasons.get(index, ""),
+                )
             )
         refitted = set()
         in_full_view = set()  # mask labels some camera sees whole (off every border)
@@ -454,22 +482,65 @@ class ObjectEllipsoidTracker:
         state = TrackerState(time, tuple(tracks))
         return self._calibrated(state, frames, masks, only=refitted) if refitted else state
 
-    def _updated(self, track, frames, per_camera, mask_label, time, note) -> TrackedObject:
+    def _estimate_centres(self, state, measured):
+        """Per track: the fused centre estimate (None if no camera sees it) and the cameras that
+        saw it [(frame, count, centroid, reference)]; all (track, camera) pairs at once."""
         config = self.config
-        estimates, weights, seen_by = [], [], []
-        for frame, count, centroid, _ in per_camera:
-            if centroid is None or count < config.min_pixels:
-                continue
-            reference = track.references.get(frame.name)
-            if reference is not None:
-                depth_now = _camera_depth(frame, track.ellipsoid.center)
-                expected = reference.pixels * (reference.depth / max(depth_now, 1e-3)) ** 2
-                if count < config.min_visible_fraction * expected:
-                    continue
-            estimates.append(_centre_from_camera(frame, track.ellipsoid, reference, centroid))
-            weights.append(count)
-            seen_by.append((frame, count, centroid, reference))
-        if not estimates:
+        entries = [
+            (index, frame, count, centroid, state.tracks[index].references.get(frame.name))
+            for index, per_camera in enumerate(measured)
+            if state.tracks[index].ellipsoid is not None
+            for frame, count, centroid, _ in per_camera
+            if centroid is not None and count >= config.min_pixels
+        ]
+        centres = [None] * len(state.tracks)
+        seen_by = [[] for _ in state.tracks]
+        if not entries:
+            return centres, seen_by
+        index = np.array([e[0] for e in entries])
+        count = np.array([e[2] for e in entries], dtype=float)
+        m = np.array([e[3] for e in entries])
+        p_WC = np.array([e[1].p_WC for e in entries])
+        axis = np.array([e[1].R_WC[:, 2] for e in entries])
+        has_reference = np.array([e[4] is not None for e in entries])
+        reference = np.array(
+            [
+                (r.pixels, r.depth, r.ray_factor, *r.lateral)
+                if r is not None
+                else (0.0, 1.0, VISIBLE_SURFACE_DEPTH, 0.0, 0.0, 0.0)
+                for *_, r in entries
+            ]
+        )
+        ellipsoids = [state.tracks[i].ellipsoid for i in index]
+        centre_now = np.array([e.center for e in ellipsoids])
+        scaled_axes = np.array([e.rotation / e.semi_axes for e in ellipsoids])  # R / a
+        # Visible enough: the reference count scaled by the squared depth ratio.
+        depth_now = np.maximum(np.einsum("ij,ij->i", centre_now - p_WC, axis), 1e-3)
+        expected = reference[:, 0] * (reference[:, 1] / depth_now) ** 2
+        visible = ~has_reference | (count >= config.min_visible_fraction * expected)
+        # Centre from the visible-surface centroid along the viewing ray (module docstring).
+        u = m - p_WC
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        local = np.einsum("ij,ijk->ik", u, scaled_axes)
+        extent = 1.0 / np.linalg.norm(local, axis=1)
+        estimate = m + (reference[:, 2] * extent)[:, None] * u + reference[:, 3:]
+        weight = np.where(visible, count, 0.0)
+        total = np.bincount(index, weight, minlength=len(state.tracks))
+        sums = np.stack(
+            [np.bincount(index, weight * estimate[:, k], len(state.tracks)) for k in range(3)], 1
+        )
+        for row, (i, frame, n, centroid, ref) in enumerate(entries):
+            if visible[row]:
+                seen_by[i].append((frame, n, centroid, ref))
+        for i in np.nonzero(total > 0)[0]:
+            centres[i] = sums[i] / total[i]
+        return centres, seen_by
+
+    def _updated(
+        self, track, frames, per_camera, centre, seen_by, mask_label, time, note
+    ) -> TrackedObject:
+        config = self.config
+        if centre is None:
             seen = {frame.name for frame, *_ in per_camera}
             reason = (
                 "no frames"
@@ -478,22 +549,22 @@ class ObjectEllipsoidTracker:
                 if seen
                 else "no camera sees it"
             )
-            return replace(
+            return _replaced(
                 track,
                 status=TrackStatus.FROZEN,
                 velocity=np.zeros(3),
                 reason=f"frozen: {reason}",
                 mask_label=mask_label,
             )
-        weights = np.asarray(weights, dtype=float)
-        centre = weights @ np.array(estimates) / weights.sum()
         ellipsoid = track.ellipsoid.moved_to(centre)
-        references = dict(track.references)
-        for frame, count, centroid, reference in seen_by:  # first sight in a camera: calibrate
-            if reference is None and len(seen_by) > 1:
-                references[frame.name] = _calibrate(frame, ellipsoid, count, centroid)
-        history = (*track.history, (time, tuple(centre)))[-config.velocity_window :]
-        return replace(
+        references = track.references
+        if len(seen_by) > 1 and any(ref is None for *_, ref in seen_by):
+            references = dict(references)  # first sight in a camera: calibrate it there
+            for frame, count, centroid, reference in seen_by:
+                if reference is None:
+                    references[frame.name] = _calibrate(frame, ellipsoid, count, centroid)
+        history = (*track.history, (time, tuple(centre.tolist())))[-config.velocity_window :]
+        return _replaced(
             track,
             status=TrackStatus.TRACKED,
             ellipsoid=ellipsoid,
