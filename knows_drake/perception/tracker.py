@@ -175,9 +175,7 @@ def _replaced(track: TrackedObject, **changes) -> TrackedObject:
         velocity = np.array(changes["velocity"], dtype=float).reshape(3)
         velocity.flags.writeable = False
         changes["velocity"] = velocity
-    if "ellipsoid" in changes:  # a new shape: its cached gate no longer applies
-        copy.__dict__.pop("_gate", None)
-    copy.__dict__.update(changes)
+    copy.__dict__.update(changes)  # a cached gate stays valid: _gate checks the shape
     return copy
 
 
