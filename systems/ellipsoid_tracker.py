@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import LeafSystem, ValueProducer
+from pydrake.systems.framework import AbstractParameterIndex, LeafSystem, ValueProducer
 
 from knows_drake.perception import (
     CameraFrame,
@@ -19,8 +18,6 @@ from knows_drake.perception import (
     obstacles_from_tracks,
 )
 from knows_drake.systems.libero_scene import camera_port_prefix
-
-logger = logging.getLogger(__name__)
 
 # The state before the first tick (Drake's abstract values cannot hold None).
 _NOT_STARTED = TrackerState(float("nan"), ())
@@ -137,8 +134,6 @@ class TrackedObstacles(LeafSystem):
 
     def __init__(self, exclude: Sequence[str] = ()):
         super().__init__()
-        from pydrake.systems.framework import AbstractParameterIndex
-
         self._tracks = self.DeclareAbstractInputPort("tracked_objects", AbstractValue.Make(()))
         self._exclude = self.DeclareAbstractParameter(AbstractValue.Make(tuple(exclude)))
         self.DeclareAbstractOutputPort(
