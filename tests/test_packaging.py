@@ -36,3 +36,20 @@ def test_algorithm_modules_do_not_import_the_systems_framework():
         if FRAMEWORK_IMPORT.search(path.read_text()):
             offenders.append(str(path.relative_to(root)))
     assert offenders == []
+
+
+def test_every_subpackage_is_listed_for_installation():
+    """pyproject.toml lists packages explicitly (systems/ and diagrams/ are mapped): a new
+    subpackage missing there installs editable but not from a wheel."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    listed = set(
+        tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    )
+    found = {
+        ".".join(init.parent.relative_to(root).parts)
+        for init in (root / "knows_drake").rglob("__init__.py")
+    }
+    found |= {"knows_drake.systems", "knows_drake.diagrams"}
+    assert found <= listed, f"add to pyproject.toml [tool.setuptools] packages: {found - listed}"
