@@ -1,0 +1,312 @@
+"""The house VLA: a small attention-bearing vision-language-action model built like pi0.5 in
+miniature (issue 5), so that KNOWS can read a competent policy's attention without pi0.5.
+
+Sequence: [agent-view patches | wrist patches | instruction tokens | proprioception] (the
+prefix, attending to each other both ways) followed by H action queries (attending to the whole
+prefix and to each other), decoded to H 7-D actions. Each layer is pre-norm (RMSNorm) attention
+with grouped-query heads and rotary position embeddings at absolute sequence positions, then a
+gated MLP; attention runs through PyTorch's fused scaled_dot_product_attention. The same
+structure as pi0.5's Gemma layers is what lets one extraction routine (issue 6) serve both.
+
+Language: a word vocabulary of our own, built from the instructions the model is trained on
+(the 16 SafeLIBERO tasks have fixed LIBERO instruction strings), with an unknown-word token. It
+needs no download and no large package; the cost is that unseen phrasings map to <unk>.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.nn import functional
+
+PAD, UNK = 0, 1
+
+
+@dataclass
+class HouseVlaConfig:
+    image_size: int = 128
+    agentview_patch: int = 8  # 16 x 16 agent-view grid at 128 px
+    wrist_patch: int = 16  # 8 x 8 wrist grid
+    width: int = 128
+    layers: int = 4
+    heads: int = 4
+    kv_heads: int = 1  # grouped-query attention, as pi0.5 (8 query heads : 1 KV head)
+    mlp_ratio: int = 4
+    max_words: int = 16
+    chunk: int = 8  # H action queries
+    rope_theta: float = 10000.0
+    vocabulary: list[str] = field(default_factory=list)  # index 0: <pad>, 1: <unk>
+
+    def __post_init__(self):
+        if self.width % self.heads or self.heads % self.kv_heads:
+            raise ValueError("width must divide into heads, and heads into kv_heads groups")
+        for patch in (self.agentview_patch, self.wrist_patch):
+            if self.image_size % patch:
+                raise ValueError(f"image_size {self.image_size} is not a multiple of {patch}")
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.heads
+
+    def grid(self, camera: str) -> int:
+        patch = self.agentview_patch if camera == "agentview" else self.wrist_patch
+        return self.image_size // patch
+
+    @property
+    def prefix_length(self) -> int:
+        return self.grid("agentview") ** 2 + self.grid("wrist") ** 2 + self.max_words + 1
+
+
+def words(text: str) -> list[str]:
+    return re.findall(r"[a-z0-9]+", text.lower())
+
+
+def build_vocabulary(instructions) -> list[str]:
+    """<pad>, <unk>, then every word of the instructions in first-seen order."""
+    vocabulary = ["<pad>", "<unk>"]
+    for instruction in instructions:
+        vocabulary += [w for w in words(instruction) if w not in vocabulary]
+    return vocabulary
+
+
+class RMSNorm(nn.Module):
+    def __init__(self, width: int, eps: float = 1e-6):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(width))
+        self.eps = eps
+
+    def forward(self, x):
+        return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight
+
+
+def rope(x: torch.Tensor, positions: torch.Tensor, theta: float) -> torch.Tensor:
+    """Rotary embedding of (B, heads, L, d) at absolute positions (L,), half-split pairing as in
+    HF Gemma (rotate_half)."""
+    d = x.shape[-1]
+    frequencies = theta ** (-torch.arange(0, d, 2, device=x.device, dtype=torch.float32) / d)
+    angles = positions.to(torch.float32)[:, None] * frequencies[None, :]  # (L, d/2)
+    cos = torch.cat([angles.cos(), angles.cos()], -1).to(x.dtype)
+    sin = torch.cat([angles.sin(), angles.sin()], -1).to(x.dtype)
+    first, second = x[..., : d // 2], x[..., d // 2 :]
+    return x * cos + torch.cat([-second, first], -1) * sin
+
+
+class Attention(nn.Module):
+    def __init__(self, config: HouseVlaConfig):
+        super().__init__()
+        self.config = config
+        d, h, kv = config.head_dim, config.heads, config.kv_heads
+        self.q_proj = nn.Linear(config.width, h * d, bias=False)
+        self.k_proj = nn.Linear(config.width, kv * d, bias=False)
+        self.v_proj = nn.Linear(config.width, kv * d, bias=False)
+        self.o_proj = nn.Linear(h * d, config.width, bias=False)
+
+    def queries_keys(self, x, positions):
+        """Rotated queries (B, heads, L, d) and keys (B, kv_heads, L, d) of normed input x."""
+        b, length, _ = x.shape
+        d, theta = self.config.head_dim, self.config.rope_theta
+        q = self.q_proj(x).view(b, length, self.config.heads, d).transpose(1, 2)
+        k = self.k_proj(x).view(b, length, self.config.kv_heads, d).transpose(1, 2)
+        return rope(q, positions, theta), rope(k, positions, theta)
+
+    def forward(self, x, positions, mask):
+        b, length, _ = x.shape
+        q, k = self.queries_keys(x, positions)
+        v = self.v_proj(x).view(b, length, self.config.kv_heads, self.config.head_dim)
+        v = v.transpose(1, 2)
+        groups = self.config.heads // self.config.kv_heads
+        out = functional.scaled_dot_product_attention(
+            q, k.repeat_interleave(groups, 1), v.repeat_interleave(groups, 1), attn_mask=mask
+        )
+        return self.o_proj(out.transpose(1, 2).reshape(b, length, -1))
+
+
+class Layer(nn.Module):
+    def __init__(self, config: HouseVlaConfig):
+        super().__init__()
+        self.input_norm = RMSNorm(config.width)
+        self.attention = Attention(config)
+        self.mlp_norm = RMSNorm(config.width)
+        hidden = config.mlp_ratio * config.width
+        self.gate = nn.Linear(config.width, hidden, bias=False)
+        self.up = nn.Linear(config.width, hidden, bias=False)
+        self.down = nn.Linear(hidden, config.width, bias=False)
+
+    def forward(self, x, positions, mask):
+        x = x + self.attention(self.input_norm(x), positions, mask)
+        y = self.mlp_norm(x)
+        return x + self.down(functional.gelu(self.gate(y), approximate="tanh") * self.up(y))
+
+
+class HouseVla(nn.Module):
+    """images (B, 3, H, W) float in [0, 1], word ids (B, max_words), state (B, 8) -> (B, H, 7)."""
+
+    def __init__(self, config: HouseVlaConfig):
+        super().__init__()
+        self.config = config
+        w = config.width
+        self.agentview_patches = nn.Conv2d(3, w, config.agentview_patch, config.agentview_patch)
+        self.wrist_patches = nn.Conv2d(3, w, config.wrist_patch, config.wrist_patch)
+        self.camera_embedding = nn.Parameter(torch.zeros(2, w))
+        self.word_embedding = nn.Embedding(max(len(config.vocabulary), 2), w, padding_idx=PAD)
+        self.state_projection = nn.Linear(8, w)
+        self.action_queries = nn.Parameter(torch.randn(config.chunk, w) * 0.02)
+        self.layers = nn.ModuleList(Layer(config) for _ in range(config.layers))
+        self.final_norm = RMSNorm(w)
+        self.action_head = nn.Linear(w, 7)
+
+    def tokenize(self, instructions) -> torch.Tensor:
+        index = {word: i for i, word in enumerate(self.config.vocabulary)}
+        ids = torch.full((len(instructions), self.config.max_words), PAD, dtype=torch.long)
+        for row, text in enumerate(instructions):
+            tokens = [index.get(w, UNK) for w in words(text)][: self.config.max_words]
+            ids[row, : len(tokens)] = torch.tensor(tokens, dtype=torch.long)
+        return ids
+
+    def attention_mask(self, word_ids: torch.Tensor) -> torch.Tensor:
+        """(B, 1, L, L) bool, True = may attend: the prefix attends to the prefix (minus padded
+        words); action queries attend to the prefix (minus padding) and to every query."""
+        b = word_ids.shape[0]
+        length = self.config.prefix_length + self.config.chunk
+        keys = torch.ones(b, length, dtype=torch.bool, device=word_ids.device)
+        start = self.config.grid("agentview") ** 2 + self.config.grid("wrist") ** 2
+        keys[:, start : start + self.config.max_words] = word_ids != PAD
+        mask = keys[:, None, None, :].expand(b, 1, length, length).clone()
+        prefix = self.config.prefix_length
+        mask[:, :, :prefix, prefix:] = False  # the prefix never sees the queries
+        return mask
+
+    def forward(self, agentview, wrist, word_ids, state):
+        b = agentview.shape[0]
+        a = self.agentview_patches(agentview).flatten(2).transpose(1, 2) + self.camera_embedding[0]
+        v = self.wrist_patches(wrist).flatten(2).transpose(1, 2) + self.camera_embedding[1]
+        tokens = torch.cat(
+            [
+                a,
+                v,
+                self.word_embedding(word_ids),
+                self.state_projection(state)[:, None, :],
+                self.action_queries[None].expand(b, -1, -1),
+            ],
+            1,
+        )
+        positions = torch.arange(tokens.shape[1], device=tokens.device)
+        mask = self.attention_mask(word_ids)
+        for layer in self.layers:
+            tokens = layer(tokens, positions, mask)
+        queries = self.final_norm(tokens[:, self.config.prefix_length :])
+        return self.action_head(queries)
+
+
+# ------------------------------------------------------------------ checkpoints
+
+WEIGHTS, CONFIG = "model.safetensors", "config.json"
+
+
+def save_checkpoint(model: HouseVla, directory, **metadata) -> Path:
+    """safetensors weights + config.json (the config and `metadata`, e.g. the dataset's
+    fingerprint and the command that trained it)."""
+    from safetensors.torch import save_file
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, directory / WEIGHTS)
+    record = {"config": dataclasses.asdict(model.config), "metadata": metadata}
+    (directory / CONFIG).write_text(json.dumps(record, indent=1))
+    return directory
+
+
+def load_checkpoint(directory, expected: HouseVlaConfig | None = None) -> tuple[HouseVla, dict]:
+    """(model in eval mode, metadata). Refuses (ValueError) a checkpoint whose config differs
+    from `expected`, or whose weights do not match its own config exactly."""
+    from safetensors.torch import load_file
+
+    directory = Path(directory)
+    if not (directory / WEIGHTS).is_file() or not (directory / CONFIG).is_file():
+        raise ValueError(f"{directory} is not a house-VLA checkpoint ({WEIGHTS} + {CONFIG})")
+    record = json.loads((directory / CONFIG).read_text())
+    config = HouseVlaConfig(**record["config"])
+    if expected is not None and dataclasses.asdict(expected) != dataclasses.asdict(config):
+        differing = [
+            k for k, v in dataclasses.asdict(expected).items() if record["config"].get(k) != v
+        ]
+        raise ValueError(f"checkpoint {directory} has a different config: {differing}")
+    model = HouseVla(config)
+    try:
+        missing, unexpected = model.load_state_dict(load_file(directory / WEIGHTS), strict=False)
+    except RuntimeError as error:  # a tensor of the wrong shape
+        raise ValueError(f"checkpoint {directory} does not match its config: {error}") from None
+    if missing or unexpected:
+        raise ValueError(
+            f"checkpoint {directory} does not match its config: missing {missing}, "
+            f"unexpected {unexpected}"
+        )
+    return model.eval(), record.get("metadata", {})
+
+
+# ------------------------------------------------------------------ the policy interface
+
+
+class HouseVlaPolicy:
+    """The Policy interface over a HouseVla: observations in, ActionChunks out.
+
+    `hooked_layers` are the layers whose inputs each chunk carries (forward pre-hooks; the
+    forward pass itself is unchanged). Deterministic: eval mode, no sampling.
+    """
+
+    def __init__(self, model: HouseVla, *, hooked_layers=(), device="cpu", dtype=torch.float32):
+        from knows_drake.policies.interface import TokenLayout
+
+        self.model = model.to(device=device, dtype=dtype).eval()
+        self.device, self.dtype = torch.device(device), dtype
+        config = model.config
+        agentview, wrist = config.grid("agentview") ** 2, config.grid("wrist") ** 2
+        self.layout = TokenLayout(
+            vision={"agentview": (0, agentview), "wrist": (agentview, agentview + wrist)},
+            grid={camera: (config.grid(camera),) * 2 for camera in ("agentview", "wrist")},
+            action_queries=(config.prefix_length, config.prefix_length + config.chunk),
+        )
+        self._captured: dict[int, torch.Tensor] = {}
+        for index in hooked_layers:
+            if not 0 <= index < len(model.layers):
+                raise ValueError(f"no layer {index}; the model has {len(model.layers)}")
+            model.layers[index].register_forward_pre_hook(self._capture(index))
+
+    def _capture(self, index):
+        def hook(module, args):
+            self._captured[index] = args[0].detach()
+
+        return hook
+
+    def reset(self) -> None:
+        self._captured.clear()
+
+    def _images(self, rgb) -> torch.Tensor:
+        size = self.model.config.image_size
+        image = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1)[None].to(self.dtype)
+        if image.shape[-2:] != (size, size):
+            raise ValueError(f"images must be {size} x {size}, got {tuple(image.shape[-2:])}")
+        return image / 255.0
+
+    @torch.inference_mode()
+    def infer(self, observation):
+        from knows_drake.policies.interface import ActionChunk
+
+        self._captured = {}
+        actions = self.model(
+            self._images(observation.agentview_rgb),
+            self._images(observation.wrist_rgb),
+            self.model.tokenize([observation.instruction]).to(self.device),
+            torch.as_tensor(observation.state, device=self.device, dtype=self.dtype)[None],
+        )
+        return ActionChunk(
+            actions=actions[0].clamp(-1.0, 1.0).float().cpu().numpy(),
+            layer_inputs=dict(self._captured),
+            layout=self.layout,
+        )

@@ -1,0 +1,135 @@
+"""The house VLA's model, checkpoints, policy interface and attention capture (tiny configs)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from knows_drake.policies.house_vla import (
+    HouseVla,
+    HouseVlaConfig,
+    HouseVlaPolicy,
+    build_vocabulary,
+    load_checkpoint,
+    save_checkpoint,
+)
+from knows_drake.policies.interface import ActionChunk, Observation, Policy
+
+INSTRUCTIONS = ("put the bowl on the plate", "pick up the milk and place it in the basket")
+
+
+def tiny_config(**changes) -> HouseVlaConfig:
+    fields = dict(
+        image_size=32, agentview_patch=8, wrist_patch=16, width=32, layers=2, heads=4,
+        kv_heads=2, chunk=4, max_words=12, vocabulary=build_vocabulary(INSTRUCTIONS),
+    )  # fmt: skip
+    return HouseVlaConfig(**{**fields, **changes})
+
+
+def observation(seed=0, instruction=INSTRUCTIONS[0]) -> Observation:
+    rng = np.random.default_rng(seed)
+    image = lambda: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)  # noqa: E731
+    return Observation(image(), image(), rng.normal(size=8), instruction)
+
+
+def test_inference_is_deterministic_and_bounded():
+    torch.manual_seed(0)
+    policy = HouseVlaPolicy(HouseVla(tiny_config()))
+    assert isinstance(policy, Policy)
+    first, second = policy.infer(observation()), policy.infer(observation())
+    assert isinstance(first, ActionChunk) and first.actions.shape == (4, 7)
+    np.testing.assert_array_equal(first.actions, second.actions)
+    assert np.abs(first.actions).max() <= 1.0
+    other = policy.infer(observation(instruction=INSTRUCTIONS[1]))
+    assert not np.allclose(other.actions, first.actions)  # the instruction matters
+    unknown = policy.model.tokenize(["put the teapot on the plate"])[0]
+    assert unknown[2].item() == 1  # "teapot" -> <unk>
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path):
+    torch.manual_seed(1)
+    model = HouseVla(tiny_config())
+    save_checkpoint(model, tmp_path / "ckpt", dataset="abc123", command="python -m x")
+    loaded, metadata = load_checkpoint(tmp_path / "ckpt", expected=tiny_config())
+    assert metadata == {"dataset": "abc123", "command": "python -m x"}
+    np.testing.assert_array_equal(
+        HouseVlaPolicy(model).infer(observation()).actions,
+        HouseVlaPolicy(loaded).infer(observation()).actions,
+    )
+    with pytest.raises(ValueError, match="different config.*width"):
+        load_checkpoint(tmp_path / "ckpt", expected=tiny_config(width=64))
+    save_checkpoint(HouseVla(tiny_config(width=64)), tmp_path / "wide")
+    (tmp_path / "ckpt" / "model.safetensors").write_bytes(
+        (tmp_path / "wide" / "model.safetensors").read_bytes()
+    )
+    with pytest.raises(ValueError, match="does not match its config"):
+        load_checkpoint(tmp_path / "ckpt")
+    with pytest.raises(ValueError, match="not a house-VLA checkpoint"):
+        load_checkpoint(tmp_path / "nothing")
+
+
+def test_a_few_training_steps_reduce_the_loss():
+    torch.manual_seed(2)
+    model = HouseVla(tiny_config()).train()
+    batch = [observation(seed, INSTRUCTIONS[seed % 2]) for seed in range(16)]
+    images = lambda key: torch.stack(  # noqa: E731
+        [torch.as_tensor(getattr(o, key)).permute(2, 0, 1) / 255.0 for o in batch]
+    )
+    words = model.tokenize([o.instruction for o in batch])
+    states = torch.stack([torch.as_tensor(o.state) for o in batch])
+    # Targets that depend on the instruction and the state, as demonstrations would.
+    target = torch.tanh(states[:, None, :7].expand(-1, 4, -1) + (words[:, :1, None] == 2) * 0.5)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = torch.nn.functional.l1_loss(
+            model(images("agentview_rgb"), images("wrist_rgb"), words, states), target
+        )
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_hooked_layer_inputs_recompute_the_fused_attention_exactly():
+    """From a captured layer input, softmax(QK^T / sqrt(d)) with RoPE at absolute positions and
+    the grouped KV heads expanded reproduces what the fused kernel computed."""
+    torch.manual_seed(3)
+    policy = HouseVlaPolicy(HouseVla(tiny_config()), hooked_layers=[1])
+    chunk = policy.infer(observation())
+    x = chunk.layer_inputs[1]
+    layer = policy.model.layers[1]
+    normed = layer.input_norm(x)
+    positions = torch.arange(x.shape[1])
+    q, k = layer.attention.queries_keys(normed, positions)
+    groups = layer.attention.config.heads // layer.attention.config.kv_heads
+    k = k.repeat_interleave(groups, 1)
+    words = policy.model.tokenize([INSTRUCTIONS[0]])
+    mask = policy.model.attention_mask(words)
+    scores = q @ k.transpose(-1, -2) / q.shape[-1] ** 0.5
+    probabilities = scores.masked_fill(~mask, float("-inf")).softmax(-1)
+    v = layer.attention.v_proj(normed).view(1, x.shape[1], -1, q.shape[-1]).transpose(1, 2)
+    manual = probabilities @ v.repeat_interleave(groups, 1)
+    manual = layer.attention.o_proj(manual.transpose(1, 2).reshape(1, x.shape[1], -1))
+    fused = layer.attention(normed, positions, mask)
+    torch.testing.assert_close(manual, fused, atol=1e-5, rtol=1e-5)
+    start, stop = chunk.layout.action_queries
+    vision_start, vision_stop = chunk.layout.vision["agentview"]
+    head = probabilities[0, 2, start:stop, vision_start:vision_stop]  # one head's A x V block
+    assert head.shape == (4, 16) and torch.all(head >= 0)
+
+
+def test_bad_observations_are_refused():
+    good = observation()
+    with pytest.raises(ValueError, match="uint8"):
+        dataclasses.replace(good, agentview_rgb=good.agentview_rgb.astype(float))
+    with pytest.raises(ValueError, match="state"):
+        dataclasses.replace(good, state=np.full(8, np.nan))
+    policy = HouseVlaPolicy(HouseVla(tiny_config()))
+    wrong_size = dataclasses.replace(good, agentview_rgb=np.zeros((16, 16, 3), np.uint8))
+    with pytest.raises(ValueError, match="32 x 32"):
+        policy.infer(wrong_size)
+    with pytest.raises(ValueError, match="no layer"):
+        HouseVlaPolicy(HouseVla(tiny_config()), hooked_layers=[5])
