@@ -1,0 +1,43 @@
+"""Expert demonstrations written as a LeRobotDataset, read back with lerobot's own loader."""
+
+import json
+import os
+
+import numpy as np
+
+from knows_drake.policies.demos import demo_tasks, features, record_demonstrations
+
+
+def test_the_demo_tasks_are_the_benchmarks_tasks_once_each():
+    tasks = demo_tasks()
+    assert len(tasks) == len({name for _, name, _ in tasks}) == 17  # 16 + the goal level II swap
+    assert {suite for suite, _, _ in tasks} == {
+        "libero_spatial", "libero_object", "libero_goal", "libero_10"
+    }  # fmt: skip
+
+
+def test_recorded_episodes_load_with_lerobot(tmp_path):
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "demos"
+    task = demo_tasks()[0]
+    drawer = next(t for t in demo_tasks() if t[1].startswith("open_the_top_drawer"))
+    stats = record_demonstrations(
+        root, tasks=[task, drawer], episodes=2, image_size=32, max_steps=6, keep_failures=True,
+        progress=False,
+    )  # fmt: skip
+    assert (stats.episodes_kept, stats.frames) == (2, 12)
+    assert "drawer" in stats.skipped[drawer[1]]  # not pick-and-place: skipped, with the reason
+    dataset = LeRobotDataset("knows-drake/expert-demos", root=root)
+    assert (dataset.num_episodes, dataset.num_frames, dataset.fps) == (2, 12, 20)
+    frame = dataset[7]
+    for key, spec in features(32).items():
+        shape = spec["shape"]
+        expected = (shape[2], shape[0], shape[1]) if spec["dtype"] == "image" else shape
+        assert tuple(frame[key].shape) == expected, key
+    assert frame["task"] == task[2]
+    assert float(frame["observation.images.image"].std()) > 0  # a rendered scene, not blank
+    assert np.all(np.abs(frame["action"].numpy()) <= 1.0)
+    record = json.loads((root / "knows_drake_demos.json").read_text())
+    assert record["frames"] == 12 and len(record["fingerprint"]) == 64
