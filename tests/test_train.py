@@ -1,0 +1,53 @@
+"""python -m knows_drake.train on a tiny recorded dataset: the loss falls, runs resume, and the
+exported policy loads and acts."""
+
+import numpy as np
+import pytest
+
+from knows_drake.policies.demos import demo_tasks, record_demonstrations
+from knows_drake.policies.house_vla import HouseVlaPolicy, load_checkpoint
+from knows_drake.policies.interface import Observation
+from knows_drake.train import TrainConfig, main, train
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "demos"
+    record_demonstrations(
+        root, tasks=demo_tasks()[:1], episodes=2, image_size=32, max_steps=12,
+        keep_failures=True, progress=False,
+    )  # fmt: skip
+    return root
+
+
+def tiny(tiny_dataset, out, steps):
+    return TrainConfig(
+        data=tiny_dataset, out=out, steps=steps, batch_size=8, lr=3e-3, warmup=2, workers=0,
+        checkpoint_every=5, log_every=5, width=32, layers=2, heads=4, kv_heads=2, chunk=4,
+    )  # fmt: skip
+
+
+def test_training_reduces_the_loss_and_exports_a_policy(tiny_dataset, tmp_path):
+    summary = train(tiny(tiny_dataset, tmp_path / "run", 40), command="test", progress=False)
+    assert summary["steps"] == 40 and summary["final_loss"] < 0.6 * summary["first_loss"]
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 0
+    model, metadata = load_checkpoint(tmp_path / "run" / "policy")
+    assert metadata["dataset_frames"] == 24 and len(metadata["dataset_fingerprint"]) == 64
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    chunk = HouseVlaPolicy(model).infer(Observation(image, image, np.zeros(8), demo_tasks()[0][2]))
+    assert chunk.actions.shape == (4, 7)
+
+
+def test_an_interrupted_run_resumes_where_it_stopped(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    train(tiny(tiny_dataset, out, 10), progress=False)
+    first = (out / "loss.csv").read_text().splitlines()
+    summary = train(tiny(tiny_dataset, out, 20), progress=False)
+    again = (out / "loss.csv").read_text().splitlines()
+    assert summary["steps"] == 20 and len(again) == 21 and again[:11] == first
+
+
+def test_bad_arguments_get_a_one_line_error(tmp_path, capsys):
+    assert main(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--steps", "1"]) == 2
+    assert "not a LeRobotDataset" in capsys.readouterr().err
