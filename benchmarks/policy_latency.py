@@ -1,0 +1,91 @@
+"""Chunk inference latency of the house VLA (one observation -> H actions), per device.
+
+Times HouseVlaPolicy.infer end to end (image upload and tokenising included) with a randomly
+initialised model of the given size; latency does not depend on the weights. Also prints the
+amortised cost per control step when a chunk of H actions is executed open loop.
+
+    python benchmarks/policy_latency.py                       # CPU, and CUDA if present
+    python benchmarks/policy_latency.py --width 256 --layers 6 --image-size 224
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig, HouseVlaPolicy
+from knows_drake.policies.interface import Observation
+
+INSTRUCTION = "pick up the black bowl between the plate and the ramekin and place it on the plate"
+
+
+def measure(config: HouseVlaConfig, device: str, repeats: int, hooked: bool) -> tuple[float, float]:
+    torch.manual_seed(0)
+    policy = HouseVlaPolicy(
+        HouseVla(config), device=device, hooked_layers=[config.layers - 1] if hooked else []
+    )
+    rng = np.random.default_rng(0)
+    size = config.image_size
+    observation = Observation(
+        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        np.zeros(8),
+        INSTRUCTION,
+    )
+    for _ in range(5):  # warm-up (kernel selection, allocator)
+        policy.infer(observation)
+    samples = []
+    for _ in range(repeats):
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        policy.infer(observation)  # returns host numpy actions: includes the device sync
+        samples.append(time.perf_counter() - start)
+    ms = np.array(samples) * 1e3
+    return float(np.median(ms)), float(np.percentile(ms, 95))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--width", type=int, default=128)
+    parser.add_argument("--layers", type=int, default=4)
+    parser.add_argument("--heads", type=int, default=4)
+    parser.add_argument("--chunk", type=int, default=8)
+    parser.add_argument("--repeats", type=int, default=50)
+    args = parser.parse_args(argv)
+    from knows_drake.policies.house_vla import build_vocabulary
+
+    config = HouseVlaConfig(
+        image_size=args.image_size,
+        agentview_patch=args.image_size // 16,
+        wrist_patch=args.image_size // 8,
+        width=args.width,
+        layers=args.layers,
+        heads=args.heads,
+        chunk=args.chunk,
+        vocabulary=build_vocabulary([INSTRUCTION]),
+    )
+    parameters = sum(p.numel() for p in HouseVla(config).parameters())
+    print(
+        f"house VLA: {parameters / 1e6:.2f} M parameters, {config.prefix_length + config.chunk} "
+        f"tokens, chunk H = {config.chunk}, {torch.get_num_threads()} CPU threads"
+    )
+    print("| device | hooks | chunk median / p95 (ms) | per control step, amortised (ms) |")
+    print("|---|---|---|---|")
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        for hooked in (False, True):
+            median, p95 = measure(config, device, args.repeats, hooked)
+            print(
+                f"| {device} | {'last layer' if hooked else 'none'} | {median:.2f} / {p95:.2f} | "
+                f"{median / config.chunk:.2f} |"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
