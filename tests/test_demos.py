@@ -41,3 +41,21 @@ def test_recorded_episodes_load_with_lerobot(tmp_path):
     assert np.all(np.abs(frame["action"].numpy()) <= 1.0)
     record = json.loads((root / "knows_drake_demos.json").read_text())
     assert record["frames"] == 12 and len(record["fingerprint"]) == 64
+
+
+def test_parallel_recording_writes_the_same_episodes(tmp_path):
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    task = demo_tasks()[0]
+    kwargs = dict(tasks=[task], episodes=2, image_size=32, max_steps=4, keep_failures=True)
+    record_demonstrations(tmp_path / "serial", progress=False, **kwargs)
+    record_demonstrations(tmp_path / "parallel", workers=2, progress=False, **kwargs)
+    serial, parallel = (
+        LeRobotDataset("knows-drake/expert-demos", root=tmp_path / name)
+        for name in ("serial", "parallel")
+    )
+    assert serial.num_frames == parallel.num_frames == 8
+    for index in (0, 5):
+        for key in ("observation.images.image", "observation.state", "action"):
+            np.testing.assert_array_equal(serial[index][key].numpy(), parallel[index][key].numpy())

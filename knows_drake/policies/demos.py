@@ -79,6 +79,50 @@ class DemoStats:
     skipped: dict = field(default_factory=dict)  # name -> why the expert cannot do it
 
 
+_SCENES: dict = {}  # per process: the scene of the task it recorded last
+
+
+def record_episode(
+    libero_suite: str, name: str, instruction: str, episode: int, image_size: int, max_steps
+) -> tuple[bool, list[dict]]:
+    """One expert episode of a standard LIBERO task: (success, frames). Reuses this process's
+    scene of the same task (building one takes seconds)."""
+    from knows_drake.benchmark.init_states import load_init_states
+    from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
+    from knows_drake.sim.libero_scene import AGENTVIEW, WRIST, LiberoScene
+    from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
+
+    key = (libero_suite, name, image_size)
+    if key not in _SCENES:
+        for old in _SCENES.values():
+            old[0].close()
+        _SCENES.clear()
+        bddl = task_bddl_file(libero_suite, name)
+        scene = LiberoScene(bddl, image_size=image_size, cameras=(AGENTVIEW, WRIST))
+        init_states = load_init_states(task_init_states_file(libero_suite, name))
+        _SCENES[key] = (scene, init_states, derive_plan(bddl))
+    scene, init_states, plan = _SCENES[key]
+    limit = max_steps or (550 if libero_suite == "libero_10" else 300)
+    scene.reset(init_states[episode % len(init_states)], seed=7, settle_steps=20)
+    expert = ScriptedExpert.from_scene(plan, scene)
+    frames = []
+    for _ in range(limit):
+        action = expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
+        frames.append(
+            {
+                IMAGE_KEYS["agentview"]: np.array(scene.rgb(AGENTVIEW)),
+                IMAGE_KEYS["wrist"]: np.array(scene.rgb(WRIST)),
+                "observation.state": proprio_state(scene),
+                "action": np.asarray(action, dtype=np.float32),
+                "task": instruction,
+            }
+        )
+        scene.step(action)
+        if scene.success():
+            return True, frames
+    return False, frames
+
+
 def record_demonstrations(
     root,
     *,
@@ -87,83 +131,80 @@ def record_demonstrations(
     image_size: int = 128,
     max_steps: int | None = None,
     keep_failures: bool = False,
+    workers: int = 1,
     repo_id: str = "knows-drake/expert-demos",
     progress: bool = True,
 ) -> DemoStats:
-    """Records `episodes` expert episodes per task into a new LeRobotDataset at `root`."""
+    """Records `episodes` expert episodes per task into a new LeRobotDataset at `root`.
+
+    With `workers` > 1, spawned processes render episodes and this process writes them, each
+    as soon as it is done (in order per task, so the dataset does not depend on the timing).
+    """
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
-    from knows_drake.benchmark.init_states import load_init_states
-    from knows_drake.policies.scripted_expert import (
-        ScriptedExpert,
-        UnsupportedTaskError,
-        derive_plan,
-    )
-    from knows_drake.sim.libero_scene import AGENTVIEW, WRIST, LiberoScene
-    from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
+    from knows_drake.policies.scripted_expert import UnsupportedTaskError, derive_plan
+    from knows_drake.sim.libero_setup import task_bddl_file
 
     tasks = demo_tasks() if tasks is None else list(tasks)
     root = Path(root)
     if root.exists():
         raise ValueError(f"{root} exists: give a new folder for the dataset")
-    dataset = LeRobotDataset.create(
-        repo_id, fps=FPS, features=features(image_size), root=root, use_videos=False,
-        robot_type="panda",
-    )  # fmt: skip
     stats = DemoStats()
-    bar = tqdm(total=len(tasks) * episodes, unit="episode", disable=not progress)
+    jobs = []
     for libero_suite, name, instruction in tasks:
-        bddl = task_bddl_file(libero_suite, name)
         try:
-            plan = derive_plan(bddl)
+            derive_plan(task_bddl_file(libero_suite, name))
         except UnsupportedTaskError as error:  # e.g. opening a drawer: not pick-and-place
             logger.warning("no demonstrations for %s: %s", name, error)
             stats.per_task[name] = [0, 0]
             stats.skipped[name] = str(error)
-            bar.update(episodes)
             continue
-        scene = LiberoScene(bddl, image_size=image_size, cameras=(AGENTVIEW, WRIST))
-        init_states = load_init_states(task_init_states_file(libero_suite, name))
-        limit = max_steps or (550 if libero_suite == "libero_10" else 300)
-        kept = 0
-        for episode in range(episodes):
-            scene.reset(init_states[episode % len(init_states)], seed=7, settle_steps=20)
-            expert = ScriptedExpert.from_scene(plan, scene)
-            frames, success = [], False
-            for _ in range(limit):
-                action = expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
-                frames.append(
-                    {
-                        IMAGE_KEYS["agentview"]: np.array(scene.rgb(AGENTVIEW)),
-                        IMAGE_KEYS["wrist"]: np.array(scene.rgb(WRIST)),
-                        "observation.state": proprio_state(scene),
-                        "action": np.asarray(action, dtype=np.float32),
-                        "task": instruction,
-                    }
-                )
-                scene.step(action)
-                if scene.success():
-                    success = True
-                    break
-            stats.episodes_tried += 1
-            if success or keep_failures:
-                for frame in frames:
-                    dataset.add_frame(frame)
-                dataset.save_episode()
-                kept += 1
-                stats.frames += len(frames)
-            bar.update()
-        scene.close()
-        stats.episodes_kept += kept
-        stats.per_task[name] = [kept, episodes]
+        stats.per_task[name] = [0, episodes]
+        jobs += [
+            (libero_suite, name, instruction, e, image_size, max_steps) for e in range(episodes)
+        ]
+    dataset = LeRobotDataset.create(
+        repo_id, fps=FPS, features=features(image_size), root=root, use_videos=False,
+        robot_type="panda",
+    )  # fmt: skip
+    bar = tqdm(total=len(jobs), unit="episode", disable=not progress)
+
+    def write(job, result):
+        success, frames = result
+        stats.episodes_tried += 1
+        if success or keep_failures:
+            for frame in frames:
+                dataset.add_frame(frame)
+            dataset.save_episode()
+            stats.episodes_kept += 1
+            stats.frames += len(frames)
+            stats.per_task[job[1]][0] += 1
+        bar.update()
+
+    if workers <= 1:
+        for job in jobs:
+            write(job, record_episode(*job))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # spawn: forked workers that inherit an OpenGL context fail to render (NOTES.md).
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=context) as pool:
+            for job, result in zip(jobs, pool.map(_record_job, jobs), strict=True):
+                write(job, result)  # map keeps job order: the dataset is reproducible
     bar.close()
     dataset.finalize()
     (root / "knows_drake_demos.json").write_text(
         json.dumps({**stats.__dict__, "image_size": image_size, "fingerprint": fingerprint(root)})
     )
     return stats
+
+
+def _record_job(job):
+    return record_episode(*job)
 
 
 def fingerprint(root) -> str:
@@ -186,6 +227,7 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=20, help="per task")
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--task", action="append", help="LIBERO task name(s); default: all")
+    parser.add_argument("--workers", type=int, default=1, help="spawned rendering processes")
     args = parser.parse_args(argv)
     tasks = demo_tasks()
     if args.task:
@@ -195,7 +237,11 @@ def main(argv=None) -> int:
         tasks = [t for t in tasks if t[1] in args.task]
     start = time.perf_counter()
     stats = record_demonstrations(
-        args.out, tasks=tasks, episodes=args.episodes, image_size=args.image_size
+        args.out,
+        tasks=tasks,
+        episodes=args.episodes,
+        image_size=args.image_size,
+        workers=args.workers,
     )
     print(
         f"{stats.episodes_kept}/{stats.episodes_tried} episodes kept, {stats.frames} frames, "
