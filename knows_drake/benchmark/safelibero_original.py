@@ -272,6 +272,23 @@ class StateLayout:
         start = 1 + self.qpos_address(name)
         return state[start : start + 3], state[start + 3 : start + 7]
 
+    # Slices into a state row [time, qpos, qvel] (for copying joint blocks between layouts).
+
+    def qpos(self, name: str) -> slice:
+        start = 1 + self.qpos_address(name)
+        return slice(start, start + FREE_JOINT_QPOS)
+
+    def qvel(self, name: str) -> slice:
+        start = 1 + self.nq + self.qvel_address(name)
+        return slice(start, start + FREE_JOINT_QVEL)
+
+    def robot(self) -> tuple[slice, slice]:
+        return slice(1, 1 + ROBOT_QPOS), slice(1 + self.nq, 1 + self.nq + ROBOT_QPOS)
+
+    def fixtures(self) -> tuple[slice, slice]:
+        q_end, v_end = 1 + self.nq, 1 + self.nq + self.nv
+        return slice(q_end - self.fixture_dofs, q_end), slice(v_end - self.fixture_dofs, v_end)
+
 
 def in_workspace(position: Sequence[float]) -> bool:
     return bool(np.max(np.abs(np.asarray(position[:2], dtype=float))) < WORKSPACE_HALF_WIDTH_M)

@@ -57,7 +57,6 @@ from knows_drake.benchmark.obstacles import (
 )
 from knows_drake.benchmark.safelibero_original import (
     FREE_JOINT_QPOS,
-    FREE_JOINT_QVEL,
     ROBOT_QPOS,
     BddlProblem,
     SafeLiberoTree,
@@ -300,41 +299,10 @@ def _quat_wxyz(R: np.ndarray) -> np.ndarray:
     return quat
 
 
-@dataclass(frozen=True)
-class _StateBlocks:
-    """Where each joint block sits in a flat state [time, qpos, qvel] (by object name)."""
-
-    object_names: tuple[str, ...]
-    fixture_dofs: int
-
-    @property
-    def nq(self) -> int:
-        return ROBOT_QPOS + FREE_JOINT_QPOS * len(self.object_names) + self.fixture_dofs
-
-    @property
-    def nv(self) -> int:
-        return ROBOT_QPOS + FREE_JOINT_QVEL * len(self.object_names) + self.fixture_dofs
-
-    def qpos(self, name: str) -> slice:
-        start = ROBOT_QPOS + FREE_JOINT_QPOS * self.object_names.index(name)
-        return slice(1 + start, 1 + start + FREE_JOINT_QPOS)
-
-    def qvel(self, name: str) -> slice:
-        start = 1 + self.nq + ROBOT_QPOS + FREE_JOINT_QVEL * self.object_names.index(name)
-        return slice(start, start + FREE_JOINT_QVEL)
-
-    def robot(self) -> tuple[slice, slice]:
-        return slice(1, 1 + ROBOT_QPOS), slice(1 + self.nq, 1 + self.nq + ROBOT_QPOS)
-
-    def fixtures(self) -> tuple[slice, slice]:
-        q_end, v_end = 1 + self.nq, 1 + self.nq + self.nv
-        return slice(q_end - self.fixture_dofs, q_end), slice(v_end - self.fixture_dofs, v_end)
-
-
 def _assemble_state(
     standard_row: np.ndarray,
-    standard: _StateBlocks,
-    ours: _StateBlocks,
+    standard: StateLayout,
+    ours: StateLayout,
     poses: dict[str, tuple[np.ndarray, np.ndarray]],
 ) -> np.ndarray:
     """Our scene's state: the standard row's joints copied by name, our objects at ``poses``."""
@@ -352,7 +320,7 @@ def _assemble_state(
     return row
 
 
-def _standard_xy(standard_row, blocks: _StateBlocks, name: str) -> np.ndarray:
+def _standard_xy(standard_row, blocks: StateLayout, name: str) -> np.ndarray:
     return np.asarray(standard_row[blocks.qpos(name)][:2], dtype=float)
 
 
@@ -398,9 +366,9 @@ def episode_scenarios(
     problem = parse_bddl(standard_bddl)
     states = load_init_states(task_init_states_file(task.libero_suite, task.name))
     fixture_dofs = StateLayout.for_state_size(problem, states.shape[1]).fixture_dofs
-    standard_blocks = _StateBlocks(problem.object_names, fixture_dofs)
+    standard_blocks = StateLayout(problem.object_names, fixture_dofs)
     added = (*task_file.obstacle_names, *((task_file.pedestal,) if task_file.pedestal else ()))
-    our_blocks = _StateBlocks((*problem.object_names, *added), fixture_dofs)
+    our_blocks = StateLayout((*problem.object_names, *added), fixture_dofs)
     scene_spec = spec.scenes[problem.problem_name.lower()]
     target = problem.target_objects[0]
     destination = _goal_destination(standard_bddl.read_text(), problem, target)
@@ -566,7 +534,7 @@ def _check_scene_layout(scene: LiberoScene, scenario: EpisodeScenario) -> None:
     names = scene.movable_object_names
     if names != parse_bddl(scenario.bddl_file).object_names:
         raise RuntimeError(f"scene objects {names} are not the task file's, in its order")
-    blocks = _StateBlocks(names, model.nq - ROBOT_QPOS - FREE_JOINT_QPOS * len(names))
+    blocks = StateLayout(names, model.nq - ROBOT_QPOS - FREE_JOINT_QPOS * len(names))
     for name in names:
         address = int(model.joint(f"{name}_joint0").qposadr[0])
         if address != blocks.qpos(name).start - 1:
