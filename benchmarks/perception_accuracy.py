@@ -37,21 +37,27 @@ def _tracks(diagram, context):
     return diagram.GetOutputPort("tracked_objects").Eval(context)
 
 
-def static_scene(scenario, image_size: int) -> dict:
-    """t = 0 accuracy of every fitted object in one scenario."""
+def _oracle_runner(scenario, policy: str, image_size: int):
+    """The run command's (cached) tracked_oracle episode runner for this scenario's scene."""
     from knows_drake import run as knows_run
-    from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid
-    from knows_drake.benchmark.scenarios import reset_scene
 
     options = knows_run.RunOptions(
         suite=scenario.suite,
         task=scenario.task_index,
         level=scenario.level,
         methods=("tracked_oracle",),
-        policy="idle",
+        policy=policy,
         image_size=image_size,
     )
-    runner = knows_run._runner("tracked_oracle", scenario, options)
+    return knows_run._runner("tracked_oracle", scenario, options)
+
+
+def static_scene(scenario, image_size: int) -> dict:
+    """t = 0 accuracy of every fitted object in one scenario."""
+    from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid
+    from knows_drake.benchmark.scenarios import reset_scene
+
+    runner = _oracle_runner(scenario, "idle", image_size)
     scene, diagram = runner.scene, runner.diagram
     context = runner.simulator.get_mutable_context()
     diagram.SetDefaultContext(context)
@@ -83,18 +89,9 @@ def static_scene(scenario, image_size: int) -> dict:
 
 def moving_episode(scenario, image_size: int) -> dict:
     """Per-step tracking error of the moving obstacle and of the carried target."""
-    from knows_drake import run as knows_run
     from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid
 
-    options = knows_run.RunOptions(
-        suite=scenario.suite,
-        task=scenario.task_index,
-        level=scenario.level,
-        methods=("tracked_oracle",),
-        policy="expert",
-        image_size=image_size,
-    )
-    runner = knows_run._runner("tracked_oracle", scenario, options)
+    runner = _oracle_runner(scenario, "expert", image_size)
     followed = {"obstacle": scenario.active_obstacle, "carried": scenario.target_object}
     start_truth = {}
     errors = {role: [] for role in followed}

@@ -59,10 +59,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from knows_drake.policies.house_vla import build_vocabulary
 
-    config = HouseVlaConfig(
-        image_size=args.image_size,
-        agentview_patch=args.image_size // 16,
-        wrist_patch=args.image_size // 8,
+    config = HouseVlaConfig.for_image_size(
+        args.image_size,
         width=args.width,
         layers=args.layers,
         heads=args.heads,

@@ -75,10 +75,8 @@ def _model_config(config: TrainConfig, dataset):
     from knows_drake.policies.house_vla import HouseVlaConfig, build_vocabulary
 
     size = dataset.meta.features["observation.images.image"]["shape"][0]
-    return HouseVlaConfig(
-        image_size=size,
-        agentview_patch=max(1, size // 16),
-        wrist_patch=max(1, size // 8),
+    return HouseVlaConfig.for_image_size(
+        size,
         width=config.width,
         layers=config.layers,
         heads=config.heads,

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from knows_drake.geometry.camera import back_project
+
 
 @dataclass(frozen=True, eq=False)
 class CameraFrame:
@@ -82,7 +84,4 @@ class CameraFrame:
         v, u = np.nonzero(mask)
         z = self.depth[v, u].astype(float)
         valid = np.isfinite(z) & (z > self.near) & (z < self.far)
-        u, v, z = u[valid], v[valid], z[valid]
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        p_C = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1)
-        return p_C @ self.R_WC.T + self.p_WC
+        return back_project(self.K, self.R_WC, self.p_WC, u[valid], v[valid], z[valid])

@@ -50,6 +50,16 @@ class HouseVlaConfig:
             if self.image_size % patch:
                 raise ValueError(f"image_size {self.image_size} is not a multiple of {patch}")
 
+    @classmethod
+    def for_image_size(cls, image_size: int, **fields) -> HouseVlaConfig:
+        """The default token grids (16 x 16 agent view, 8 x 8 wrist) at `image_size` px."""
+        return cls(
+            image_size=image_size,
+            agentview_patch=max(1, image_size // 16),
+            wrist_patch=max(1, image_size // 8),
+            **fields,
+        )
+
     @property
     def head_dim(self) -> int:
         return self.width // self.heads

@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from knows_drake.geometry.camera import back_project
 from knows_drake.sim.libero_setup import ensure_libero_offline
 
 LIBERO_ACTION_SIZE = 7
@@ -166,10 +167,7 @@ class CameraInfo:
 
     def back_project(self, u, v, depth) -> np.ndarray:
         """World points p_W (N, 3) seen at pixels (u = column, v = row) with z-depth `depth`."""
-        u, v, depth = (np.asarray(x, dtype=float).reshape(-1) for x in (u, v, depth))
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        p_C = np.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], axis=-1)
-        return self.X_WC.transform(p_C)
+        return back_project(self.K, self.X_WC.rotation, self.X_WC.translation, u, v, depth)
 
 
 @dataclass(frozen=True)
