@@ -3,6 +3,11 @@
     python -m knows_drake.run --level II
     python -m knows_drake.run --suite spatial --task 0 --level II --method naive --episodes 5 \\
         --policy expert
+    python -m knows_drake.run --level III --policy runs/house_vla/policy  # a checkpoint folder
+
+Policies: `house` (default) is the house VLA checkpoint shipped in the package, run in receding
+horizon (`--actions-per-chunk` of each chunk); a folder holding a house-VLA checkpoint works the
+same way; `expert` is the privileged scripted expert; `idle` holds still.
     python -m knows_drake.run --safelibero-root /path/to/SafeLIBERO/libero/libero --level I
 
 Each finished episode is appended as one JSON line to the results file (default
@@ -20,7 +25,9 @@ from pathlib import Path
 LEVELS = ("I", "II", "III")
 SUITES = ("spatial", "object", "goal", "long")
 METHODS = ("no_cbf", "naive", "tracked_oracle")  # tracked_oracle renders the cameras
-POLICIES = ("expert", "idle")  # idle: holds still (measures the displacement rule's false alarms)
+# house: the shipped house VLA; idle: holds still (measures the displacement rule's false alarms).
+# A checkpoint folder is accepted too.
+POLICIES = ("house", "expert", "idle")
 
 
 @dataclass(frozen=True)
@@ -30,7 +37,8 @@ class RunOptions:
     level: str = "II"
     methods: tuple[str, ...] = ("no_cbf", "naive")
     episodes: tuple[int, ...] = tuple(range(5))
-    policy: str = "expert"
+    policy: str = "house"
+    actions_per_chunk: int = 4
     workers: int = 1
     results: Path | None = None
     safelibero_root: Path | None = None
@@ -75,7 +83,17 @@ def parse_args(argv=None) -> RunOptions:
         default=tuple(range(5)),
         help="a count (5), a range (10-19) or a list (3,7,9); 50 per task",
     )
-    parser.add_argument("--policy", default="expert", help=f"one of {', '.join(POLICIES)}")
+    parser.add_argument(
+        "--policy",
+        default="house",
+        help=f"one of {', '.join(POLICIES)}, or a house-VLA checkpoint folder",
+    )
+    parser.add_argument(
+        "--actions-per-chunk",
+        type=int,
+        default=4,
+        help="VLA policies: actions executed from each chunk before the next inference",
+    )
     parser.add_argument("--workers", type=int, default=1, help="parallel episode processes")
     parser.add_argument("--results", type=Path, help="JSON-lines results file")
     parser.add_argument(
@@ -100,8 +118,13 @@ def parse_args(argv=None) -> RunOptions:
     for method in methods:
         if method not in METHODS:
             fail(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    if args.policy not in POLICIES:
-        fail(f"unknown policy {args.policy!r}; choose one of {', '.join(POLICIES)}")
+    if args.policy not in POLICIES and not Path(args.policy).is_dir():
+        fail(
+            f"unknown policy {args.policy!r}; choose one of {', '.join(POLICIES)} "
+            "or give a checkpoint folder"
+        )
+    if args.actions_per_chunk < 1:
+        fail("--actions-per-chunk must be at least 1")
     if not all(0 <= e < 50 for e in args.episodes) or not args.episodes:
         fail("episodes must lie in 0-49 (50 per task and level)")
     if args.workers < 1:
@@ -125,6 +148,7 @@ def parse_args(argv=None) -> RunOptions:
         methods=methods,
         episodes=tuple(args.episodes),
         policy=args.policy,
+        actions_per_chunk=args.actions_per_chunk,
         workers=args.workers,
         results=args.results,
         safelibero_root=args.safelibero_root,
@@ -154,12 +178,23 @@ _SCENES: dict = {}
 _RUNNERS: dict = {}
 
 
-def make_policy_system(name: str, scenario, scene):
+_VLAS: dict = {}  # per process: checkpoint folder -> loaded policy (shared by the runners)
+
+
+def make_policy_system(name: str, scenario, scene, *, actions_per_chunk: int = 4):
     """The policy as a LeafSystem whose input ports are named after the scene's outputs."""
     if name == "idle":
         from knows_drake.systems.idle_policy import IdlePolicy
 
         return IdlePolicy()
+    if name == "house" or (name not in POLICIES and Path(name).is_dir()):
+        from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT, load_house_policy
+        from knows_drake.systems.vla_policy import VlaPolicy
+
+        folder = SHIPPED_CHECKPOINT if name == "house" else Path(name)
+        if folder not in _VLAS:
+            _VLAS[folder] = load_house_policy(folder)
+        return VlaPolicy(_VLAS[folder], scenario.instruction, actions_per_chunk=actions_per_chunk)
     if name != "expert":
         raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
     from knows_drake.benchmark.scenarios import reset_scene
@@ -185,13 +220,22 @@ def _runner(method: str, scenario, options: RunOptions):
         libero_filter_config,
     )
 
-    key = (method, options.policy, options.solver, options.image_size, scenario.scene_key)
+    key = (
+        method,
+        options.policy,
+        options.actions_per_chunk,
+        options.solver,
+        options.image_size,
+        scenario.scene_key,
+    )
     if key not in _RUNNERS:
         scene_key = (scenario.scene_key, options.image_size)
         if scene_key not in _SCENES:
             _SCENES[scene_key] = make_scene(scenario, image_size=options.image_size)
         scene = _SCENES[scene_key]
-        policy = make_policy_system(options.policy, scenario, scene)
+        policy = make_policy_system(
+            options.policy, scenario, scene, actions_per_chunk=options.actions_per_chunk
+        )
         kwargs = {}
         if method != "no_cbf":
             kwargs = dict(filter_config=libero_filter_config(), solver=options.solver)

@@ -4,7 +4,14 @@ Seeded and resumable: `<out>/last.pt` holds the model, optimiser, step and rando
 written every `--checkpoint-every` steps; a re-run with the same `--out` continues from it. At
 the end the policy is exported to `<out>/policy` (safetensors + config, with the dataset's
 fingerprint and this command) and the loss curve to `<out>/loss.png` (and `loss.csv`). The same
-code runs on a GPU (`--device cuda`) and, slowly, on the CPU.
+code runs on a GPU (`--device cuda`, bf16 autocast) and, slowly, on the CPU.
+
+Every frame is decoded once (through lerobot's loader) into tensors on the training device, so
+a step gathers its batch by index instead of decoding PNGs (50k frames at 128 px are about 5 GB
+of uint8). Action chunks are cut from the episode's own actions and padded past its end as
+lerobot's `delta_timestamps` does (padding masked out of the loss). Both images are shifted by up
+to `--shift` pixels per sample (replicate padding), the usual remedy for behaviour cloning
+from few demonstrations.
 
     python -m knows_drake.train --data data/demos --out runs/house_vla --steps 20000
     python -m knows_drake.train --data data/demos --out runs/tiny --steps 200 --width 64
@@ -45,6 +52,8 @@ class TrainConfig:
     heads: int = 4
     kv_heads: int = 1
     chunk: int = 8
+    shift: int = 4
+    time_limit: float = 0.0  # seconds; > 0: save and stop (resumably) once exceeded
 
 
 def _seed_everything(seed: int) -> None:
@@ -62,13 +71,75 @@ def _dataset(config: TrainConfig):
     root = Path(config.data)
     if not (root / "meta").is_dir():
         raise ValueError(f"{root} is not a LeRobotDataset (no meta/); record one first")
-    info = json.loads((root / "meta" / "info.json").read_text())
-    fps = info["fps"]
-    return LeRobotDataset(
-        "knows-drake/expert-demos",
-        root=root,
-        delta_timestamps={"action": [i / fps for i in range(config.chunk)]},
-    )
+    return LeRobotDataset("knows-drake/expert-demos", root=root)
+
+
+class PreloadedFrames:
+    """Every frame of a demonstration dataset as tensors on one device, and batches of them:
+    uint8 images, states, word ids, and H-step action chunks that stop at their episode's end."""
+
+    def __init__(self, dataset, model, chunk: int, device, workers: int = 0):
+        import torch
+
+        loader = torch.utils.data.DataLoader(
+            dataset, batch_size=256, shuffle=False, num_workers=workers
+        )
+        columns = {k: [] for k in ("image", "wrist", "state", "action", "episode", "words")}
+        for batch in loader:
+            to_uint8 = lambda x: (x * 255.0).round().to(torch.uint8)  # noqa: E731
+            columns["image"].append(to_uint8(batch["observation.images.image"]))
+            columns["wrist"].append(to_uint8(batch["observation.images.wrist_image"]))
+            columns["state"].append(batch["observation.state"].float())
+            columns["action"].append(batch["action"].float())
+            columns["episode"].append(batch["episode_index"].long())
+            columns["words"].append(model.tokenize(list(batch["task"])))
+        data = {k: torch.cat(v).to(device) for k, v in columns.items()}
+        self.images, self.wrist = data["image"], data["wrist"]
+        self.state, self.actions, self.words = data["state"], data["action"], data["words"]
+        episode = data["episode"]
+        if torch.any(episode[1:] < episode[:-1]):
+            raise ValueError("dataset frames are not grouped by episode")
+        # index of the last frame of each frame's episode
+        change = torch.nonzero(episode[1:] != episode[:-1]).flatten()
+        ends = torch.cat([change, torch.tensor([len(episode) - 1], device=device)])
+        self.episode_end = ends[torch.searchsorted(ends, torch.arange(len(episode), device=device))]
+        self.offsets = torch.arange(chunk, device=device)
+        self.device = device
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+    def batch(self, indices, generator, shift: int):
+        import torch
+
+        steps = indices[:, None] + self.offsets[None]
+        valid = steps <= self.episode_end[indices, None]
+        steps = torch.minimum(steps, self.episode_end[indices, None])
+        return {
+            "observation.images.image": _shifted(self.images[indices], shift, generator),
+            "observation.images.wrist_image": _shifted(self.wrist[indices], shift, generator),
+            "observation.state": self.state[indices],
+            "words": self.words[indices],
+            "action": self.actions[steps],
+            "action_is_pad": ~valid,
+        }
+
+
+def _shifted(images, shift: int, generator):
+    """uint8 (B, 3, H, W) -> float [0, 1], each image translated by up to `shift` px."""
+    import torch
+    from torch.nn import functional
+
+    images = images.float() / 255.0
+    if shift <= 0:
+        return images
+    b, _, h, w = images.shape
+    padded = functional.pad(images, (shift,) * 4, mode="replicate")
+    dy, dx = torch.randint(0, 2 * shift + 1, (2, b), generator=generator, device=images.device)
+    rows = (torch.arange(h, device=images.device)[None] + dy[:, None])[:, :, None]
+    cols = (torch.arange(w, device=images.device)[None] + dx[:, None])[:, None, :]
+    batch = torch.arange(b, device=images.device)[:, None, None]
+    return padded.permute(0, 2, 3, 1)[batch, rows, cols].permute(0, 3, 1, 2)
 
 
 def _model_config(config: TrainConfig, dataset):
@@ -86,21 +157,27 @@ def _model_config(config: TrainConfig, dataset):
     )
 
 
-def _loss(model, batch, device):
+def _loss(model, batch):
     import torch
 
-    agentview = batch["observation.images.image"].to(device)
-    wrist = batch["observation.images.wrist_image"].to(device)
-    words = model.tokenize(list(batch["task"])).to(device)
-    state = batch["observation.state"].to(device)
-    target = batch["action"].to(device)
-    valid = (~batch["action_is_pad"].to(device)).float()[..., None]
-    error = torch.abs(model(agentview, wrist, words, state) - target) * valid
+    predicted = model(
+        batch["observation.images.image"],
+        batch["observation.images.wrist_image"],
+        batch["words"],
+        batch["observation.state"],
+    )
+    target = batch["action"]
+    valid = (~batch["action_is_pad"]).float()[..., None]
+    error = torch.abs(predicted.float() - target) * valid
     return error.sum() / (valid.sum() * target.shape[-1]).clamp(min=1.0)
 
 
-def train(config: TrainConfig, *, command: str = "", progress: bool = True) -> dict:
-    """Trains (or continues) and exports the policy; returns a summary."""
+def train(
+    config: TrainConfig, *, command: str = "", progress: bool = True, stop_at: int | None = None
+) -> dict:
+    """Trains (or continues) and exports the policy; returns a summary. Stopping early (at step
+    `stop_at`, or when `config.time_limit` runs out) saves `last.pt` and exports nothing: run
+    the same command again to continue."""
     import torch
     from tqdm import tqdm
 
@@ -156,35 +233,36 @@ def train(config: TrainConfig, *, command: str = "", progress: bool = True) -> d
         )
         last.with_suffix(".tmp").replace(last)  # atomic: a killed run keeps the previous one
 
-    generator = torch.Generator().manual_seed(config.seed + step)
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_size=config.batch_size,
-        shuffle=True,
-        num_workers=config.workers,
-        drop_last=len(dataset) >= config.batch_size,
-        generator=generator,
-        persistent_workers=config.workers > 0,
-    )
+    frames = PreloadedFrames(dataset, model, config.chunk, device, workers=config.workers)
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
     bar = tqdm(total=config.steps, initial=step, unit="step", disable=not progress)
     started = time.perf_counter()
     while step < config.steps:
-        for batch in loader:
-            loss = _loss(model, batch, device)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            optimiser.step()
-            scheduler.step()
-            step += 1
-            losses.append(loss.item())
-            if step % config.log_every == 0:
-                bar.set_postfix(loss=f"{np.mean(losses[-config.log_every :]):.4f}")
-            bar.update()
-            if step % config.checkpoint_every == 0 or step == config.steps:
-                save()
-            if step >= config.steps:
-                break
+        # One generator per step, seeded by (seed, step): a resumed run draws the same batches.
+        generator = torch.Generator(device=device).manual_seed(config.seed * 1_000_003 + step)
+        indices = torch.randint(
+            0, len(frames), (config.batch_size,), generator=generator, device=device
+        )
+        with autocast:
+            loss = _loss(model, frames.batch(indices, generator, config.shift))
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimiser.step()
+        scheduler.step()
+        step += 1
+        losses.append(loss.item())
+        if step % config.log_every == 0:
+            bar.set_postfix(loss=f"{np.mean(losses[-config.log_every :]):.4f}")
+        bar.update()
+        if step % config.checkpoint_every == 0 or step == config.steps:
+            save()
+        out_of_time = config.time_limit > 0 and time.perf_counter() - started > config.time_limit
+        if step < config.steps and (step == stop_at or out_of_time):
+            bar.close()
+            save()
+            _write_loss_curve(out, losses)
+            return {"steps": step, "stopped_early": True, "seconds": time.perf_counter() - started}
     bar.close()
     save()
     export = save_checkpoint(

@@ -21,7 +21,8 @@ def run_module(*args, cwd=None):
 def test_defaults_are_sensible():
     options = parse_args(["--level", "II"])
     assert (options.suite, options.task, options.level) == ("spatial", 0, "II")
-    assert options.methods == ("no_cbf", "naive") and options.policy == "expert"
+    assert options.methods == ("no_cbf", "naive") and options.policy == "house"
+    assert options.actions_per_chunk == 4
     assert options.episodes == (0, 1, 2, 3, 4)
     assert str(options.results_path) == "results/spatial_0_II.jsonl"
     assert parse_args(["--episodes", "10-12"]).episodes == (10, 11, 12)
@@ -35,7 +36,8 @@ def test_defaults_are_sensible():
         (["--task", "4"], "task index 4 out of range; each suite has tasks 0-3"),
         (["--level", "IV"], "unknown level 'IV'; choose one of I, II, III"),
         (["--method", "knows"], "unknown method 'knows'"),
-        (["--policy", "pi0"], "unknown policy 'pi0'; choose one of expert, idle"),
+        (["--policy", "pi0"], "unknown policy 'pi0'; choose one of house, expert, idle or give"),
+        (["--actions-per-chunk", "0"], "--actions-per-chunk must be at least 1"),
         (["--episodes", "60"], "episodes must lie in 0-49"),
         (["--episodes", "a-b"], "give a count (5), a range (10-19) or a list"),
         (["--safelibero-root", "/nonexistent"], "is not a directory"),
@@ -52,7 +54,8 @@ def test_bad_arguments_get_one_line_errors(args, message):
 @pytest.mark.slow
 def test_one_episode_end_to_end_and_resume(tmp_path):
     results = tmp_path / "results.jsonl"
-    args = ["--level", "II", "--episodes", "1", "--method", "naive", "--results", str(results)]
+    args = ["--level", "II", "--episodes", "1", "--method", "naive", "--policy", "expert"]
+    args += ["--results", str(results)]
     first = run_module(*args, cwd=tmp_path)
     assert first.returncode == 0, first.stderr[-2000:]
     assert "naive          spatial/0     II    1" in first.stdout

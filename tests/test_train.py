@@ -51,3 +51,65 @@ def test_an_interrupted_run_resumes_where_it_stopped(tiny_dataset, tmp_path):
 def test_bad_arguments_get_a_one_line_error(tmp_path, capsys):
     assert main(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--steps", "1"]) == 2
     assert "not a LeRobotDataset" in capsys.readouterr().err
+
+
+def test_a_resumed_run_matches_an_uninterrupted_one(tiny_dataset, tmp_path):
+    train(tiny(tiny_dataset, tmp_path / "straight", 20), progress=False)
+    stopped = train(tiny(tiny_dataset, tmp_path / "resumed", 20), progress=False, stop_at=7)
+    assert stopped["stopped_early"] and not (tmp_path / "resumed" / "policy").exists()
+    train(tiny(tiny_dataset, tmp_path / "resumed", 20), progress=False)
+    straight, resumed = ((tmp_path / n / "loss.csv").read_text() for n in ("straight", "resumed"))
+    assert straight == resumed
+
+
+def test_preloaded_chunks_match_lerobots_delta_timestamps(tiny_dataset):
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig
+    from knows_drake.train import PreloadedFrames
+
+    chunk = 4
+    reference = LeRobotDataset(
+        "knows-drake/expert-demos",
+        root=tiny_dataset,
+        delta_timestamps={"action": [i / 20 for i in range(chunk)]},
+    )
+    plain = LeRobotDataset("knows-drake/expert-demos", root=tiny_dataset)
+    model = HouseVla(HouseVlaConfig.for_image_size(32, vocabulary=["<pad>", "<unk>"]))
+    frames = PreloadedFrames(plain, model, chunk, torch.device("cpu"))
+    indices = torch.tensor([0, 9, 10, 11, 12, 23])  # episode ends at 11 and 23
+    batch = frames.batch(indices, torch.Generator().manual_seed(0), shift=0)
+    for row, index in enumerate(indices.tolist()):
+        expected = reference[index]
+        np.testing.assert_array_equal(batch["action_is_pad"][row], expected["action_is_pad"])
+        valid = ~expected["action_is_pad"]
+        np.testing.assert_allclose(batch["action"][row][valid], expected["action"][valid])
+        np.testing.assert_allclose(
+            batch["observation.images.image"][row],
+            expected["observation.images.image"],
+            atol=0.5 / 255,
+        )
+
+
+def test_the_random_shift_translates_whole_images():
+    import torch
+
+    from knows_drake.train import _shifted
+
+    image = torch.arange(16 * 16, dtype=torch.float32).reshape(1, 1, 16, 16).repeat(64, 3, 1, 1)
+    shifted = _shifted((image % 256).to(torch.uint8), 2, torch.Generator().manual_seed(0))
+    original = (image % 256) / 255.0
+    offsets = set()
+    for b in range(64):  # each sample equals the original moved by one (dy, dx) in [-2, 2]^2
+        matches = [
+            (dy, dx)
+            for dy in range(-2, 3)
+            for dx in range(-2, 3)
+            if torch.equal(
+                shifted[b, :, 2:-2, 2:-2], original[b, :, 2 + dy : 14 + dy, 2 + dx : 14 + dx]
+            )
+        ]
+        assert len(matches) == 1
+        offsets.add(matches[0])
+    assert len(offsets) > 10  # samples are shifted independently

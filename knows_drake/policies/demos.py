@@ -59,15 +59,24 @@ def features(image_size: int) -> dict:
     }
 
 
-def proprio_state(scene) -> np.ndarray:
+def scene_proprio_state(scene) -> np.ndarray:
     """[p_WE (3), axis-angle of R_WE (3), finger positions (2)] as LIBERO policies read it."""
-    from pydrake.math import RotationMatrix
+    from knows_drake.policies.chunking import proprio_state
 
-    X_WE = scene.X_WE()
-    angle_axis = RotationMatrix(X_WE.rotation).ToAngleAxis()
-    return np.concatenate(
-        [X_WE.translation, angle_axis.axis() * angle_axis.angle(), scene.gripper_qpos()]
-    ).astype(np.float32)
+    return proprio_state(scene.X_WE().matrix(), scene.gripper_qpos())
+
+
+def scene_observation(scene, instruction: str):
+    """What a VLA sees in `scene` now (the same images and state the demonstrations record)."""
+    from knows_drake.policies.interface import Observation
+    from knows_drake.sim.libero_scene import AGENTVIEW, WRIST
+
+    return Observation(
+        agentview_rgb=np.array(scene.rgb(AGENTVIEW)),
+        wrist_rgb=np.array(scene.rgb(WRIST)),
+        state=scene_proprio_state(scene),
+        instruction=instruction,
+    )
 
 
 @dataclass
@@ -79,16 +88,13 @@ class DemoStats:
     skipped: dict = field(default_factory=dict)  # name -> why the expert cannot do it
 
 
-_SCENES: dict = {}  # per process: the scene of the task it recorded last
+_SCENES: dict = {}  # per process: the scene of the task it used last
 
 
-def record_episode(
-    libero_suite: str, name: str, instruction: str, episode: int, image_size: int, max_steps
-) -> tuple[bool, list[dict]]:
-    """One expert episode of a standard LIBERO task: (success, frames). Reuses this process's
-    scene of the same task (building one takes seconds)."""
+def task_scene(libero_suite: str, name: str, image_size: int):
+    """(scene with both cameras, the task's LIBERO init states) of an obstacle-free task; this
+    process's scene of the same task is reused (building one takes seconds)."""
     from knows_drake.benchmark.init_states import load_init_states
-    from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
     from knows_drake.sim.libero_scene import AGENTVIEW, WRIST, LiberoScene
     from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
 
@@ -97,22 +103,43 @@ def record_episode(
         for old in _SCENES.values():
             old[0].close()
         _SCENES.clear()
-        bddl = task_bddl_file(libero_suite, name)
-        scene = LiberoScene(bddl, image_size=image_size, cameras=(AGENTVIEW, WRIST))
-        init_states = load_init_states(task_init_states_file(libero_suite, name))
-        _SCENES[key] = (scene, init_states, derive_plan(bddl))
-    scene, init_states, plan = _SCENES[key]
-    limit = max_steps or (550 if libero_suite == "libero_10" else 300)
+        scene = LiberoScene(
+            task_bddl_file(libero_suite, name), image_size=image_size, cameras=(AGENTVIEW, WRIST)
+        )
+        _SCENES[key] = (scene, load_init_states(task_init_states_file(libero_suite, name)))
+    return _SCENES[key]
+
+
+def max_steps_for(libero_suite: str) -> int:
+    """SafeLIBERO's episode limit: 300 control steps, 550 for the long (libero_10) suite."""
+    return 550 if libero_suite == "libero_10" else 300
+
+
+def reset_task_scene(scene, init_states, episode: int) -> None:
+    """SafeLIBERO's protocol without obstacles: LIBERO init state `episode`, env.seed(7), 20
+    settling steps."""
     scene.reset(init_states[episode % len(init_states)], seed=7, settle_steps=20)
-    expert = ScriptedExpert.from_scene(plan, scene)
+
+
+def record_episode(
+    libero_suite: str, name: str, instruction: str, episode: int, image_size: int, max_steps
+) -> tuple[bool, list[dict]]:
+    """One expert episode of a standard LIBERO task: (success, frames)."""
+    from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
+    from knows_drake.sim.libero_setup import task_bddl_file
+
+    scene, init_states = task_scene(libero_suite, name, image_size)
+    reset_task_scene(scene, init_states, episode)
+    expert = ScriptedExpert.from_scene(derive_plan(task_bddl_file(libero_suite, name)), scene)
     frames = []
-    for _ in range(limit):
+    for _ in range(max_steps or max_steps_for(libero_suite)):
         action = expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
+        observation = scene_observation(scene, instruction)
         frames.append(
             {
-                IMAGE_KEYS["agentview"]: np.array(scene.rgb(AGENTVIEW)),
-                IMAGE_KEYS["wrist"]: np.array(scene.rgb(WRIST)),
-                "observation.state": proprio_state(scene),
+                IMAGE_KEYS["agentview"]: observation.agentview_rgb,
+                IMAGE_KEYS["wrist"]: observation.wrist_rgb,
+                "observation.state": observation.state,
                 "action": np.asarray(action, dtype=np.float32),
                 "task": instruction,
             }
@@ -132,16 +159,23 @@ def record_demonstrations(
     max_steps: int | None = None,
     keep_failures: bool = False,
     workers: int = 1,
+    episodes_per_shard: int = 5,
     repo_id: str = "knows-drake/expert-demos",
     progress: bool = True,
 ) -> DemoStats:
     """Records `episodes` expert episodes per task into a new LeRobotDataset at `root`.
 
-    With `workers` > 1, spawned processes render episodes and this process writes them, each
-    as soon as it is done (in order per task, so the dataset does not depend on the timing).
+    The work is cut into shards (one task, at most `episodes_per_shard` episodes); each shard is
+    rendered *and written* as its own LeRobotDataset by one process (writing costs about as much
+    as rendering, so it must run in parallel too), then lerobot's `aggregate_datasets` joins the
+    shards in task and episode order: the dataset does not depend on `workers` or on timing.
+    Finished shards are kept in `<root>.shards` until the end, so a killed run that is started
+    again with the same arguments records only the shards it had not finished.
     """
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    import shutil
+
+    from lerobot.datasets.aggregate import aggregate_datasets
     from tqdm import tqdm
 
     from knows_drake.policies.scripted_expert import UnsupportedTaskError, derive_plan
@@ -151,6 +185,7 @@ def record_demonstrations(
     root = Path(root)
     if root.exists():
         raise ValueError(f"{root} exists: give a new folder for the dataset")
+    shards_root = root.with_name(root.name + ".shards")
     stats = DemoStats()
     jobs = []
     for libero_suite, name, instruction in tasks:
@@ -162,49 +197,123 @@ def record_demonstrations(
             stats.skipped[name] = str(error)
             continue
         stats.per_task[name] = [0, episodes]
-        jobs += [
-            (libero_suite, name, instruction, e, image_size, max_steps) for e in range(episodes)
-        ]
-    dataset = LeRobotDataset.create(
-        repo_id, fps=FPS, features=features(image_size), root=root, use_videos=False,
-        robot_type="panda",
-    )  # fmt: skip
-    bar = tqdm(total=len(jobs), unit="episode", disable=not progress)
-
-    def write(job, result):
-        success, frames = result
-        stats.episodes_tried += 1
-        if success or keep_failures:
-            for frame in frames:
-                dataset.add_frame(frame)
-            dataset.save_episode()
-            stats.episodes_kept += 1
-            stats.frames += len(frames)
-            stats.per_task[job[1]][0] += 1
-        bar.update()
-
+        for first in range(0, episodes, episodes_per_shard):
+            shard = shards_root / f"{len(jobs):04d}"
+            episode_range = range(first, min(episodes, first + episodes_per_shard))
+            jobs.append(
+                _ShardJob(
+                    shard, repo_id, libero_suite, name, instruction, tuple(episode_range),
+                    image_size, max_steps, keep_failures,
+                )
+            )  # fmt: skip
+    bar = tqdm(total=len(jobs), unit="shard", disable=not progress)
+    results = {job.shard: _finished_shard(job) for job in jobs}
+    results = {shard: result for shard, result in results.items() if result is not None}
+    # Longest episodes first (libero_10 runs up to 550 steps), so no worker finishes alone.
+    todo = sorted(
+        (job for job in jobs if job.shard not in results),
+        key=lambda job: -max_steps_for(job.libero_suite),
+    )
+    bar.update(len(jobs) - len(todo))
     if workers <= 1:
-        for job in jobs:
-            write(job, record_episode(*job))
+        for job in todo:
+            results[job.shard] = record_shard(job)
+            bar.update()
     else:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
         # spawn: forked workers that inherit an OpenGL context fail to render (NOTES.md).
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(workers, mp_context=context) as pool:
-            for job, result in zip(jobs, pool.map(_record_job, jobs), strict=True):
-                write(job, result)  # map keeps job order: the dataset is reproducible
+            futures = {pool.submit(record_shard, job): job for job in todo}
+            for future in as_completed(futures):
+                results[futures[future].shard] = future.result()
+                bar.update()
     bar.close()
-    dataset.finalize()
+    kept_shards = []
+    for job in jobs:
+        kept, frames = results[job.shard]
+        stats.episodes_tried += len(job.episodes)
+        stats.episodes_kept += kept
+        stats.frames += frames
+        stats.per_task[job.name][0] += kept
+        if kept:
+            kept_shards.append(job.shard)
+    if not kept_shards:
+        raise ValueError("no episode was kept: nothing to write")
+    aggregate_datasets([repo_id] * len(kept_shards), repo_id, roots=kept_shards, aggr_root=root)
+    shutil.rmtree(shards_root, ignore_errors=True)
     (root / "knows_drake_demos.json").write_text(
         json.dumps({**stats.__dict__, "image_size": image_size, "fingerprint": fingerprint(root)})
     )
     return stats
 
 
-def _record_job(job):
-    return record_episode(*job)
+@dataclass(frozen=True)
+class _ShardJob:
+    shard: Path
+    repo_id: str
+    libero_suite: str
+    name: str
+    instruction: str
+    episodes: tuple[int, ...]
+    image_size: int
+    max_steps: int | None
+    keep_failures: bool
+
+
+_SHARD_DONE = "knows_drake_shard.json"
+
+
+def _finished_shard(job: _ShardJob) -> tuple[int, int] | None:
+    """(kept, frames) of a shard an earlier run finished with the same job, else None."""
+    marker = job.shard / _SHARD_DONE
+    if not marker.is_file():
+        return None
+    record = json.loads(marker.read_text())
+    if record["job"] != _job_key(job):
+        return None
+    return record["kept"], record["frames"]
+
+
+def _job_key(job: _ShardJob) -> list:
+    return [job.libero_suite, job.name, list(job.episodes), job.image_size, job.max_steps,
+            job.keep_failures]  # fmt: skip
+
+
+def record_shard(job: _ShardJob) -> tuple[int, int]:
+    """Renders and writes one shard's episodes as a LeRobotDataset: (episodes kept, frames)."""
+    import shutil
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    shutil.rmtree(job.shard, ignore_errors=True)  # unfinished, or from another job
+    dataset = None
+    kept = frames_written = 0
+    for episode in job.episodes:
+        success, frames = record_episode(
+            job.libero_suite, job.name, job.instruction, episode, job.image_size, job.max_steps
+        )
+        if not (success or job.keep_failures):
+            continue
+        if dataset is None:
+            dataset = LeRobotDataset.create(
+                job.repo_id, fps=FPS, features=features(job.image_size), root=job.shard,
+                use_videos=False, robot_type="panda", image_writer_threads=4,
+            )  # fmt: skip
+        for frame in frames:
+            dataset.add_frame(frame)
+        dataset.save_episode()
+        kept, frames_written = kept + 1, frames_written + len(frames)
+    if dataset is not None:
+        dataset.finalize()
+    job.shard.mkdir(parents=True, exist_ok=True)
+    (job.shard / _SHARD_DONE).write_text(
+        json.dumps({"job": _job_key(job), "kept": kept, "frames": frames_written})
+    )
+    return kept, frames_written
 
 
 def fingerprint(root) -> str:

@@ -276,6 +276,7 @@ class HouseVlaPolicy:
         self.model = model.to(device=device, dtype=dtype).eval()
         self.device, self.dtype = torch.device(device), dtype
         config = model.config
+        self.chunk_length = config.chunk
         agentview, wrist = config.grid("agentview") ** 2, config.grid("wrist") ** 2
         self.layout = TokenLayout(
             vision={"agentview": (0, agentview), "wrist": (agentview, agentview + wrist)},
@@ -299,7 +300,7 @@ class HouseVlaPolicy:
 
     def _images(self, rgb) -> torch.Tensor:
         size = self.model.config.image_size
-        image = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1)[None].to(self.dtype)
+        image = torch.tensor(rgb, device=self.device).permute(2, 0, 1)[None].to(self.dtype)
         if image.shape[-2:] != (size, size):
             raise ValueError(f"images must be {size} x {size}, got {tuple(image.shape[-2:])}")
         return image / 255.0
@@ -320,3 +321,19 @@ class HouseVlaPolicy:
             layer_inputs=dict(self._captured),
             layout=self.layout,
         )
+
+
+# ------------------------------------------------------------------ the shipped checkpoint
+
+SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "house_vla"
+
+
+def load_house_policy(
+    checkpoint=None, *, hooked_layers=(), device="cpu", dtype=torch.float32
+) -> HouseVlaPolicy:
+    """A HouseVlaPolicy from `checkpoint` (a folder; default: the one shipped in the package)."""
+    directory = Path(checkpoint) if checkpoint is not None else SHIPPED_CHECKPOINT
+    model, metadata = load_checkpoint(directory)
+    policy = HouseVlaPolicy(model, hooked_layers=hooked_layers, device=device, dtype=dtype)
+    policy.metadata = metadata
+    return policy

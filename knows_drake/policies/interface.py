@@ -65,7 +65,10 @@ class ActionChunk:
 
 @runtime_checkable
 class Policy(Protocol):
-    """reset() at each episode start; infer() one chunk from an observation."""
+    """reset() at each episode start; infer() one chunk of `chunk_length` actions from an
+    observation."""
+
+    chunk_length: int
 
     def reset(self) -> None: ...
 

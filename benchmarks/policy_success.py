@@ -1,0 +1,219 @@
+"""Success rate of a VLA checkpoint beside the scripted expert, on obstacle-free LIBERO tasks.
+
+The issue-5 evidence: the house VLA (default: the checkpoint shipped in the package) and the
+privileged expert run the same episodes of the same tasks under SafeLIBERO's protocol without
+obstacles (LIBERO init state, env.seed(7), 20 settling steps, at most 300 control steps, 550
+for libero_10), No CBF. The demonstrations use init states 0..N-1 (N per task, 25 for the
+shipped checkpoint), so the default episodes 25..44 are layouts the policy never saw.
+
+One JSON line per finished episode goes to --results as soon as it finishes; a re-run skips the
+episodes already there.
+
+    python benchmarks/policy_success.py --tasks all --episodes 20 --workers 16 \\
+        --results results/policy_success.jsonl
+    python benchmarks/policy_success.py --tasks 0,4 --episodes 2 --policies house
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import multiprocessing
+import os
+import sys
+import time
+from collections import defaultdict
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from expert_success import run_episode as run_expert_episode  # noqa: E402
+
+FIRST_HELD_OUT_EPISODE = 25
+
+_POLICIES: dict = {}  # per process: checkpoint -> ChunkExecutor
+
+
+def run_policy_episode(
+    checkpoint: str, suite: str, task: str, instruction: str, episode: int, *,
+    image_size: int, actions_per_chunk: int, max_steps: int | None = None,
+) -> dict:  # fmt: skip
+    """One episode of the VLA at `checkpoint` ('house' = the shipped one); a JSON-ready record."""
+    import torch
+
+    from knows_drake.policies.chunking import ChunkExecutor
+    from knows_drake.policies.demos import (
+        max_steps_for,
+        reset_task_scene,
+        scene_observation,
+        task_scene,
+    )
+    from knows_drake.policies.house_vla import load_house_policy
+
+    torch.set_num_threads(1)  # one episode per core
+    key = (checkpoint, actions_per_chunk)
+    if key not in _POLICIES:
+        policy = load_house_policy(None if checkpoint == "house" else checkpoint)
+        _POLICIES[key] = ChunkExecutor(policy, actions_per_chunk)
+    executor = _POLICIES[key]
+    started = time.perf_counter()
+    scene, init_states = task_scene(suite, task, image_size)
+    reset_task_scene(scene, init_states, episode)
+    executor.reset()
+    success, steps, policy_seconds = False, 0, 0.0
+    for step in range(1, (max_steps or max_steps_for(suite)) + 1):
+        steps = step
+        tick = time.perf_counter()
+        action, _ = executor.act(scene_observation(scene, instruction))
+        policy_seconds += time.perf_counter() - tick
+        scene.step(action)
+        if scene.success():
+            success = True
+            break
+    return {
+        "success": success,
+        "steps": steps,
+        "inferences": executor.inferences,
+        "policy_ms_per_step": 1e3 * policy_seconds / max(steps, 1),
+        "wall_s": time.perf_counter() - started,
+    }
+
+
+def _job(job: dict) -> dict:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    fields = {k: job[k] for k in ("policy", "suite", "task", "episode")}
+    try:
+        if job["policy"] == "expert":
+            record = run_expert_episode(job["suite"], job["task"], job["episode"])
+            record = {k: record[k] for k in ("success", "steps", "wall_s")}
+        else:
+            record = run_policy_episode(
+                job["policy"], job["suite"], job["task"], job["instruction"], job["episode"],
+                image_size=job["image_size"], actions_per_chunk=job["actions_per_chunk"],
+            )  # fmt: skip
+        return {**fields, **record}
+    except Exception as error:  # noqa: BLE001 - one broken episode must not end the run
+        return {**fields, "success": False, "error": f"{type(error).__name__}: {error}"}
+
+
+def _read(path: Path | None) -> list[dict]:
+    if path is None or not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError):  # a line cut short by a kill
+            records.append(json.loads(line))
+    return records
+
+
+def table(records: list[dict], policies: list[str]) -> str:
+    """One row per task: successes / episodes and SR for each policy (errors counted)."""
+    by = defaultdict(list)
+    for r in records:
+        by[(r["suite"], r["task"], r["policy"])].append(r)
+    tasks = list(dict.fromkeys((r["suite"], r["task"]) for r in records))
+    header = "| suite | task | " + " | ".join(f"{p} SR" for p in policies) + " |"
+    lines = [header, "|" + "---|" * (2 + len(policies))]
+    totals = defaultdict(lambda: [0, 0])
+    for suite, task in tasks:
+        cells = []
+        for policy in policies:
+            runs = by[(suite, task, policy)]
+            k = sum(bool(r["success"]) for r in runs)
+            totals[policy][0] += k
+            totals[policy][1] += len(runs)
+            errors = sum("error" in r for r in runs)
+            cell = f"{k}/{len(runs)} ({100 * k / len(runs):.0f} %)" if runs else "-"
+            cells.append(cell + (f", {errors} errored" if errors else ""))
+        lines.append(f"| {suite} | {task[:70]} | " + " | ".join(cells) + " |")
+    lines.append(
+        "| all | | "
+        + " | ".join(
+            f"{totals[p][0]}/{totals[p][1]} ({100 * totals[p][0] / max(1, totals[p][1]):.0f} %)"
+            for p in policies
+        )
+        + " |"
+    )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from knows_drake.policies.demos import demo_tasks
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tasks", default="all", help="'all' or indices into the demo tasks")
+    parser.add_argument("--policies", default="house,expert", help="house, expert, or folders")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes per task")
+    parser.add_argument("--start-episode", type=int, default=FIRST_HELD_OUT_EPISODE)
+    parser.add_argument("--actions-per-chunk", type=int, default=4)
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--results", type=Path)
+    args = parser.parse_args(argv)
+    from knows_drake.policies.scripted_expert import UnsupportedTaskError, derive_plan
+    from knows_drake.sim.libero_setup import task_bddl_file
+
+    tasks = []
+    for suite, name, instruction in demo_tasks():
+        try:
+            derive_plan(task_bddl_file(suite, name))
+        except UnsupportedTaskError:
+            continue  # the expert cannot do it, so there are no demonstrations of it either
+        tasks.append((suite, name, instruction))
+    if args.tasks != "all":
+        tasks = [tasks[int(i)] for i in args.tasks.split(",")]
+    policies = [p.strip() for p in args.policies.split(",") if p.strip()]
+    episodes = range(args.start_episode, args.start_episode + args.episodes)
+    previous = _read(args.results)
+    done = {(r["policy"], r["task"], r["episode"]) for r in previous}
+    jobs = [
+        dict(
+            policy=policy,
+            suite=suite,
+            task=name,
+            instruction=instruction,
+            episode=episode,
+            image_size=args.image_size,
+            actions_per_chunk=args.actions_per_chunk,
+        )  # fmt: skip
+        for suite, name, instruction in tasks
+        for episode in episodes
+        for policy in policies
+        if (policy, name, episode) not in done
+    ]
+    wanted = {(p, name, e) for p in policies for _, name, _ in tasks for e in episodes}
+    records = [r for r in previous if (r["policy"], r["task"], r["episode"]) in wanted]
+    out = args.results.open("a") if args.results else None
+    started = time.perf_counter()
+
+    def finished(record):
+        records.append(record)
+        if out is not None:
+            out.write(json.dumps(record) + "\n")
+            out.flush()
+
+    try:
+        if args.workers <= 1:
+            for job in jobs:
+                finished(_job(job))
+        else:  # spawn: forked workers inherit an EGL context and cannot render (NOTES.md)
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(args.workers, mp_context=context) as pool:
+                pending, queue = set(), list(jobs)
+                while queue or pending:
+                    while queue and len(pending) < 2 * args.workers:
+                        pending.add(pool.submit(_job, queue.pop(0)))
+                    completed, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for future in completed:
+                        finished(future.result())
+    finally:
+        if out is not None:
+            out.close()
+    print(table(records, policies))
+    print(f"episodes {episodes.start}..{episodes.stop - 1}; {time.perf_counter() - started:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
