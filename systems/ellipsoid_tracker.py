@@ -128,28 +128,40 @@ class TrackedObstacles(LeafSystem):
     """Tracks -> the CbfQpFilter's obstacles: every fitted track except the excluded labels
     (the privileged targets for `tracked_oracle`; the estimated target for KNOWS).
 
-    Input port: tracked_objects. Output port: obstacles (tuple of knows_drake.cbf.Obstacle).
-    The excluded labels are a parameter of the Context (`SetExcluded`), one set per episode.
+    Input ports: tracked_objects, and with `excluded_input` also excluded_labels (a tuple of
+    labels, e.g. the TargetEstimator's target: () when it abstains).
+    Output port: obstacles (tuple of knows_drake.cbf.Obstacle).
+    Labels excluded for the whole episode are a parameter of the Context (`SetExcluded`); those
+    of the input port are added to them.
     """
 
-    def __init__(self, exclude: Sequence[str] = ()):
+    def __init__(self, exclude: Sequence[str] = (), *, excluded_input: bool = False):
         super().__init__()
         self._tracks = self.DeclareAbstractInputPort("tracked_objects", AbstractValue.Make(()))
+        self._excluded_labels = (
+            self.DeclareAbstractInputPort("excluded_labels", AbstractValue.Make(()))
+            if excluded_input
+            else None
+        )
         self._exclude = self.DeclareAbstractParameter(AbstractValue.Make(tuple(exclude)))
+        prerequisites = {
+            self._tracks.ticket(),
+            self.abstract_parameter_ticket(AbstractParameterIndex(self._exclude)),
+        }
+        if self._excluded_labels is not None:
+            prerequisites.add(self._excluded_labels.ticket())
         self.DeclareAbstractOutputPort(
             "obstacles",
             lambda: AbstractValue.Make(()),
-            lambda context, output: output.set_value(
-                obstacles_from_tracks(
-                    self._tracks.Eval(context),
-                    context.get_abstract_parameter(self._exclude).get_value(),
-                )
-            ),
-            prerequisites_of_calc={
-                self._tracks.ticket(),
-                self.abstract_parameter_ticket(AbstractParameterIndex(self._exclude)),
-            },
+            self._CalcObstacles,
+            prerequisites_of_calc=prerequisites,
         )
+
+    def _CalcObstacles(self, context, output):
+        excluded = tuple(context.get_abstract_parameter(self._exclude).get_value())
+        if self._excluded_labels is not None:
+            excluded += tuple(self._excluded_labels.Eval(context))
+        output.set_value(obstacles_from_tracks(self._tracks.Eval(context), excluded))
 
     def SetExcluded(self, context, labels: Sequence[str]) -> None:
         context.get_mutable_abstract_parameter(self._exclude).set_value(tuple(labels))
