@@ -193,6 +193,12 @@ def make_policy_system(name: str, scenario, scene, *, actions_per_chunk: int = 4
 
         folder = SHIPPED_CHECKPOINT if name == "house" else Path(name)
         if folder not in _VLAS:
+            import multiprocessing
+
+            import torch
+
+            if multiprocessing.parent_process() is not None:
+                torch.set_num_threads(1)  # a pool worker: one episode per core, no oversubscription
             _VLAS[folder] = load_house_policy(folder)
         return VlaPolicy(_VLAS[folder], scenario.instruction, actions_per_chunk=actions_per_chunk)
     if name != "expert":

@@ -175,9 +175,10 @@ def _loss(model, batch):
 def train(
     config: TrainConfig, *, command: str = "", progress: bool = True, stop_at: int | None = None
 ) -> dict:
-    """Trains (or continues) and exports the policy; returns a summary. Stopping early (at step
-    `stop_at`, or when `config.time_limit` runs out) saves `last.pt` and exports nothing: run
-    the same command again to continue."""
+    """Trains (or continues) and exports the policy; returns a summary. Stopping at step
+    `stop_at` saves `last.pt` and exports nothing; running out of `config.time_limit` saves and
+    exports the policy as it is (its metadata records the step reached and the steps planned).
+    Either way, the same command again continues."""
     import torch
     from tqdm import tqdm
 
@@ -257,12 +258,13 @@ def train(
         bar.update()
         if step % config.checkpoint_every == 0 or step == config.steps:
             save()
-        out_of_time = config.time_limit > 0 and time.perf_counter() - started > config.time_limit
-        if step < config.steps and (step == stop_at or out_of_time):
+        if step < config.steps and step == stop_at:
             bar.close()
             save()
             _write_loss_curve(out, losses)
             return {"steps": step, "stopped_early": True, "seconds": time.perf_counter() - started}
+        if config.time_limit > 0 and time.perf_counter() - started > config.time_limit:
+            break  # out of time: save and export what there is (metadata says how far it got)
     bar.close()
     save()
     export = save_checkpoint(
@@ -273,6 +275,7 @@ def train(
         dataset_frames=dataset.num_frames,
         command=command,
         steps=step,
+        planned_steps=config.steps,
     )
     _write_loss_curve(out, losses)
     return {
