@@ -7,6 +7,9 @@ Methods:
 - `tracked_oracle`: the EllipsoidTracker's ellipsoids of every movable object seen (fitted from
   segmentation and depth at t = 0, moved with their centroids every tick), except the task's
   target and destination (privileged), go to the filter.
+- `knows`: the same tracked ellipsoids, except the object the policy's own attention names as
+  its target (AttentionExtractor -> TargetEstimator; none while it abstains) and the object the
+  gripper holds. Needs a VLA policy (VlaPolicy) whose chunks carry hooked layer inputs.
 
 Wiring rule for policies: every input port of the policy system is connected to the scene
 output port of the same name (e.g. X_WE, gripper, object_poses, agentview_rgb), and its output
@@ -20,6 +23,7 @@ import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 
+from knows_drake.attention.target import TargetEstimatorConfig
 from knows_drake.benchmark.ground_truth import (
     PANDA_GRIPPER_CENTER_E,
     PANDA_GRIPPER_SEMI_AXES,
@@ -29,13 +33,14 @@ from knows_drake.benchmark.metrics import CollisionMonitor, EpisodeResult, episo
 from knows_drake.cbf import CbfQpConfig
 from knows_drake.perception import PerceptionNoise, SimulatorSegmenter, TrackerConfig
 from knows_drake.sim.libero_scene import CONTROL_PERIOD, LiberoScene
+from knows_drake.systems.attention import AttentionExtractor, TargetEstimator
 from knows_drake.systems.cbf_qp_filter import CbfQpFilter
 from knows_drake.systems.ellipsoid_tracker import EllipsoidTracker, TrackedObstacles
 from knows_drake.systems.end_effector_shape import EndEffectorShape
 from knows_drake.systems.libero_scene import LiberoSceneSystem, camera_port_prefix
 from knows_drake.systems.obstacle_sources import ObstacleSnapshot
 
-METHODS = ("no_cbf", "naive", "tracked_oracle")
+METHODS = ("no_cbf", "naive", "tracked_oracle", "knows")
 
 
 def libero_filter_config(**changes) -> CbfQpConfig:
@@ -188,6 +193,77 @@ def MakeNaiveDiagram(
     return builder.Build()
 
 
+def house_attention_reader(policy, *, layer: int | None = None, head: int | None = None):
+    """`chunk -> grid` of the house VLA behind a VlaPolicy: the (layer, head) given, else the
+    unit that head selection wrote into the checkpoint's config."""
+    from knows_drake.attention.extraction import extract_grid
+
+    model = policy.policy.model
+    layer = model.config.attention_layer if layer is None else layer
+    head = model.config.attention_head if head is None else head
+    if layer is None or head is None:
+        raise ValueError(
+            "no attention unit: give layer and head, or run head selection on the checkpoint"
+        )
+    instruction = policy.instruction
+
+    def read_grid(chunk):
+        return extract_grid(model, chunk, instruction, layer, head, camera="agentview")
+
+    return read_grid
+
+
+def MakeKnowsDiagram(
+    scene: LiberoScene,
+    policy: LeafSystem,
+    *,
+    read_grid=None,
+    estimator_config: TargetEstimatorConfig | None = None,
+    filter_config: CbfQpConfig | None = None,
+    solver=None,
+    tracker_config: TrackerConfig | None = None,
+    noise: PerceptionNoise | None = None,
+) -> Diagram:
+    """policy -> AttentionExtractor -> TargetEstimator; tracker -> TrackedObstacles (all tracked
+    objects but the attended target and the held object) -> CbfQpFilter -> scene.
+
+    `policy` is a VlaPolicy; `read_grid` (default: house_attention_reader(policy)) turns its
+    chunks into the agent-view attention grid. Whether the filter extrapolates each obstacle
+    with its tracked velocity is `filter_config.use_obstacle_velocity` (on by default)."""
+    read_grid = read_grid or house_attention_reader(policy)
+    builder = DiagramBuilder()
+    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
+    builder.AddNamedSystem("policy", policy)
+    _connect_policy(builder, scene_system, policy)
+    tracker = AddEllipsoidTracker(builder, scene_system, config=tracker_config, noise=noise)
+    extractor = builder.AddNamedSystem("attention_extractor", AttentionExtractor(read_grid))
+    builder.Connect(policy.GetOutputPort("policy_step"), extractor.GetInputPort("policy_step"))
+    estimator = builder.AddNamedSystem("target_estimator", TargetEstimator(estimator_config))
+    builder.Connect(extractor.GetOutputPort("attention"), estimator.GetInputPort("attention"))
+    builder.Connect(
+        tracker.GetOutputPort("tracked_objects"), estimator.GetInputPort("tracked_objects")
+    )
+    builder.Connect(scene_system.GetOutputPort("cameras"), estimator.GetInputPort("cameras"))
+    obstacles = builder.AddNamedSystem(
+        "tracked_obstacles", TrackedObstacles(excluded_input=True, exclude_held=True)
+    )
+    builder.Connect(
+        tracker.GetOutputPort("tracked_objects"), obstacles.GetInputPort("tracked_objects")
+    )
+    builder.Connect(
+        estimator.GetOutputPort("target_labels"), obstacles.GetInputPort("excluded_labels")
+    )
+    for name in ("X_WE", "gripper"):
+        builder.Connect(scene_system.GetOutputPort(name), obstacles.GetInputPort(name))
+    _add_filter(
+        builder, scene_system, policy, obstacles.GetOutputPort("obstacles"), filter_config, solver
+    )
+    builder.ExportOutput(tracker.GetOutputPort("tracked_objects"), "tracked_objects")
+    builder.ExportOutput(estimator.GetOutputPort("target_estimate"), "target_estimate")
+    builder.ExportOutput(extractor.GetOutputPort("attention"), "attention")
+    return builder.Build()
+
+
 def MakeSafeLiberoDiagram(method: str, scene: LiberoScene, policy: LeafSystem, **kwargs) -> Diagram:
     if method == "no_cbf":
         return MakeNoCbfDiagram(scene, policy)
@@ -195,6 +271,8 @@ def MakeSafeLiberoDiagram(method: str, scene: LiberoScene, policy: LeafSystem, *
         return MakeNaiveDiagram(scene, policy, **kwargs)
     if method == "tracked_oracle":
         return MakeTrackedOracleDiagram(scene, policy, **kwargs)
+    if method == "knows":
+        return MakeKnowsDiagram(scene, policy, **kwargs)
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
 
 
@@ -253,7 +331,7 @@ class EpisodeRunner:
                 scenario.active_obstacle,
                 self.scene.object_pose(scenario.active_obstacle).translation.copy(),
             )
-            if self.diagram.HasSubsystemNamed("tracked_obstacles"):
+            if self.method == "tracked_oracle":  # privileged: never for KNOWS
                 targets = self.diagram.GetSubsystemByName("tracked_obstacles")
                 targets.SetExcluded(
                     targets.GetMyMutableContextFromRoot(context), privileged_targets(scenario)

@@ -24,7 +24,8 @@ from pathlib import Path
 
 LEVELS = ("I", "II", "III")
 SUITES = ("spatial", "object", "goal", "long")
-METHODS = ("no_cbf", "naive", "tracked_oracle")  # tracked_oracle renders the cameras
+# tracked_oracle and knows render the cameras; knows needs a VLA policy (house or a checkpoint).
+METHODS = ("no_cbf", "naive", "tracked_oracle", "knows")
 # house: the shipped house VLA; idle: holds still (measures the displacement rule's false alarms).
 # A checkpoint folder is accepted too.
 POLICIES = ("house", "expert", "idle")
@@ -123,6 +124,8 @@ def parse_args(argv=None) -> RunOptions:
             f"unknown policy {args.policy!r}; choose one of {', '.join(POLICIES)} "
             "or give a checkpoint folder"
         )
+    if "knows" in methods and args.policy in ("expert", "idle"):
+        fail(f"method knows reads the policy's attention: --policy {args.policy} has none")
     if args.actions_per_chunk < 1:
         fail("--actions-per-chunk must be at least 1")
     if not all(0 <= e < 50 for e in args.episodes) or not args.episodes:
@@ -199,7 +202,8 @@ def make_policy_system(name: str, scenario, scene, *, actions_per_chunk: int = 4
 
             if multiprocessing.parent_process() is not None:
                 torch.set_num_threads(1)  # a pool worker: one episode per core, no oversubscription
-            _VLAS[folder] = load_house_policy(folder)
+            # every layer hooked: KNOWS reads one, head selection all (references, no copies)
+            _VLAS[folder] = load_house_policy(folder, hooked_layers="all")
         return VlaPolicy(_VLAS[folder], scenario.instruction, actions_per_chunk=actions_per_chunk)
     if name != "expert":
         raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")

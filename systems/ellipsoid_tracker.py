@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import AbstractParameterIndex, LeafSystem, ValueProducer
 
 from knows_drake.perception import (
@@ -17,6 +18,7 @@ from knows_drake.perception import (
     TrackerState,
     obstacles_from_tracks,
 )
+from knows_drake.perception.end_effector import carried_extent
 from knows_drake.systems.libero_scene import camera_port_prefix
 
 # The state before the first tick (Drake's abstract values cannot hold None).
@@ -128,14 +130,22 @@ class TrackedObstacles(LeafSystem):
     """Tracks -> the CbfQpFilter's obstacles: every fitted track except the excluded labels
     (the privileged targets for `tracked_oracle`; the estimated target for KNOWS).
 
-    Input ports: tracked_objects, and with `excluded_input` also excluded_labels (a tuple of
-    labels, e.g. the TargetEstimator's target: () when it abstains).
+    Input ports: tracked_objects; with `excluded_input` also excluded_labels (a tuple of
+    labels, e.g. the TargetEstimator's target: () when it abstains); with `exclude_held` also
+    X_WE and gripper, to leave out the object the gripper holds (it moves with the gripper, so
+    as an obstacle it would stop every motion).
     Output port: obstacles (tuple of knows_drake.cbf.Obstacle).
     Labels excluded for the whole episode are a parameter of the Context (`SetExcluded`); those
-    of the input port are added to them.
+    of the input port and the held object are added to them.
     """
 
-    def __init__(self, exclude: Sequence[str] = (), *, excluded_input: bool = False):
+    def __init__(
+        self,
+        exclude: Sequence[str] = (),
+        *,
+        excluded_input: bool = False,
+        exclude_held: bool = False,
+    ):
         super().__init__()
         self._tracks = self.DeclareAbstractInputPort("tracked_objects", AbstractValue.Make(()))
         self._excluded_labels = (
@@ -143,13 +153,18 @@ class TrackedObstacles(LeafSystem):
             if excluded_input
             else None
         )
+        self._X_WE = self._gripper = None
+        if exclude_held:
+            self._X_WE = self.DeclareAbstractInputPort("X_WE", AbstractValue.Make(RigidTransform()))
+            self._gripper = self.DeclareVectorInputPort("gripper", 2)
         self._exclude = self.DeclareAbstractParameter(AbstractValue.Make(tuple(exclude)))
         prerequisites = {
             self._tracks.ticket(),
             self.abstract_parameter_ticket(AbstractParameterIndex(self._exclude)),
         }
-        if self._excluded_labels is not None:
-            prerequisites.add(self._excluded_labels.ticket())
+        for port in (self._excluded_labels, self._X_WE, self._gripper):
+            if port is not None:
+                prerequisites.add(port.ticket())
         self.DeclareAbstractOutputPort(
             "obstacles",
             lambda: AbstractValue.Make(()),
@@ -161,7 +176,16 @@ class TrackedObstacles(LeafSystem):
         excluded = tuple(context.get_abstract_parameter(self._exclude).get_value())
         if self._excluded_labels is not None:
             excluded += tuple(self._excluded_labels.Eval(context))
-        output.set_value(obstacles_from_tracks(self._tracks.Eval(context), excluded))
+        tracks = self._tracks.Eval(context)
+        if self._X_WE is not None:
+            X_WE, fingers = self._X_WE.Eval(context), self._gripper.Eval(context)
+            excluded += tuple(
+                track.label
+                for track in tracks
+                if carried_extent(X_WE.rotation().matrix(), X_WE.translation(), fingers,
+                                  track.ellipsoid) is not None
+            )  # fmt: skip
+        output.set_value(obstacles_from_tracks(tracks, excluded))
 
     def SetExcluded(self, context, labels: Sequence[str]) -> None:
         context.get_mutable_abstract_parameter(self._exclude).set_value(tuple(labels))

@@ -87,6 +87,10 @@ class VlaPolicy(LeafSystem):
         return self._policy
 
     @property
+    def instruction(self) -> str:
+        return self._instruction
+
+    @property
     def actions_per_chunk(self) -> int:
         return self._n
 

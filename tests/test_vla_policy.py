@@ -26,9 +26,9 @@ def tiny_policy(image_size=32, chunk=4, seed=0):
     return policy, calls
 
 
-def observation(seed):
+def observation(seed, size=32):
     rng = np.random.default_rng(seed)
-    image = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    image = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
     return Observation(image, image, rng.normal(size=8), INSTRUCTION)
 
 

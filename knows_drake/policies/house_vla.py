@@ -42,6 +42,9 @@ class HouseVlaConfig:
     chunk: int = 8  # H action queries
     rope_theta: float = 10000.0
     vocabulary: list[str] = field(default_factory=list)  # index 0: <pad>, 1: <unk>
+    # The (layer, head) KNOWS reads, written by head selection (None: not selected yet).
+    attention_layer: int | None = None
+    attention_head: int | None = None
 
     def __post_init__(self):
         if self.width % self.heads or self.heads % self.kv_heads:
@@ -331,9 +334,12 @@ SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "house_vla"
 def load_house_policy(
     checkpoint=None, *, hooked_layers=(), device="cpu", dtype=torch.float32
 ) -> HouseVlaPolicy:
-    """A HouseVlaPolicy from `checkpoint` (a folder; default: the one shipped in the package)."""
+    """A HouseVlaPolicy from `checkpoint` (a folder; default: the one shipped in the package);
+    `hooked_layers="all"` hooks every layer."""
     directory = Path(checkpoint) if checkpoint is not None else SHIPPED_CHECKPOINT
     model, metadata = load_checkpoint(directory)
+    if hooked_layers == "all":
+        hooked_layers = range(model.config.layers)
     policy = HouseVlaPolicy(model, hooked_layers=hooked_layers, device=device, dtype=dtype)
     policy.metadata = metadata
     return policy
