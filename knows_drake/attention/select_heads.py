@@ -1,0 +1,137 @@
+"""python -m knows_drake.attention.select_heads: choose the attention unit KNOWS reads.
+
+Runs a few episodes per task with a ground-truth safety filter (the `naive` method: the active
+obstacle's true ellipsoid), so that the policy behaves as it would unobstructed; at every chunk
+it recomputes the grids of every (layer, head) for both cameras from the hooked layer inputs
+and scores each unit by the attention mass on the phase-appropriate object (the target while
+reaching, the destination once the target is lifted), projected from ground-truth ellipsoids.
+Saves a layer x head heatmap per camera, the scores as JSON and, with --write, the best
+agent-view unit into the checkpoint's config.json.
+
+    python -m knows_drake.attention.select_heads --checkpoint runs/house_vla/policy \\
+        --cells spatial:0:I,object:0:I --episodes 2 --out runs/heads --write
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from knows_drake.attention.extraction import all_grids
+from knows_drake.attention.head_selection import (
+    HeadScores,
+    object_masses,
+    save_heatmaps,
+    task_phase,
+    write_attention_unit,
+)
+
+CAMERAS = ("agentview", "wrist")
+
+
+def score_episodes(
+    checkpoint, cells, episodes, *, image_size=128, actions_per_chunk=4, max_steps=None
+):
+    """HeadScores over `episodes` of each (suite, task, level) cell, and a per-episode log
+    (`max_steps` cuts episodes short, e.g. for tests)."""
+    from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid
+    from knows_drake.benchmark.scenarios import episode_scenarios, make_scene
+    from knows_drake.diagrams.safelibero import (
+        EpisodeRunner,
+        MakeNaiveDiagram,
+        libero_filter_config,
+    )
+    from knows_drake.policies.house_vla import load_house_policy
+    from knows_drake.sim.libero_scene import AGENTVIEW, WRIST
+    from knows_drake.systems.vla_policy import VlaPolicy
+
+    policy = load_house_policy(checkpoint, hooked_layers="all")
+    config = policy.model.config
+    scores = HeadScores(config.layers, config.heads)
+    log = []
+    for suite, task, level in cells:
+        scenarios = episode_scenarios(suite, task, level, episodes=tuple(episodes))
+        scene = make_scene(scenarios[0], image_size=image_size)
+        block = VlaPolicy(policy, scenarios[0].instruction, actions_per_chunk=actions_per_chunk)
+        runner = EpisodeRunner(
+            "naive", MakeNaiveDiagram(scene, block, filter_config=libero_filter_config()),
+            scene, str(checkpoint),
+        )  # fmt: skip
+        for scenario in scenarios:
+            start = {}
+
+            def on_step(step, scene, context, scenario=scenario, start=start, block=block):
+                if max_steps is not None and step > max_steps:
+                    raise StopIteration  # the runner ends the episode (as errored)
+                policy_step = block.GetOutputPort("policy_step").Eval(
+                    block.GetMyContextFromRoot(context)
+                )
+                if policy_step.chunk is None:
+                    return
+                target, destination = scenario.target_object, scenario.destination
+                height = scene.object_pose(target).translation[2]
+                start.setdefault("height", height)
+                phase = task_phase(height, start["height"])
+                focus = target if phase == "reach" or not destination else destination
+                ellipsoids = {focus: ground_truth_ellipsoid(scene, focus)}
+                for camera, name in zip(CAMERAS, (AGENTVIEW, WRIST), strict=True):
+                    grids = all_grids(policy.model, policy_step.chunk, scenario.instruction, camera)
+                    mass = object_masses(grids, ellipsoids, scene.camera_info(name))[focus]
+                    scores.add(camera, phase, mass)
+
+            result = runner.run(scenario, on_step=on_step)
+            cut = max_steps is not None and result.error.startswith("StopIteration")
+            log.append(
+                {
+                    "key": scenario.key,
+                    "success": result.success,
+                    "error": "" if cut else result.error,
+                }
+            )
+        scene.close()
+    return scores, log
+
+
+def _cells(text: str):
+    cells = []
+    for item in text.split(","):
+        suite, task, level = item.split(":")
+        cells.append((suite, int(task), level))
+    return cells
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", default=None, help="checkpoint folder (default: shipped)")
+    parser.add_argument("--cells", default="spatial:0:I,spatial:1:I,object:0:I,object:1:I")
+    parser.add_argument("--episodes", type=int, default=2, help="episodes per cell")
+    parser.add_argument("--out", type=Path, default=Path("runs/heads"))
+    parser.add_argument("--write", action="store_true", help="store the unit in the checkpoint")
+    args = parser.parse_args(argv)
+    from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT
+
+    checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
+    try:
+        cells = _cells(args.cells)
+    except ValueError:
+        parser.error(f"--cells {args.cells!r}: give suite:task:level items, comma-separated")
+    scores, log = score_episodes(checkpoint, cells, range(args.episodes))
+    args.out.mkdir(parents=True, exist_ok=True)
+    layer, head = scores.best("agentview")
+    summary = {"best_agentview_unit": [layer, head], "episodes": log, **scores.to_json()}
+    (args.out / "head_scores.json").write_text(json.dumps(summary, indent=1))
+    paths = save_heatmaps(scores, args.out)
+    print(f"best agent-view unit: layer {layer}, head {head}; heatmaps: {[str(p) for p in paths]}")
+    if args.write:
+        write_attention_unit(
+            checkpoint, layer, head, cells=args.cells, episodes=args.episodes,
+            mean_mass=float(scores.mean("agentview")[layer, head]),
+        )  # fmt: skip
+        print(f"written into {checkpoint / 'config.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
