@@ -45,3 +45,18 @@ def test_end_effector_shape_grows_only_while_a_candidate_is_held():
     assert held[2] > end_effector_shape()[2]
     system.SetCandidates(context, ["mug"])  # the mug is not at the fingers
     np.testing.assert_array_equal(shape.Eval(context), end_effector_shape())
+
+
+def test_tracked_obstacles_leave_out_the_estimated_target_and_the_held_object():
+    system = TrackedObstacles(excluded_input=True, exclude_held=True)
+    context = system.CreateDefaultContext()
+    system.GetInputPort("tracked_objects").FixValue(context, (BOTTLE, MUG, UNSEEN))
+    system.GetInputPort("excluded_labels").FixValue(context, ("mug",))
+    system.GetInputPort("X_WE").FixValue(context, X_WE)
+    names = lambda: [o.name for o in system.GetOutputPort("obstacles").Eval(context)]  # noqa: E731
+    system.GetInputPort("gripper").FixValue(context, [0.04, -0.04])  # open: holds nothing
+    assert names() == ["bottle"]
+    system.GetInputPort("gripper").FixValue(context, [0.02, -0.02])  # closed on the bottle
+    assert names() == []
+    system.GetInputPort("excluded_labels").FixValue(context, ())  # the estimator abstains
+    assert names() == ["mug"]
