@@ -84,7 +84,11 @@ def main(argv=None) -> int:
     parser.add_argument("--cells", default="spatial:0:I,spatial:0:II,spatial:0:III")
     parser.add_argument("--methods", default="no_cbf,naive")
     parser.add_argument("--policy", default="expert")
-    parser.add_argument("--episodes", type=int, default=10, help="episodes 0..N-1 per cell")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per cell")
+    parser.add_argument(
+        "--first-episode", type=int, default=0, help="first episode (layouts 0..29 trained the "
+        "shipped house VLA: evaluate it from 30)",
+    )  # fmt: skip
     parser.add_argument("--chunk", type=int, default=5, help="episodes per worker job")
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
     parser.add_argument("--results", type=Path, default=Path("results/sweep.jsonl"))
@@ -107,7 +111,7 @@ def main(argv=None) -> int:
             for method in args.methods.split(","):
                 todo = [
                     e
-                    for e in range(args.episodes)
+                    for e in range(args.first_episode, args.first_episode + args.episodes)
                     if (method, args.policy, f"{suite}/{task}/{level}/{e}") not in done
                 ]
                 for start in range(0, len(todo), args.chunk):

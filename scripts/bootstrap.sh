@@ -38,6 +38,11 @@ if [ ! -f "$stamp" ]; then
   echo "Installing knows-drake and its dependencies into .venv (several GB on first use)..."
   .venv/bin/python -m pip install --quiet --upgrade pip
   .venv/bin/python -m pip install --quiet -e '.[dev]'
+  # openpi's published client (for the policy server's interop test) pins numpy < 2, which
+  # lerobot cannot share: installed without its dependencies (its websocket client works with
+  # numpy 2; NOTES.md). dm-tree is what its action-chunk broker imports.
+  .venv/bin/python -m pip install --quiet dm-tree
+  .venv/bin/python -m pip install --quiet --no-deps openpi-client==0.1.2
   rm -f .venv/.knows-drake-installed-*
   touch "$stamp"
 fi

@@ -133,3 +133,25 @@ def test_bad_observations_are_refused():
         policy.infer(wrong_size)
     with pytest.raises(ValueError, match="no layer"):
         HouseVlaPolicy(HouseVla(tiny_config()), hooked_layers=[5])
+
+
+def test_the_shipped_checkpoint_loads_with_its_provenance():
+    import dataclasses
+
+    from knows_drake.policies.house_vla import (
+        SHIPPED_CHECKPOINT,
+        HouseVlaConfig,
+        load_checkpoint,
+        load_house_policy,
+    )
+
+    policy = load_house_policy(hooked_layers="all")
+    config = policy.model.config
+    assert (config.image_size, config.chunk, policy.chunk_length) == (128, 8, 8)
+    assert sum(p.numel() for p in policy.model.parameters()) < 30e6 / 4  # fp32 under 30 MB
+    metadata = policy.metadata
+    assert len(metadata["dataset_fingerprint"]) == 64 and metadata["dataset_episodes"] > 0
+    assert metadata["command"].startswith("python -m knows_drake.train")
+    other = HouseVlaConfig(**{**dataclasses.asdict(config), "width": config.width * 2})
+    with pytest.raises(ValueError, match="different config"):
+        load_checkpoint(SHIPPED_CHECKPOINT, expected=other)

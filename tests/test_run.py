@@ -65,3 +65,15 @@ def test_one_episode_end_to_end_and_resume(tmp_path):
     assert again.returncode == 0
     assert results.read_text().splitlines() == lines
     assert again.stdout.splitlines()[-2] == first.stdout.splitlines()[-2]
+
+
+@pytest.mark.slow
+def test_the_default_policy_is_the_shipped_house_vla(tmp_path):
+    results = tmp_path / "results.jsonl"
+    out = run_module(
+        "--level", "I", "--episodes", "1", "--method", "no_cbf", "--results", str(results),
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = results.read_text().splitlines()[0]
+    assert '"policy": "house"' in line and '"error": ""' in line

@@ -18,13 +18,19 @@ Three layers of code:
   hidden states, position ids and mask that entered the module (a forward pre-hook with
   kwargs sees all three). pi0.5 (PaliGemma + Gemma expert) attends jointly across two modules
   per layer: there, call `gemma_queries_keys` on each module for its own tokens, concatenate
-  the keys along the sequence, and hand them to `attention_probabilities`.
+  the keys along the sequence, and hand them to `attention_probabilities`;
+* the pi0.5 adapter (`Pi05LayerInputs`, `pi05_attention_probabilities`, `pi05_grid`,
+  `pi05_all_grids`) does exactly that for lerobot's PaliGemmaWithExpertModel, from what
+  `knows_drake.policies.pi05.Pi05Policy` hooks: the PaliGemma attention module's input of the
+  prefix pass (which filled the KV cache) and the expert attention module's input of the final
+  denoising step.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -294,3 +300,137 @@ def gemma_attention_probabilities(
         scale,
         logit_softcap=getattr(attention, "attn_logit_softcapping", None),
     )
+
+
+# ------------------------------------------------------------------ the pi0.5 adapter
+
+
+@dataclass(frozen=True, eq=False)
+class Pi05LayerInputs:
+    """What one pi0.5 layer's two attention modules received (batch-first tensors, detached).
+
+    pi0.5 runs the prefix (images + language) once per chunk through the PaliGemma language
+    model, filling a KV cache; each denoising step then runs the 50 action tokens through the
+    Gemma expert, whose attention reads [cached prefix keys | its own action keys]. KNOWS reads
+    the expert's queries at the final denoising step.
+
+    prefix_hidden: (B, Lp, W_vlm), the PaliGemma layer's attention input (after its RMSNorm);
+    prefix_position_ids: (B, Lp); prefix_attention_mask: (B, 1, Lp, Lp), the 4-D mask of the
+    prefix pass; suffix_hidden: (B, Ls, W_expert), the expert layer's attention input at the
+    final denoising step (after its AdaRMS norm, conditioned on that step's time);
+    suffix_position_ids: (B, Ls) (absolute: they continue after the prefix);
+    suffix_attention_mask: (B, 1, Ls, Lp + Ls), the 4-D mask the expert attention used over
+    [prefix keys | action keys]; denoising_steps: how many expert passes the chunk took (the
+    captured one is the last).
+    """
+
+    prefix_hidden: torch.Tensor
+    prefix_position_ids: torch.Tensor
+    prefix_attention_mask: torch.Tensor | None
+    suffix_hidden: torch.Tensor
+    suffix_position_ids: torch.Tensor
+    suffix_attention_mask: torch.Tensor | None
+    denoising_steps: int = 1
+
+
+def _pi05_modules(model, layer):
+    """(VLM attention, its rotary module, expert attention, its rotary module) of `layer` of a
+    lerobot PaliGemmaWithExpertModel (PI05Policy.model.paligemma_with_expert)."""
+    language_model = model.paligemma.model.language_model
+    expert = model.gemma_expert.model
+    layers = len(language_model.layers)
+    if not isinstance(layer, (int, np.integer)) or not 0 <= layer < layers:
+        raise ValueError(f"no layer {layer!r}; the model has {layers}")
+    vlm, action = language_model.layers[layer].self_attn, expert.layers[layer].self_attn
+    if vlm.head_dim != action.head_dim:
+        raise ValueError(f"head widths differ: {vlm.head_dim} (VLM) vs {action.head_dim}")
+    if vlm.config.num_key_value_heads != action.config.num_key_value_heads:
+        raise ValueError("the VLM and the expert have different numbers of KV heads")
+    return vlm, language_model.rotary_emb, action, expert.rotary_emb
+
+
+@torch.no_grad()
+def pi05_attention_probabilities(model, inputs: Pi05LayerInputs, layer: int) -> torch.Tensor:
+    """(B, heads, Ls, Lp + Ls) fp32: the expert's action queries' attention over [prefix keys |
+    action keys] at `layer`, recomputed from the hooked inputs as the expert attention module
+    computes it: expert q_proj + RoPE at the suffix's absolute positions; prefix keys as the
+    cache holds them (VLM k_proj + RoPE at the prefix positions); action keys (expert k_proj +
+    RoPE); the single KV head expanded to the query heads; the expert's scaling; softmax over
+    the keys its 4-D mask lets each query see. `model` is PI05Policy.model.paligemma_with_expert.
+    """
+    vlm, vlm_rotary, action, action_rotary = _pi05_modules(model, layer)
+    _, prefix_keys = gemma_queries_keys(
+        vlm, inputs.prefix_hidden, inputs.prefix_position_ids, vlm_rotary
+    )
+    queries, action_keys = gemma_queries_keys(
+        action, inputs.suffix_hidden, inputs.suffix_position_ids, action_rotary
+    )
+    keys = torch.cat([prefix_keys, action_keys], dim=2)
+    may_attend = gemma_may_attend(
+        inputs.suffix_attention_mask, action, queries.shape[2], keys.shape[2]
+    )
+    scale = getattr(action, "scaling", None) or action.head_dim**-0.5
+    return attention_probabilities(
+        queries,
+        expand_kv_heads(keys, queries.shape[1]),
+        may_attend.to(queries.device),
+        scale,
+        logit_softcap=getattr(action, "attn_logit_softcapping", None),
+    )
+
+
+def _pi05_context(chunk, layer, camera: str):
+    layout = chunk.layout
+    if layout is None:
+        raise ValueError("the chunk carries no token layout; it did not come from Pi05Policy")
+    if camera not in layout.vision:
+        raise ValueError(f"unknown camera {camera!r}; the layout has {sorted(layout.vision)}")
+    if layer not in chunk.layer_inputs:
+        raise ValueError(
+            f"layer {layer} was not hooked (hooked: {sorted(chunk.layer_inputs)}); build the "
+            f"policy with hooked_layers=({layer},)"
+        )
+    inputs = chunk.layer_inputs[layer]
+    if not isinstance(inputs, Pi05LayerInputs):
+        raise ValueError(f"layer {layer}'s hooked input is not a Pi05LayerInputs")
+    prefix = inputs.prefix_hidden.shape[1]
+    expected = (prefix, prefix + inputs.suffix_hidden.shape[1])
+    if tuple(layout.action_queries) != expected:
+        raise ValueError(f"the chunk's layout {layout.action_queries} does not match {expected}")
+    return layout, inputs
+
+
+@torch.no_grad()
+def pi05_grid(model, chunk, layer: int, head: int, camera: str = "agentview") -> np.ndarray:
+    """(rows, cols) grid of query head `head` of the expert at `layer`: the attention of the
+    action queries (final denoising step) to `camera`'s patch tokens, averaged over the queries
+    and not renormalised (see `vision_grid`), in the orientation of the image the model saw
+    (Pi05Policy.grid_to_upright turns it back). `model` is
+    PI05Policy.model.paligemma_with_expert; `chunk` an ActionChunk from Pi05Policy."""
+    layout, inputs = _pi05_context(chunk, layer, camera)
+    action = model.gemma_expert.model.layers[layer].self_attn
+    heads = action.config.num_attention_heads
+    if not 0 <= head < heads:
+        raise ValueError(f"no head {head}; the layer has {heads}")
+    probabilities = pi05_attention_probabilities(model, inputs, layer)
+    grid = vision_grid(probabilities[0, head], layout.vision[camera], layout.grid[camera])
+    return grid.cpu().numpy().astype(np.float64)
+
+
+@torch.no_grad()
+def pi05_all_grids(model, chunk, camera: str = "agentview") -> np.ndarray:
+    """(layers, heads, rows, cols): `pi05_grid` of every expert (layer, head); needs every layer
+    hooked (Pi05Policy(..., hooked_layers="all"))."""
+    layers = len(model.gemma_expert.model.layers)
+    missing = [i for i in range(layers) if i not in chunk.layer_inputs]
+    if missing:
+        raise ValueError(
+            f"pi05_all_grids needs every layer hooked; layers {missing} were not "
+            "(build the policy with hooked_layers='all')"
+        )
+    grids = []
+    for layer in range(layers):
+        layout, inputs = _pi05_context(chunk, layer, camera)
+        probabilities = pi05_attention_probabilities(model, inputs, layer)
+        grids.append(vision_grid(probabilities[0], layout.vision[camera], layout.grid[camera]))
+    return torch.stack(grids).cpu().numpy().astype(np.float64)

@@ -84,7 +84,9 @@ def build_vocabulary(instructions) -> list[str]:
     """<pad>, <unk>, then every word of the instructions in first-seen order."""
     vocabulary = ["<pad>", "<unk>"]
     for instruction in instructions:
-        vocabulary += [w for w in words(instruction) if w not in vocabulary]
+        for word in words(instruction):
+            if word not in vocabulary:
+                vocabulary.append(word)
     return vocabulary
 
 
