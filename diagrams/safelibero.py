@@ -323,6 +323,10 @@ class EpisodeRunner:
             self.diagram.SetDefaultContext(context)
             reset_scene(self.scene, scenario)
             self.scene_system.AdoptScene(context)
+            if self.diagram.HasSubsystemNamed("policy"):
+                policy = self.diagram.GetSubsystemByName("policy")
+                if hasattr(policy, "ResetEpisode"):  # e.g. a VLA's noise seed, hooks
+                    policy.ResetEpisode(context)
             obstacle_names = tuple(
                 name for name in (scenario.active_obstacle, scenario.pedestal) if name
             )

@@ -4,11 +4,11 @@
     python -m knows_drake.run --suite spatial --task 0 --level II --method naive --episodes 5 \\
         --policy expert
     python -m knows_drake.run --level III --policy runs/house_vla/policy  # a checkpoint folder
+    python -m knows_drake.run --safelibero-root /path/to/SafeLIBERO/libero/libero --level I
 
 Policies: `house` (default) is the house VLA checkpoint shipped in the package, run in receding
 horizon (`--actions-per-chunk` of each chunk); a folder holding a house-VLA checkpoint works the
 same way; `expert` is the privileged scripted expert; `idle` holds still.
-    python -m knows_drake.run --safelibero-root /path/to/SafeLIBERO/libero/libero --level I
 
 Each finished episode is appended as one JSON line to the results file (default
 results/<suite>_<task>_<level>.jsonl); a re-run skips the episodes already there. A summary table

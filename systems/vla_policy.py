@@ -98,7 +98,7 @@ class VlaPolicy(LeafSystem):
         """Forgets the current chunk (call with the scene's reset)."""
         self._policy.reset()
         context = self.GetMyMutableContextFromRoot(root_context)
-        context.SetDiscreteState(0, np.array([float(self._n)]))
+        context.SetDiscreteState(self._progress, np.array([float(self._n)]))
 
     def observation(self, context) -> Observation:
         return Observation(
