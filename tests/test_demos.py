@@ -4,6 +4,7 @@ import json
 import os
 
 import numpy as np
+import pytest
 
 from knows_drake.policies.demos import demo_tasks, features, record_demonstrations
 
@@ -59,3 +60,32 @@ def test_parallel_recording_writes_the_same_episodes(tmp_path):
     for index in (0, 5):
         for key in ("observation.images.image", "observation.state", "action"):
             np.testing.assert_array_equal(serial[index][key].numpy(), parallel[index][key].numpy())
+
+
+@pytest.mark.slow
+def test_an_interrupted_recording_resumes_from_its_finished_shards(tmp_path, monkeypatch):
+    import lerobot.datasets.aggregate as aggregate
+
+    import knows_drake.policies.demos as demos
+
+    task = demo_tasks()[0]
+    kwargs = dict(tasks=[task], episodes=2, image_size=32, max_steps=4, keep_failures=True,
+                  episodes_per_shard=1, progress=False)  # fmt: skip
+    real_aggregate = aggregate.aggregate_datasets
+
+    def killed(*args, aggr_root, **kw):
+        aggr_root.mkdir(parents=True)  # a half-written dataset, as a kill would leave
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(aggregate, "aggregate_datasets", killed)
+    root = tmp_path / "demos"
+    with pytest.raises(KeyboardInterrupt):
+        record_demonstrations(root, **kwargs)
+    monkeypatch.setattr(aggregate, "aggregate_datasets", real_aggregate)
+    rendered = []
+    monkeypatch.setattr(demos, "record_episode", lambda *a: rendered.append(a) or (True, []))
+    stats = record_demonstrations(root, **kwargs)  # the shards are reused: nothing re-rendered
+    assert rendered == [] and (stats.episodes_kept, stats.frames) == (2, 8)
+    assert json.loads((root / "knows_drake_demos.json").read_text())["frames"] == 8
+    with pytest.raises(ValueError, match="exists"):  # a finished dataset is never overwritten
+        record_demonstrations(root, **kwargs)

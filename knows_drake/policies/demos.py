@@ -183,9 +183,11 @@ def record_demonstrations(
 
     tasks = demo_tasks() if tasks is None else list(tasks)
     root = Path(root)
-    if root.exists():
-        raise ValueError(f"{root} exists: give a new folder for the dataset")
     shards_root = root.with_name(root.name + ".shards")
+    if root.exists():
+        if (root / "knows_drake_demos.json").exists() or not shards_root.is_dir():
+            raise ValueError(f"{root} exists: give a new folder for the dataset")
+        shutil.rmtree(root)  # an aggregation cut short: its shards are all still there
     stats = DemoStats()
     jobs = []
     for libero_suite, name, instruction in tasks:
