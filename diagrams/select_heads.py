@@ -1,4 +1,4 @@
-"""python -m knows_drake.attention.select_heads: choose the attention unit KNOWS reads.
+"""python -m knows_drake.diagrams.select_heads: choose the attention unit KNOWS reads.
 
 Runs a few episodes per task with a ground-truth safety filter (the `naive` method: the active
 obstacle's true ellipsoid), so that the policy behaves as it would unobstructed; at every chunk
@@ -8,7 +8,7 @@ reaching, the destination once the target is lifted), projected from ground-trut
 Saves a layer x head heatmap per camera, the scores as JSON and, with --write, the best
 agent-view unit into the checkpoint's config.json.
 
-    python -m knows_drake.attention.select_heads --checkpoint runs/house_vla/policy \\
+    python -m knows_drake.diagrams.select_heads --checkpoint runs/house_vla/policy \\
         --cells spatial:0:I,object:0:I --episodes 2 --out runs/heads --write
 """
 
