@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import argparse
 import copy
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,9 +29,9 @@ from knows_drake.policies.house_vla import (
     HouseVlaPolicy,
     build_vocabulary,
 )
-from knows_drake.policies.interface import Observation
 
-INSTRUCTION = "pick up the black bowl between the plate and the ramekin and place it on the plate"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from policy_latency import INSTRUCTION, random_observation  # noqa: E402
 
 
 def timings(function, device: str, warmup: int, repeats: int) -> np.ndarray:
@@ -53,14 +55,7 @@ def measure(config: HouseVlaConfig, device: str, args) -> dict[str, np.ndarray]:
     every_layer = copy.deepcopy(model)  # its own hooks: the timed policy hooks one layer only
     policy = HouseVlaPolicy(model, device=device, hooked_layers=[args.layer])
     policy_all = HouseVlaPolicy(every_layer, device=device, hooked_layers=range(config.layers))
-    rng = np.random.default_rng(0)
-    size = config.image_size
-    observation = Observation(
-        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-        np.zeros(8),
-        INSTRUCTION,
-    )
+    observation = random_observation(config.image_size, INSTRUCTION)
     chunk, chunk_all = policy.infer(observation), policy_all.infer(observation)
     return {
         "infer": timings(lambda: policy.infer(observation), device, args.warmup, args.repeats),

@@ -233,25 +233,29 @@ def run(
             )
 
     try:
-        if workers <= 1:
-            for job in jobs:
-                finished(_run_episode_job(job))
-        else:
-            # Spawned workers: forked ones inherit MuJoCo/EGL state (NOTES.md).
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-                pending = set()
-                queue = list(jobs)
-                while queue or pending:
-                    while queue and len(pending) < 2 * workers:
-                        pending.add(pool.submit(_run_episode_job, queue.pop(0)))
-                    completed, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for future in completed:
-                        finished(future.result())
+        run_jobs(_run_episode_job, jobs, workers, finished)
     finally:
         if out is not None:
             out.close()
     return records
+
+
+def run_jobs(function, jobs, workers: int, finished) -> None:
+    """`finished(function(job))` for every job, in this process or in `workers` spawned ones
+    (forked workers inherit MuJoCo/EGL state, NOTES.md), at most 2 x workers queued at once."""
+    if workers <= 1:
+        for job in jobs:
+            finished(function(job))
+        return
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        pending, queue = set(), list(jobs)
+        while queue or pending:
+            while queue and len(pending) < 2 * workers:
+                pending.add(pool.submit(function, queue.pop(0)))
+            completed, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in completed:
+                finished(future.result())
 
 
 def _resolve_tasks(suite: str | None, task_args: list[str] | None, safelibero: bool):

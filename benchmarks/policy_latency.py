@@ -24,19 +24,23 @@ from knows_drake.policies.interface import Observation
 INSTRUCTION = "pick up the black bowl between the plate and the ramekin and place it on the plate"
 
 
+def random_observation(size: int, instruction: str = INSTRUCTION) -> Observation:
+    """Seeded noise images and a zero state (latency does not depend on the content)."""
+    rng = np.random.default_rng(0)
+    return Observation(
+        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        np.zeros(8),
+        instruction,
+    )
+
+
 def measure(model: HouseVla, device: str, repeats: int, hooked: bool) -> tuple[float, float]:
     config = model.config
     policy = HouseVlaPolicy(
         copy.deepcopy(model), device=device, hooked_layers=[config.layers - 1] if hooked else []
     )
-    rng = np.random.default_rng(0)
-    size = config.image_size
-    observation = Observation(
-        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-        np.zeros(8),
-        INSTRUCTION,
-    )
+    observation = random_observation(config.image_size)
     for _ in range(5):  # warm-up (kernel selection, allocator)
         policy.infer(observation)
     samples = []

@@ -17,17 +17,15 @@ episodes already there.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import multiprocessing
 import os
 import sys
 import time
 from collections import defaultdict
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from expert_success import _read_results, run_jobs  # noqa: E402
 from expert_success import run_episode as run_expert_episode  # noqa: E402
 
 FIRST_HELD_OUT_EPISODE = 25
@@ -97,16 +95,6 @@ def _job(job: dict) -> dict:
         return {**fields, "success": False, "error": f"{type(error).__name__}: {error}"}
 
 
-def _read(path: Path | None) -> list[dict]:
-    if path is None or not path.is_file():
-        return []
-    records = []
-    for line in path.read_text().splitlines():
-        with contextlib.suppress(json.JSONDecodeError):  # a line cut short by a kill
-            records.append(json.loads(line))
-    return records
-
-
 def table(records: list[dict], policies: list[str]) -> str:
     """One row per task: successes / episodes and SR for each policy (errors counted)."""
     by = defaultdict(list)
@@ -165,7 +153,7 @@ def main(argv=None) -> int:
         tasks = [tasks[int(i)] for i in args.tasks.split(",")]
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     episodes = range(args.start_episode, args.start_episode + args.episodes)
-    previous = _read(args.results)
+    previous = _read_results(args.results) if args.results else []
     done = {(r["policy"], r["task"], r["episode"]) for r in previous}
     jobs = [
         dict(
@@ -194,19 +182,7 @@ def main(argv=None) -> int:
             out.flush()
 
     try:
-        if args.workers <= 1:
-            for job in jobs:
-                finished(_job(job))
-        else:  # spawn: forked workers inherit an EGL context and cannot render (NOTES.md)
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(args.workers, mp_context=context) as pool:
-                pending, queue = set(), list(jobs)
-                while queue or pending:
-                    while queue and len(pending) < 2 * args.workers:
-                        pending.add(pool.submit(_job, queue.pop(0)))
-                    completed, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for future in completed:
-                        finished(future.result())
+        run_jobs(_job, jobs, args.workers, finished)
     finally:
         if out is not None:
             out.close()
