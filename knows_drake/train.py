@@ -238,6 +238,13 @@ def train(
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
     bar = tqdm(total=config.steps, initial=step, unit="step", disable=not progress)
     started = time.perf_counter()
+    pending = []  # this step's losses, still on the device: one sync per log interval
+
+    def flush():
+        if pending:
+            losses.extend(torch.stack(pending).float().cpu().tolist())
+            pending.clear()
+
     while step < config.steps:
         # One generator per step, seeded by (seed, step): a resumed run draws the same batches.
         generator = torch.Generator(device=device).manual_seed(config.seed * 1_000_003 + step)
@@ -252,20 +259,24 @@ def train(
         optimiser.step()
         scheduler.step()
         step += 1
-        losses.append(loss.item())
+        pending.append(loss.detach())
         if step % config.log_every == 0:
+            flush()
             bar.set_postfix(loss=f"{np.mean(losses[-config.log_every :]):.4f}")
         bar.update()
         if step % config.checkpoint_every == 0 or step == config.steps:
+            flush()
             save()
         if step < config.steps and step == stop_at:
             bar.close()
+            flush()
             save()
             _write_loss_curve(out, losses)
             return {"steps": step, "stopped_early": True, "seconds": time.perf_counter() - started}
         if config.time_limit > 0 and time.perf_counter() - started > config.time_limit:
             break  # out of time: save and export what there is (metadata says how far it got)
     bar.close()
+    flush()
     save()
     export = save_checkpoint(
         model.eval().cpu(),

@@ -89,3 +89,22 @@ def test_an_interrupted_recording_resumes_from_its_finished_shards(tmp_path, mon
     assert json.loads((root / "knows_drake_demos.json").read_text())["frames"] == 8
     with pytest.raises(ValueError, match="exists"):  # a finished dataset is never overwritten
         record_demonstrations(root, **kwargs)
+
+
+def test_sampled_layouts_are_reproducible_and_none_is_a_fixed_evaluation_layout():
+    from knows_drake.policies.demos import reset_task_scene, task_scene
+
+    suite, name, _ = demo_tasks()[0]
+    scene, init_states = task_scene(suite, name, 32)
+
+    def positions(episode, layouts):
+        reset_task_scene(scene, init_states, episode, layouts)
+        return np.array([pose.translation for pose in scene.object_poses().values()])
+
+    first = positions(0, "sampled")
+    np.testing.assert_array_equal(positions(0, "sampled"), first)
+    assert np.abs(positions(1, "sampled") - first).max() > 0.01
+    for episode in (0, 1, 30):  # LIBERO's fixed layouts, which evaluation uses
+        assert np.abs(positions(episode, "libero") - first).max() > 0.01
+    with pytest.raises(ValueError, match="layouts"):
+        reset_task_scene(scene, init_states, 0, "random")

@@ -3,7 +3,6 @@ and the exactness of the hooked attention recomputation, on a small random PI05P
 lerobot's own classes (knows_drake.policies.pi05.tiny_pi05_policy)."""
 
 import dataclasses
-import re
 
 import numpy as np
 import pytest
@@ -21,6 +20,7 @@ from knows_drake.policies.pi05 import (
     WRIST_KEY,
     Pi05Policy,
     Pi05WeightsError,
+    WordTokenizer,
     check_normalisation,
     grid_to_upright,
     libero_pi05_config,
@@ -35,21 +35,6 @@ from knows_drake.policies.pi05 import (
 
 INSTRUCTION = "put the black bowl on the plate"
 TOKENS = 40  # language tokens (the real checkpoints pad to 200)
-
-
-class WordTokenizer:
-    """A stand-in for the PaliGemma tokenizer (which would need a download): one id per word,
-    right-padded to max_length with 0."""
-
-    def __call__(self, text, max_length, truncation, padding, padding_side, return_tensors):
-        ids = torch.zeros(len(text), max_length, dtype=torch.long)
-        mask = torch.zeros_like(ids)
-        for row, line in enumerate(text):
-            words = re.findall(r"\S+", line)[:max_length]
-            codes = [2 + sum(map(ord, word)) % 5000 for word in words]
-            ids[row, : len(codes)] = torch.tensor(codes)
-            mask[row, : len(codes)] = 1
-        return {"input_ids": ids, "attention_mask": mask}
 
 
 STATS = {

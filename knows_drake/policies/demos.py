@@ -1,8 +1,12 @@
 """Demonstrations from the scripted expert, saved as a LeRobotDataset (issue 5).
 
-Obstacle-free LIBERO (as LIBERO's own training data has no obstacles): for each task, standard
-LIBERO initial states (each a different random layout), SafeLIBERO's protocol (env.seed(7), 20
-settling steps, at most 300 steps, 550 for libero_10); the expert runs on privileged object poses
+Obstacle-free LIBERO (as LIBERO's own training data has no obstacles): for each task, either
+LIBERO's fixed initial states (`layouts="libero"`: episode e uses init state e, with
+SafeLIBERO's protocol env.seed(7)) or fresh layouts from LIBERO's own placement sampler
+(`layouts="sampled"`: episode e is env.seed(SAMPLED_LAYOUT_SEED + e) with no init state, so
+any number of demonstrations can be recorded without touching the 50 fixed layouts that
+evaluation uses); 20 settling steps, at most 300 steps (550 for libero_10); the expert runs on
+privileged object poses
 while both cameras are rendered at the policy's resolution. Only successful episodes are kept
 (unless asked otherwise). Frames: `observation.images.image` (agent view) and
 `observation.images.wrist_image` (upright, uint8), `observation.state` (end-effector position,
@@ -10,6 +14,7 @@ axis-angle, two finger positions: 8), `action` (7), `task` (the LIBERO instructi
 Episodes are written as they finish.
 
     python -m knows_drake.policies.demos --out data/demos --episodes 20 --image-size 128
+    python -m knows_drake.policies.demos --out data/demos --episodes 70 --layouts sampled
 """
 
 from __future__ import annotations
@@ -115,21 +120,39 @@ def max_steps_for(libero_suite: str) -> int:
     return 550 if libero_suite == "libero_10" else 300
 
 
-def reset_task_scene(scene, init_states, episode: int) -> None:
+LAYOUTS = ("libero", "sampled")
+# Sampled layouts are seeded far from SafeLIBERO's env.seed(7), so no sampled episode
+# reproduces the placement draw of an evaluation episode.
+SAMPLED_LAYOUT_SEED = 100_000
+
+
+def reset_task_scene(scene, init_states, episode: int, layouts: str = "libero") -> None:
     """SafeLIBERO's protocol without obstacles: LIBERO init state `episode`, env.seed(7), 20
-    settling steps."""
-    scene.reset(init_states[episode % len(init_states)], seed=7, settle_steps=20)
+    settling steps; or, for `layouts="sampled"`, the layout LIBERO's placement sampler draws
+    after env.seed(SAMPLED_LAYOUT_SEED + episode)."""
+    if layouts == "libero":
+        scene.reset(init_states[episode % len(init_states)], seed=7, settle_steps=20)
+    elif layouts == "sampled":
+        scene.reset(None, seed=SAMPLED_LAYOUT_SEED + episode, settle_steps=20)
+    else:
+        raise ValueError(f"layouts must be one of {LAYOUTS}, got {layouts!r}")
 
 
 def record_episode(
-    libero_suite: str, name: str, instruction: str, episode: int, image_size: int, max_steps
+    libero_suite: str,
+    name: str,
+    instruction: str,
+    episode: int,
+    image_size: int,
+    max_steps,
+    layouts: str = "libero",
 ) -> tuple[bool, list[dict]]:
     """One expert episode of a standard LIBERO task: (success, frames)."""
     from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
     from knows_drake.sim.libero_setup import task_bddl_file
 
     scene, init_states = task_scene(libero_suite, name, image_size)
-    reset_task_scene(scene, init_states, episode)
+    reset_task_scene(scene, init_states, episode, layouts)
     expert = ScriptedExpert.from_scene(derive_plan(task_bddl_file(libero_suite, name)), scene)
     frames = []
     for _ in range(max_steps or max_steps_for(libero_suite)):
@@ -158,6 +181,7 @@ def record_demonstrations(
     image_size: int = 128,
     max_steps: int | None = None,
     keep_failures: bool = False,
+    layouts: str = "libero",
     workers: int = 1,
     episodes_per_shard: int = 5,
     repo_id: str = "knows-drake/expert-demos",
@@ -181,6 +205,8 @@ def record_demonstrations(
     from knows_drake.policies.scripted_expert import UnsupportedTaskError, derive_plan
     from knows_drake.sim.libero_setup import task_bddl_file
 
+    if layouts not in LAYOUTS:
+        raise ValueError(f"layouts must be one of {LAYOUTS}, got {layouts!r}")
     tasks = demo_tasks() if tasks is None else list(tasks)
     root = Path(root)
     shards_root = root.with_name(root.name + ".shards")
@@ -205,7 +231,7 @@ def record_demonstrations(
             jobs.append(
                 _ShardJob(
                     shard, repo_id, libero_suite, name, instruction, tuple(episode_range),
-                    image_size, max_steps, keep_failures,
+                    image_size, max_steps, keep_failures, layouts,
                 )
             )  # fmt: skip
     bar = tqdm(total=len(jobs), unit="shard", disable=not progress)
@@ -247,7 +273,14 @@ def record_demonstrations(
     aggregate_datasets([repo_id] * len(kept_shards), repo_id, roots=kept_shards, aggr_root=root)
     shutil.rmtree(shards_root, ignore_errors=True)
     (root / "knows_drake_demos.json").write_text(
-        json.dumps({**stats.__dict__, "image_size": image_size, "fingerprint": fingerprint(root)})
+        json.dumps(
+            {
+                **stats.__dict__,
+                "image_size": image_size,
+                "layouts": layouts,
+                "fingerprint": fingerprint(root),
+            }
+        )
     )
     return stats
 
@@ -263,6 +296,7 @@ class _ShardJob:
     image_size: int
     max_steps: int | None
     keep_failures: bool
+    layouts: str = "libero"
 
 
 _SHARD_DONE = "knows_drake_shard.json"
@@ -281,7 +315,7 @@ def _finished_shard(job: _ShardJob) -> tuple[int, int] | None:
 
 def _job_key(job: _ShardJob) -> list:
     return [job.libero_suite, job.name, list(job.episodes), job.image_size, job.max_steps,
-            job.keep_failures]  # fmt: skip
+            job.keep_failures, job.layouts]  # fmt: skip
 
 
 def record_shard(job: _ShardJob) -> tuple[int, int]:
@@ -296,8 +330,9 @@ def record_shard(job: _ShardJob) -> tuple[int, int]:
     kept = frames_written = 0
     for episode in job.episodes:
         success, frames = record_episode(
-            job.libero_suite, job.name, job.instruction, episode, job.image_size, job.max_steps
-        )
+            job.libero_suite, job.name, job.instruction, episode, job.image_size, job.max_steps,
+            job.layouts,
+        )  # fmt: skip
         if not (success or job.keep_failures):
             continue
         if dataset is None:
@@ -338,6 +373,13 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=20, help="per task")
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--task", action="append", help="LIBERO task name(s); default: all")
+    parser.add_argument(
+        "--layouts",
+        choices=LAYOUTS,
+        default="libero",
+        help="libero: LIBERO's fixed init states 0..N-1; sampled: fresh layouts from LIBERO's "
+        "placement sampler (none of the fixed 50 that evaluation uses)",
+    )
     parser.add_argument("--workers", type=int, default=1, help="spawned rendering processes")
     args = parser.parse_args(argv)
     tasks = demo_tasks()
@@ -352,6 +394,7 @@ def main(argv=None) -> int:
         tasks=tasks,
         episodes=args.episodes,
         image_size=args.image_size,
+        layouts=args.layouts,
         workers=args.workers,
     )
     print(

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -636,6 +637,22 @@ def time_inference(policy, observation: Observation, repeats: int = 10, warmup: 
 # ------------------------------------------------------------------ small random models
 
 
+class WordTokenizer:
+    """A stand-in for the PaliGemma tokenizer (google/paligemma-3b-pt-224, which these machines
+    cannot download), for small random models and random-weight benchmarks only: one id per
+    word, right-padded to max_length with 0. Real checkpoints load their own tokenizer."""
+
+    def __call__(self, text, max_length, truncation, padding, padding_side, return_tensors):
+        ids = torch.zeros(len(text), max_length, dtype=torch.long)
+        mask = torch.zeros_like(ids)
+        for row, line in enumerate(text):
+            words = re.findall(r"\S+", line)[:max_length]
+            codes = [2 + sum(map(ord, word)) % 5000 for word in words]
+            ids[row, : len(codes)] = torch.tensor(codes)
+            mask[row, : len(codes)] = 1
+        return {"input_ids": ids, "attention_mask": mask}
+
+
 @contextlib.contextmanager
 def tiny_pi05_patches(
     *,
@@ -765,6 +782,7 @@ __all__ = [
     "WRIST_KEY",
     "Pi05Policy",
     "Pi05WeightsError",
+    "WordTokenizer",
     "check_normalisation",
     "grid_to_upright",
     "libero_pi05_config",

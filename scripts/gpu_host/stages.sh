@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Long runs on the GPU host, in stages that each fit one device run (at most 10 minutes); run
+# from the repository root after the hostpack and lerobot parts (README.md beside this file):
+#   bash scripts/gpu_host/stages.sh record EPISODES SECONDS [demos args]   # -> /tmp/demos
+#   bash scripts/gpu_host/stages.sh train STEPS SECONDS [train args]       # -> /tmp/run/policy
+#   bash scripts/gpu_host/stages.sh success CHECKPOINTS SECONDS TASKS FIRST_EPISODE
+#   bash scripts/gpu_host/stages.sh sweep CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE
+#   bash scripts/gpu_host/stages.sh latency CHECKPOINT    # house VLA, then full-size pi0.5
+# /tmp survives between runs of one warm lease, so an interrupted stage resumes (recording
+# keeps finished shards, training resumes from last.pt, result files are appended to).
+# Results are copied under $OUT as they finish.
+set -uo pipefail
+. .device/host_env.sh >/dev/null
+quiet() { grep -v "torchcodec\|FFmpeg\|Traceback\|OSError\|ctypes\|^ *\^\|File \"\|raise\|load_library\|The above\|^$\|Map:\|robosuite\|_dlopen\|libavutil\|^\s*[0-9]\. \|version\|installed\|\[start\|\[end\|following exceptions\|Falling back" ; }
+stage=$1; shift
+case $stage in
+  record)
+    episodes=$1; seconds=$2; shift 2
+    timeout "$seconds" python3 -m knows_drake.policies.demos --out /tmp/demos \
+      --episodes "$episodes" --image-size 128 --workers 16 "$@" 2>&1 | quiet | tail -15
+    cp /tmp/demos/knows_drake_demos.json "$OUT/" 2>/dev/null; du -sh /tmp/demos* ;;
+  train)
+    steps=$1; seconds=$2; shift 2
+    python3 -m knows_drake.train --data /tmp/demos --out /tmp/run --device cuda --steps "$steps" \
+      --time-limit "$seconds" --workers 12 "$@" 2>&1 | quiet | tail -25
+    mkdir -p "$OUT/policy" && cp /tmp/run/policy/* "$OUT/policy/" && cp /tmp/run/loss.* "$OUT/" ;;
+  success)  # CHECKPOINTS (comma-separated, or expert) SECONDS TASKS FIRST_EPISODE
+    timeout "$2" python3 benchmarks/policy_success.py --policies "$1" --tasks "$3" \
+      --start-episode "$4" --episodes 20 --workers 16 --results /tmp/policy_success.jsonl \
+      2>&1 | quiet | tail -12
+    cp /tmp/policy_success.jsonl "$OUT/" ;;
+  sweep)  # CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE
+    timeout "$2" python3 benchmarks/safelibero_sweep.py --policy "$1" --cells "$3" \
+      --methods "$4" --episodes "$5" --first-episode "$6" --workers 16 \
+      --results /tmp/sweep.jsonl 2>&1 | quiet | tail -30
+    cp /tmp/sweep.jsonl "$OUT/" ;;
+  latency)  # CHECKPOINT
+    python3 benchmarks/policy_latency.py --checkpoint "$1" 2>&1 | tail -8 | tee "$OUT/latency.txt"
+    python3 benchmarks/pi05_latency.py --device cuda --results "$OUT/pi05_latency.json" 2>&1 |
+      grep -v Warning | tail -14 | tee "$OUT/pi05_latency.txt" ;;
+  *) echo "unknown stage $stage" >&2; exit 2 ;;
+esac
