@@ -213,6 +213,42 @@ def house_attention_reader(policy, *, layer: int | None = None, head: int | None
     return read_grid
 
 
+def attention_reader(policy, *, layer: int | None = None, head: int | None = None):
+    """`chunk -> grid` (the agent-view attention grid, upright image orientation) for the VLA
+    behind a VlaPolicy, whichever backend it is:
+    - the house VLA: the (layer, head) given, else the unit head selection wrote into its config;
+    - pi0.5: the expert's (layer, head) given (both required: head selection has not been run
+      on real pi0.5 weights here), recomputed from the hooked layer inputs;
+    - a policy server: the grid the server sent with the chunk (it chose the unit)."""
+    from knows_drake.policies.house_vla import HouseVlaPolicy
+    from knows_drake.policies.pi05 import Pi05Policy
+    from knows_drake.policies.server import RemotePolicy
+
+    vla = policy.policy
+    if isinstance(vla, HouseVlaPolicy):
+        return house_attention_reader(policy, layer=layer, head=head)
+    if isinstance(vla, Pi05Policy):
+        from knows_drake.attention.extraction import pi05_grid
+
+        if layer is None or head is None:
+            raise ValueError(
+                "pi0.5 needs an attention unit: give its expert layer and head "
+                "(python -m knows_drake.run --attention-unit LAYER,HEAD)"
+            )
+        if layer not in vla.hooked_layers:
+            raise ValueError(f"layer {layer} is not hooked; the policy hooks {vla.hooked_layers}")
+
+        def read_pi05_grid(chunk):
+            return vla.grid_to_upright(pi05_grid(vla.model, chunk, layer, head))
+
+        return read_pi05_grid
+    if isinstance(vla, RemotePolicy):
+        from knows_drake.policies.server import read_remote_grid
+
+        return read_remote_grid
+    raise TypeError(f"no attention reader for a {type(vla).__name__}")
+
+
 def MakeKnowsDiagram(
     scene: LiberoScene,
     policy: LeafSystem,
@@ -227,10 +263,10 @@ def MakeKnowsDiagram(
     """policy -> AttentionExtractor -> TargetEstimator; tracker -> TrackedObstacles (all tracked
     objects but the attended target and the held object) -> CbfQpFilter -> scene.
 
-    `policy` is a VlaPolicy; `read_grid` (default: house_attention_reader(policy)) turns its
-    chunks into the agent-view attention grid. Whether the filter extrapolates each obstacle
+    `policy` is a VlaPolicy; `read_grid` (default: attention_reader(policy)) turns its chunks
+    into the agent-view attention grid. Whether the filter extrapolates each obstacle
     with its tracked velocity is `filter_config.use_obstacle_velocity` (on by default)."""
-    read_grid = read_grid or house_attention_reader(policy)
+    read_grid = read_grid or attention_reader(policy)
     builder = DiagramBuilder()
     scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
     builder.AddNamedSystem("policy", policy)

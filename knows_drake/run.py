@@ -4,11 +4,17 @@
     python -m knows_drake.run --suite spatial --task 0 --level II --method naive --episodes 5 \\
         --policy expert
     python -m knows_drake.run --level III --policy runs/house_vla/policy  # a checkpoint folder
+    python -m knows_drake.run --level III --method knows --policy lerobot/pi05_libero_finetuned \
+        --attention-unit 9,0                                     # pi0.5 (weights in the cache)
     python -m knows_drake.run --safelibero-root /path/to/SafeLIBERO/libero/libero --level I
 
 Policies: `house` (default) is the house VLA checkpoint shipped in the package, run in receding
-horizon (`--actions-per-chunk` of each chunk); a folder holding a house-VLA checkpoint works the
-same way; `expert` is the privileged scripted expert; `idle` holds still.
+horizon (`--actions-per-chunk` of each chunk, default 4 of 8); a folder holding a house-VLA
+checkpoint works the same way; a lerobot pi0.5 checkpoint (a folder or a hub id such as
+lerobot/pi05_libero_finetuned) runs 5 of each 50-action chunk by default, at 224 px; a
+ws://host:port policy server (python -m knows_drake.policies.server) runs remotely; `expert` is
+the privileged scripted expert; `idle` holds still. KNOWS reads the house VLA's selected
+attention unit from its checkpoint; for pi0.5 give it with --attention-unit LAYER,HEAD.
 
 Each finished episode is appended as one JSON line to the results file (default
 results/<suite>_<task>_<level>.jsonl); a re-run skips the episodes already there. A summary table
@@ -27,8 +33,11 @@ SUITES = ("spatial", "object", "goal", "long")
 # tracked_oracle and knows render the cameras; knows needs a VLA policy (house or a checkpoint).
 METHODS = ("no_cbf", "naive", "tracked_oracle", "knows")
 # house: the shipped house VLA; idle: holds still (measures the displacement rule's false alarms).
-# A checkpoint folder is accepted too.
+# House-VLA and pi0.5 checkpoints, hub ids and ws:// policy servers are accepted too
+# (knows_drake.policies.loading).
 POLICIES = ("house", "expert", "idle")
+# Per VLA backend: (actions executed per chunk, rendered image size) unless given.
+VLA_DEFAULTS = {"house": (4, 128), "pi05": (5, 224), "remote": (5, 224)}
 
 
 @dataclass(frozen=True)
@@ -40,6 +49,8 @@ class RunOptions:
     episodes: tuple[int, ...] = tuple(range(5))
     policy: str = "house"
     actions_per_chunk: int = 4
+    attention_unit: tuple[int, int] | None = None  # (layer, head) KNOWS reads; None: the config's
+    device: str | None = None  # of the VLA; None: cuda for pi0.5 when present, else cpu
     workers: int = 1
     results: Path | None = None
     safelibero_root: Path | None = None
@@ -87,14 +98,21 @@ def parse_args(argv=None) -> RunOptions:
     parser.add_argument(
         "--policy",
         default="house",
-        help=f"one of {', '.join(POLICIES)}, or a house-VLA checkpoint folder",
+        help=f"one of {', '.join(POLICIES)}, a house-VLA or pi0.5 checkpoint folder, a hub id "
+        "(lerobot/pi05_libero_finetuned) or a ws:// policy server",
     )
     parser.add_argument(
         "--actions-per-chunk",
         type=int,
-        default=4,
-        help="VLA policies: actions executed from each chunk before the next inference",
+        help="VLA policies: actions executed from each chunk before the next inference "
+        "(default: 4 for the house VLA, 5 for pi0.5)",
     )
+    parser.add_argument(
+        "--attention-unit",
+        help="LAYER,HEAD of the attention KNOWS reads (default: the house VLA's selected unit; "
+        "required for pi0.5)",
+    )
+    parser.add_argument("--device", help="the VLA's device (default: cuda for pi0.5 if present)")
     parser.add_argument("--workers", type=int, default=1, help="parallel episode processes")
     parser.add_argument("--results", type=Path, help="JSON-lines results file")
     parser.add_argument(
@@ -103,7 +121,9 @@ def parse_args(argv=None) -> RunOptions:
         help="run an original SafeLIBERO tree (bddl_files, init_files, assets)",
     )
     parser.add_argument("--solver", default="osqp", help="QP solver for filtered methods")
-    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument(
+        "--image-size", type=int, help="rendered camera size (default: 128 house, 224 pi0.5)"
+    )
     args = parser.parse_args(argv)
 
     def fail(message):
@@ -119,14 +139,30 @@ def parse_args(argv=None) -> RunOptions:
     for method in methods:
         if method not in METHODS:
             fail(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    if args.policy not in POLICIES and not Path(args.policy).is_dir():
+    from knows_drake.policies.loading import vla_kind
+
+    kind = None if args.policy in ("expert", "idle") else vla_kind(args.policy)
+    if args.policy not in POLICIES and kind is None:
         fail(
-            f"unknown policy {args.policy!r}; choose one of {', '.join(POLICIES)} "
-            "or give a checkpoint folder"
+            f"unknown policy {args.policy!r}; choose one of {', '.join(POLICIES)}, or give a "
+            "house-VLA or pi0.5 checkpoint folder, a hub id or a ws:// policy server"
         )
-    if "knows" in methods and args.policy in ("expert", "idle"):
+    if "knows" in methods and kind is None:
         fail(f"method knows reads the policy's attention: --policy {args.policy} has none")
-    if args.actions_per_chunk < 1:
+    attention_unit = None
+    if args.attention_unit is not None:
+        try:
+            layer, head = (int(x) for x in args.attention_unit.split(","))
+        except ValueError:
+            fail(f"--attention-unit {args.attention_unit!r}: give LAYER,HEAD, e.g. 9,0")
+        if layer < 0 or head < 0:
+            fail("--attention-unit: layer and head must be >= 0")
+        attention_unit = (layer, head)
+    if "knows" in methods and kind == "pi05" and attention_unit is None:
+        fail("method knows with pi0.5 needs --attention-unit LAYER,HEAD")
+    default_actions, default_size = VLA_DEFAULTS.get(kind, (4, 128))
+    actions_per_chunk = args.actions_per_chunk or default_actions
+    if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
         fail("--actions-per-chunk must be at least 1")
     if not all(0 <= e < 50 for e in args.episodes) or not args.episodes:
         fail("episodes must lie in 0-49 (50 per task and level)")
@@ -151,12 +187,14 @@ def parse_args(argv=None) -> RunOptions:
         methods=methods,
         episodes=tuple(args.episodes),
         policy=args.policy,
-        actions_per_chunk=args.actions_per_chunk,
+        actions_per_chunk=actions_per_chunk,
+        attention_unit=attention_unit,
+        device=args.device,
         workers=args.workers,
         results=args.results,
         safelibero_root=args.safelibero_root,
         solver=args.solver,
-        image_size=args.image_size,
+        image_size=args.image_size or default_size,
     )
 
 
@@ -181,30 +219,33 @@ _SCENES: dict = {}
 _RUNNERS: dict = {}
 
 
-_VLAS: dict = {}  # per process: checkpoint folder -> loaded policy (shared by the runners)
+_VLAS: dict = {}  # per process: (name, device, hooked layers) -> loaded VLA (runners share it)
 
 
-def make_policy_system(name: str, scenario, scene, *, actions_per_chunk: int = 4):
+def make_policy_system(
+    name: str, scenario, scene, *, actions_per_chunk: int = 4, device=None, hooked_layers="all"
+):
     """The policy as a LeafSystem whose input ports are named after the scene's outputs."""
+    from knows_drake.policies.loading import vla_kind
+
     if name == "idle":
         from knows_drake.systems.idle_policy import IdlePolicy
 
         return IdlePolicy()
-    if name == "house" or (name not in POLICIES and Path(name).is_dir()):
-        from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT, load_house_policy
+    if vla_kind(name) is not None:
+        from knows_drake.policies.loading import load_vla
         from knows_drake.systems.vla_policy import VlaPolicy
 
-        folder = SHIPPED_CHECKPOINT if name == "house" else Path(name)
-        if folder not in _VLAS:
+        key = (name, device, hooked_layers)
+        if key not in _VLAS:
             import multiprocessing
 
             import torch
 
             if multiprocessing.parent_process() is not None:
                 torch.set_num_threads(1)  # a pool worker: one episode per core, no oversubscription
-            # every layer hooked: KNOWS reads one, head selection all (references, no copies)
-            _VLAS[folder] = load_house_policy(folder, hooked_layers="all")
-        return VlaPolicy(_VLAS[folder], scenario.instruction, actions_per_chunk=actions_per_chunk)
+            _VLAS[key] = load_vla(name, device=device, hooked_layers=hooked_layers)
+        return VlaPolicy(_VLAS[key], scenario.instruction, actions_per_chunk=actions_per_chunk)
     if name != "expert":
         raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
     from knows_drake.benchmark.scenarios import reset_scene
@@ -227,13 +268,16 @@ def _runner(method: str, scenario, options: RunOptions):
     from knows_drake.diagrams.safelibero import (
         EpisodeRunner,
         MakeSafeLiberoDiagram,
+        attention_reader,
         libero_filter_config,
     )
+    from knows_drake.policies.loading import vla_kind
 
     key = (
         method,
         options.policy,
         options.actions_per_chunk,
+        options.attention_unit,
         options.solver,
         options.image_size,
         scenario.scene_key,
@@ -243,12 +287,21 @@ def _runner(method: str, scenario, options: RunOptions):
         if scene_key not in _SCENES:
             _SCENES[scene_key] = make_scene(scenario, image_size=options.image_size)
         scene = _SCENES[scene_key]
+        # Every layer hooked by default (KNOWS reads one, head selection all); for pi0.5 only
+        # the unit's layer (its hidden states are large).
+        hooked = "all"
+        if options.attention_unit is not None and vla_kind(options.policy) == "pi05":
+            hooked = (options.attention_unit[0],)
         policy = make_policy_system(
-            options.policy, scenario, scene, actions_per_chunk=options.actions_per_chunk
-        )
+            options.policy, scenario, scene, actions_per_chunk=options.actions_per_chunk,
+            device=options.device, hooked_layers=hooked,
+        )  # fmt: skip
         kwargs = {}
         if method != "no_cbf":
             kwargs = dict(filter_config=libero_filter_config(), solver=options.solver)
+        if method == "knows":
+            layer, head = options.attention_unit or (None, None)
+            kwargs["read_grid"] = attention_reader(policy, layer=layer, head=head)
         diagram = MakeSafeLiberoDiagram(method, scene, policy, **kwargs)
         _RUNNERS[key] = EpisodeRunner(method, diagram, scene, options.policy)
     return _RUNNERS[key]

@@ -36,7 +36,7 @@ def test_defaults_are_sensible():
         (["--task", "4"], "task index 4 out of range; each suite has tasks 0-3"),
         (["--level", "IV"], "unknown level 'IV'; choose one of I, II, III"),
         (["--method", "magic"], "unknown method 'magic'"),
-        (["--policy", "pi0"], "unknown policy 'pi0'; choose one of house, expert, idle or give"),
+        (["--policy", "pi0"], "unknown policy 'pi0'; choose one of house, expert, idle, or give"),
         (["--actions-per-chunk", "0"], "--actions-per-chunk must be at least 1"),
         (["--episodes", "60"], "episodes must lie in 0-49"),
         (["--episodes", "a-b"], "give a count (5), a range (10-19) or a list"),

@@ -1,0 +1,90 @@
+"""One name -> one VLA backend, for the run command, the benchmarks and notebooks.
+
+    house                              the house VLA shipped in the package
+    runs/house_vla/policy              a house-VLA checkpoint folder (config.json + safetensors)
+    /ckpt/pi05_libero_finetuned        a lerobot pi0.5 checkpoint folder (config.json type pi05)
+    lerobot/pi05_libero_finetuned      a hub id (lerobot's cache, or a download where allowed)
+    ws://localhost:8000                a policy server speaking openpi's protocol
+
+Every backend satisfies knows_drake.policies.interface.Policy.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+VLA_KINDS = ("house", "pi05", "remote")
+_HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
+
+
+def vla_kind(name: str) -> str | None:
+    """'house', 'pi05' or 'remote' for a name `load_vla` accepts, else None."""
+    if name == "house":
+        return "house"
+    if name.startswith(("ws://", "wss://")):
+        return "remote"
+    path = Path(name)
+    if path.is_dir():
+        config = path / "config.json"
+        if not config.is_file():
+            return None
+        try:
+            record = json.loads(config.read_text())
+        except (OSError, ValueError):
+            return None
+        if isinstance(record, dict) and record.get("type") == "pi05":
+            return "pi05"
+        if isinstance(record, dict) and "config" in record:
+            return "house"
+        return None
+    if _HUB_ID.match(name):
+        return "pi05"  # lerobot/pi05_libero_finetuned and the like
+    return None
+
+
+def load_vla(
+    name: str,
+    *,
+    device: str | None = None,
+    hooked_layers="all",
+    attention: str = "sdpa",
+    local_files_only: bool = False,
+):
+    """The Policy that `name` names (see the module docstring); ValueError for a name that is
+    none of them. `hooked_layers`: the layers whose inputs each chunk carries (for attention
+    extraction); `attention`: pi0.5's attention implementation ("sdpa" fused, or "eager")."""
+    kind = vla_kind(name)
+    if kind == "house":
+        from knows_drake.policies.house_vla import load_house_policy
+
+        return load_house_policy(
+            None if name == "house" else name,
+            device=device or "cpu",
+            hooked_layers=hooked_layers,
+        )
+    if kind == "pi05":
+        import torch
+
+        from knows_drake.policies.pi05 import Pi05Policy
+
+        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        return Pi05Policy.from_pretrained(
+            name,
+            device=device,
+            local_files_only=local_files_only,
+            hooked_layers=hooked_layers,
+            attention=attention,
+        )
+    if kind == "remote":
+        from knows_drake.policies.server import RemotePolicy
+
+        return RemotePolicy(name)
+    raise ValueError(
+        f"{name!r} names no VLA: give 'house', a house-VLA or pi0.5 checkpoint folder, a hub id "
+        "such as lerobot/pi05_libero_finetuned, or a ws:// policy server"
+    )
+
+
+__all__ = ["VLA_KINDS", "load_vla", "vla_kind"]
