@@ -289,7 +289,8 @@ class HouseVlaPolicy:
             action_queries=(config.prefix_length, config.prefix_length + config.chunk),
         )
         self._captured: dict[int, torch.Tensor] = {}
-        for index in hooked_layers:
+        self.hooked_layers = tuple(int(index) for index in hooked_layers)
+        for index in self.hooked_layers:
             if not 0 <= index < len(model.layers):
                 raise ValueError(f"no layer {index}; the model has {len(model.layers)}")
             model.layers[index].register_forward_pre_hook(self._capture(index))
