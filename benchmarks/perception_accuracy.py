@@ -49,7 +49,7 @@ def _oracle_runner(scenario, policy: str, image_size: int):
         policy=policy,
         image_size=image_size,
     )
-    return knows_run._runner("tracked_oracle", scenario, options)
+    return knows_run.episode_runner("tracked_oracle", scenario, options)
 
 
 def static_scene(scenario, image_size: int) -> dict:

@@ -263,7 +263,9 @@ def make_policy_system(
     )
 
 
-def _runner(method: str, scenario, options: RunOptions):
+def episode_runner(method: str, scenario, options: RunOptions):
+    """The EpisodeRunner of `method` for `scenario` in this process, built once per (method,
+    policy, options, scene) and reused (its diagram is exported for on_step readers)."""
     from knows_drake.benchmark.scenarios import make_scene
     from knows_drake.diagrams.safelibero import (
         EpisodeRunner,
@@ -309,7 +311,7 @@ def _runner(method: str, scenario, options: RunOptions):
 
 def run_one(method: str, scenario, options: RunOptions):
     """Runs one episode in this process (reusing its scenes); never raises for episode errors."""
-    return _runner(method, scenario, options).run(scenario)
+    return episode_runner(method, scenario, options).run(scenario)
 
 
 def run(*, options: RunOptions, progress: bool = True):

@@ -111,7 +111,7 @@ def test_tracked_oracle_episode_keeps_targets_out_of_the_obstacles():
     options = knows_run.RunOptions(
         suite="spatial", task=0, level="III", methods=("tracked_oracle",), episodes=(0,)
     )
-    runner = knows_run._runner("tracked_oracle", scenario, options)
+    runner = knows_run.episode_runner("tracked_oracle", scenario, options)
     seen = []
 
     def on_step(step, scene, context):

@@ -318,3 +318,22 @@ def test_weights_that_do_not_load_are_refused(checkpoint, tmp_path, monkeypatch)
         save_file(edited, broken / "model.safetensors")
         with tiny_pi05_patches(), pytest.raises(Pi05WeightsError, match=message):
             load_pi05_weights(broken)
+
+
+def test_pi05_behind_the_policy_server_sends_its_upright_grid(policy):
+    from knows_drake.policies.server import PolicyServer, RemotePolicy, pi05_attention
+
+    obs = observation(seed=4)
+    policy.reset(seed=11)
+    local = policy.infer(obs)
+    expected = grid_to_upright(pi05_grid(policy.model, local, 1, 2))
+    np.testing.assert_array_equal(pi05_attention(policy, 1, 2)(local, INSTRUCTION), expected)
+    with (
+        PolicyServer(policy, attention=pi05_attention(policy, 1, 2)) as server,
+        RemotePolicy(server.uri) as remote,
+    ):
+        policy.reset(seed=11)  # the server's policy draws the same noise as the local call
+        served = remote.infer(obs)
+    assert remote.chunk_length == policy.chunk_length
+    np.testing.assert_allclose(served.actions, local.actions, atol=1e-6)
+    np.testing.assert_allclose(served.attention_grid, expected, atol=1e-6)

@@ -617,45 +617,74 @@ def _house_grid(model, chunk, instruction, *, layer, head, camera):
     return extract_grid(model, chunk, instruction, layer, head, camera=camera)
 
 
+def pi05_attention(policy, layer: int, head: int, camera: str = "agentview"):
+    """`attention(chunk, instruction) -> grid` of a Pi05Policy hooked at `layer` (upright)."""
+    return functools.partial(_pi05_grid, policy, layer=layer, head=head, camera=camera)
+
+
+def _pi05_grid(policy, chunk, instruction, *, layer, head, camera):
+    from knows_drake.attention.extraction import pi05_grid
+
+    return policy.grid_to_upright(pi05_grid(policy.model, chunk, layer, head, camera=camera))
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m knows_drake.policies.server",
-        description="Serve the house VLA over a websocket in openpi's protocol.",
+        description="Serve a VLA (the house VLA or pi0.5) over a websocket in openpi's protocol.",
     )
     parser.add_argument(
-        "--policy", default="house", help="'house' (the shipped checkpoint) or a checkpoint folder"
+        "--policy",
+        default="house",
+        help="'house' (the shipped checkpoint), a house-VLA or pi0.5 checkpoint folder, or a "
+        "hub id such as lerobot/pi05_libero_finetuned",
     )
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8000, help="0: any free port")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--attention-layer", type=int, help="default: the checkpoint's selection")
-    parser.add_argument("--attention-head", type=int, help="default: the checkpoint's selection")
+    parser.add_argument("--device", help="default: cpu for the house VLA, cuda (if any) for pi0.5")
+    parser.add_argument(
+        "--attention-layer", type=int, help="default: the house checkpoint's selection"
+    )
+    parser.add_argument(
+        "--attention-head", type=int, help="default: the house checkpoint's selection"
+    )
     parser.add_argument("--no-attention", action="store_true", help="send no attention grid")
     arguments = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
 
     from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT, HouseVlaPolicy, load_checkpoint
+    from knows_drake.policies.loading import load_vla, vla_kind
 
-    checkpoint = SHIPPED_CHECKPOINT if arguments.policy == "house" else arguments.policy
-    try:
-        model, _ = load_checkpoint(checkpoint)
-    except ValueError as error:
-        parser.error(str(error))
+    kind = vla_kind(arguments.policy)
+    if kind not in ("house", "pi05"):
+        parser.error(f"--policy {arguments.policy!r}: not a house-VLA or pi0.5 checkpoint")
     layer, head = arguments.attention_layer, arguments.attention_head
-    layer = model.config.attention_layer if layer is None else layer
-    head = model.config.attention_head if head is None else head
+    if kind == "house":
+        checkpoint = SHIPPED_CHECKPOINT if arguments.policy == "house" else arguments.policy
+        try:
+            model, _ = load_checkpoint(checkpoint)
+        except ValueError as error:
+            parser.error(str(error))
+        layer = model.config.attention_layer if layer is None else layer
+        head = model.config.attention_head if head is None else head
+    else:
+        checkpoint = arguments.policy
     reads_attention = not arguments.no_attention and layer is not None and head is not None
     if not arguments.no_attention and not reads_attention:
         logger.warning("no attention unit (selected in the checkpoint or given): actions only")
-    policy = HouseVlaPolicy(
-        model, hooked_layers=(layer,) if reads_attention else (), device=arguments.device
-    )
+    hooked = (layer,) if reads_attention else ()
+    if kind == "house":
+        policy = HouseVlaPolicy(model, hooked_layers=hooked, device=arguments.device or "cpu")
+        attention = house_attention(policy, layer, head) if reads_attention else None
+    else:
+        policy = load_vla(checkpoint, device=arguments.device, hooked_layers=hooked)
+        attention = pi05_attention(policy, layer, head) if reads_attention else None
     server = PolicyServer(
         policy,
         host=arguments.host,
         port=arguments.port,
         metadata={"checkpoint": str(checkpoint)},
-        attention=house_attention(policy, layer, head) if reads_attention else None,
+        attention=attention,
     )
     print(f"serving on {server.uri}", flush=True)
     try:

@@ -1,0 +1,234 @@
+"""Per-step accuracy of the attention target estimator against the privileged target, and the
+choice of its window K, area exponent beta and margin delta (issue 6).
+
+Runs KNOWS episodes (the policy's own attention names the target; the filter acts on it) and
+logs, for every fresh attention frame, each tracked object's attention mass m_i and unoccluded
+area alpha_i, the phase (reach until the target is lifted 3 cm, then place) and the privileged
+focus (the target while reaching, the destination while placing). The estimator's decision
+depends on (K, beta, delta) only through these per-frame records, so every configuration of a
+grid is re-scored offline from one set of episodes. Each decision is one of:
+
+- correct: the focus;
+- task object: the other task object (target while placing, destination while reaching):
+  still not an obstacle, so harmless to the filter;
+- obstacle: an object that is neither, which the filter then ignores (the dangerous error);
+- abstain: no target, every object is an obstacle (safe, but the real target blocks the grasp).
+
+    python benchmarks/target_accuracy.py --cells spatial:0:I,object:1:III --episodes 5 \\
+        --first-episode 30 --workers 2 --results results/target_frames.jsonl
+    python benchmarks/target_accuracy.py --results results/target_frames.jsonl --table-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from expert_success import _read_results, run_jobs  # noqa: E402
+
+from knows_drake.attention.target import (  # noqa: E402
+    FrameRecord,
+    TargetEstimatorConfig,
+    densities,
+    select_target,
+    window_totals,
+)
+
+OUTCOMES = ("correct", "task_object", "obstacle", "abstain")
+WINDOWS = (1, 3, 5, 10)
+BETAS = (-1.0, -0.5, 0.0)
+DELTAS = (0.0, 0.1, 0.2, 0.3, 0.5)
+
+
+def record_episode(job: dict) -> dict:
+    """One KNOWS episode; its frames (JSON-ready)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from knows_drake.attention.head_selection import task_phase
+    from knows_drake.benchmark.scenarios import episode_scenarios
+    from knows_drake.run import RunOptions, episode_runner
+
+    (scenario,) = episode_scenarios(job["suite"], job["task"], job["level"], (job["episode"],))
+    options = RunOptions(
+        suite=job["suite"], task=job["task"], level=job["level"], methods=("knows",),
+        policy=job["policy"], image_size=job["image_size"],
+    )  # fmt: skip
+    runner = episode_runner("knows", scenario, options)
+    port = runner.diagram.GetOutputPort("target_estimate")
+    frames, start, last = [], {}, [None]
+
+    def on_step(step, scene, context):
+        estimate = port.Eval(context)
+        key = (estimate.frames, tuple(estimate.frame_mass.items()))
+        if not estimate.frame_mass or key == last[0]:
+            return  # no frame yet, or the frame of an earlier step
+        last[0] = key
+        height = scene.object_pose(scenario.target_object).translation[2]
+        start.setdefault("height", height)
+        phase = task_phase(height, start["height"])
+        frames.append(
+            {
+                "step": step,
+                "phase": phase,
+                "target": estimate.target,
+                "mass": dict(estimate.frame_mass),
+                "area": dict(estimate.frame_area),
+            }
+        )
+
+    started = time.perf_counter()
+    result = runner.run(scenario, on_step=on_step)
+    return {
+        **job,
+        "key": scenario.key,
+        "target_object": scenario.target_object,
+        "destination": scenario.destination,
+        "success": result.success,
+        "collision": result.collision,
+        "error": result.error,
+        "frames": frames,
+        "wall_s": time.perf_counter() - started,
+    }
+
+
+def outcome(decision: str | None, focus: str, other: str | None) -> str:
+    if decision is None:
+        return "abstain"
+    if decision == focus:
+        return "correct"
+    return "task_object" if decision == other else "obstacle"
+
+
+@dataclass(frozen=True)
+class Setting:
+    window: int
+    beta: float
+    delta: float
+
+    def config(self) -> TargetEstimatorConfig:
+        return TargetEstimatorConfig(window=self.window, beta=self.beta, delta=self.delta)
+
+
+def replay(episode: dict, config: TargetEstimatorConfig) -> list[tuple[str, str]]:
+    """(phase, outcome) of each frame of `episode` under `config` (the estimator's own window,
+    density and selection functions, on the logged per-frame masses and areas)."""
+    window, decisions = [], []
+    target, destination = episode["target_object"], episode["destination"]
+    for frame in episode["frames"]:
+        window = [*window, FrameRecord(frame["mass"], frame["area"])][-config.window :]
+        mass, area = window_totals(window)
+        density = densities(mass, area, config.beta, config.min_area, len(window))
+        decision = None
+        if len(window) >= config.frames_needed:
+            decision, _, _ = select_target(density, config)
+        reaching = frame["phase"] == "reach" or not destination
+        focus, other = (target, destination) if reaching else (destination, target)
+        decisions.append((frame["phase"], outcome(decision, focus, other)))
+    return decisions
+
+
+def rates(episodes: list[dict], config: TargetEstimatorConfig) -> dict:
+    """Per phase ('reach', 'place', 'all'): frames and the fraction of each outcome."""
+    counts = {phase: dict.fromkeys(OUTCOMES, 0) for phase in ("reach", "place", "all")}
+    for episode in episodes:
+        for phase, result in replay(episode, config):
+            counts[phase][result] += 1
+            counts["all"][result] += 1
+    table = {}
+    for phase, count in counts.items():
+        total = sum(count.values())
+        table[phase] = {"frames": total} | {
+            k: (v / total if total else float("nan")) for k, v in count.items()
+        }
+    return table
+
+
+def _cell(rates_: dict, phase: str) -> str:
+    r = rates_[phase]
+    return f"{100 * r['correct']:.0f} / {100 * r['obstacle']:.0f} / {100 * r['abstain']:.0f}"
+
+
+def table(episodes: list[dict], settings) -> str:
+    lines = [
+        "| K | beta | delta | reach: correct / obstacle / abstain (%) | place: correct / "
+        "obstacle / abstain (%) | all: correct | all: obstacle | frames |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for setting in settings:
+        r = rates(episodes, setting.config())
+        lines.append(
+            f"| {setting.window} | {setting.beta:g} | {setting.delta:g} | {_cell(r, 'reach')} | "
+            f"{_cell(r, 'place')} | {100 * r['all']['correct']:.0f} | "
+            f"{100 * r['all']['obstacle']:.0f} | {r['all']['frames']} |"
+        )
+    return "\n".join(lines)
+
+
+def best_settings(episodes: list[dict], count: int = 5) -> list[Setting]:
+    """The grid's settings ranked by correct minus twice the obstacle rate (naming an obstacle
+    as the target removes it from the filter)."""
+    grid = [Setting(*values) for values in itertools.product(WINDOWS, BETAS, DELTAS)]
+
+    def score(setting):
+        r = rates(episodes, setting.config())["all"]
+        return r["correct"] - 2 * r["obstacle"]
+
+    return sorted(grid, key=score, reverse=True)[:count]
+
+
+def _cells(text: str):
+    cells = []
+    for item in text.split(","):
+        suite, task, level = item.split(":")
+        cells.append((suite, int(task), level))
+    return cells
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--cells", default="spatial:0:I,spatial:1:I,object:1:I,object:3:I")
+    parser.add_argument("--episodes", type=int, default=5, help="per cell")
+    parser.add_argument("--first-episode", type=int, default=30)
+    parser.add_argument("--policy", default="house")
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--results", type=Path, default=Path("results/target_frames.jsonl"))
+    parser.add_argument("--table-only", action="store_true")
+    args = parser.parse_args(argv)
+    args.results.parent.mkdir(parents=True, exist_ok=True)
+    if not args.table_only:
+        done = {record["key"] for record in _read_results(args.results)}
+        jobs = [
+            {"suite": suite, "task": task, "level": level, "episode": episode,
+             "policy": args.policy, "image_size": args.image_size}
+            for suite, task, level in _cells(args.cells)
+            for episode in range(args.first_episode, args.first_episode + args.episodes)
+            if f"{suite}/{task}/{level}/{episode}" not in done
+        ]  # fmt: skip
+
+        def finished(record):
+            with args.results.open("a") as out:
+                out.write(json.dumps(record) + "\n")
+            print(f"{record['key']}: {len(record['frames'])} frames, success {record['success']}")
+
+        run_jobs(record_episode, jobs, args.workers, finished)
+    episodes = [record for record in _read_results(args.results) if not record["error"]]
+    frames = sum(len(record["frames"]) for record in episodes)
+    print(f"{len(episodes)} episodes, {frames} frames (errored episodes left out)\n")
+    default = TargetEstimatorConfig()
+    print("The estimator's defaults:")
+    print(table(episodes, [Setting(default.window, default.beta, default.delta)]))
+    print("\nBest of the grid (correct - 2 x obstacle):")
+    print(table(episodes, best_settings(episodes)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
