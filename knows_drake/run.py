@@ -289,11 +289,11 @@ def episode_runner(method: str, scenario, options: RunOptions):
         if scene_key not in _SCENES:
             _SCENES[scene_key] = make_scene(scenario, image_size=options.image_size)
         scene = _SCENES[scene_key]
-        # Every layer hooked by default (KNOWS reads one, head selection all); for pi0.5 only
-        # the unit's layer (its hidden states are large).
+        # Every layer hooked for the house VLA (KNOWS reads one, head selection all); for pi0.5
+        # only the unit's layer, if any (its hidden states are large).
         hooked = "all"
-        if options.attention_unit is not None and vla_kind(options.policy) == "pi05":
-            hooked = (options.attention_unit[0],)
+        if vla_kind(options.policy) == "pi05":
+            hooked = (options.attention_unit[0],) if options.attention_unit else ()
         policy = make_policy_system(
             options.policy, scenario, scene, actions_per_chunk=options.actions_per_chunk,
             device=options.device, hooked_layers=hooked,

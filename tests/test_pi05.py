@@ -337,3 +337,21 @@ def test_pi05_behind_the_policy_server_sends_its_upright_grid(policy):
     assert remote.chunk_length == policy.chunk_length
     np.testing.assert_allclose(served.actions, local.actions, atol=1e-6)
     np.testing.assert_allclose(served.attention_grid, expected, atol=1e-6)
+
+
+def test_the_latency_benchmark_runs_on_a_tiny_model(tmp_path):
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from pi05_latency import main
+
+    results = tmp_path / "pi05_latency.json"
+    args = ["--size", "tiny", "--device", "cpu", "--dtype", "float32", "--repeats", "1"]
+    assert main([*args, "--warmup", "0", "--results", str(results)]) == 0
+    rows = json.loads(results.read_text())["rows"]
+    assert rows["eager"]["max_action_diff_vs_eager"] == 0.0
+    assert rows["sdpa"]["max_action_diff_vs_eager"] < 1e-4
+    assert rows["extraction"]["grid_shape"] == [16, 16]
+    assert 0.0 < rows["extraction"]["grid_mass"] <= 1.0 + 1e-6
