@@ -31,7 +31,9 @@ from pathlib import Path
 LEVELS = ("I", "II", "III")
 SUITES = ("spatial", "object", "goal", "long")
 # tracked_oracle and knows render the cameras; knows needs a VLA policy (house or a checkpoint).
-METHODS = ("no_cbf", "naive", "tracked_oracle", "knows")
+# knows_static: the velocity ablation (obstacles held where they are seen, no extrapolation).
+METHODS = ("no_cbf", "naive", "tracked_oracle", "knows", "knows_static")
+ATTENTION_METHODS = ("knows", "knows_static")
 # house: the shipped house VLA; idle: holds still (measures the displacement rule's false alarms).
 # House-VLA and pi0.5 checkpoints, hub ids and ws:// policy servers are accepted too
 # (knows_drake.policies.loading).
@@ -147,7 +149,8 @@ def parse_args(argv=None) -> RunOptions:
             f"unknown policy {args.policy!r}; choose one of {', '.join(POLICIES)}, or give a "
             "house-VLA or pi0.5 checkpoint folder, a hub id or a ws:// policy server"
         )
-    if "knows" in methods and kind is None:
+    reads_attention = any(m in ATTENTION_METHODS for m in methods)
+    if reads_attention and kind is None:
         fail(f"method knows reads the policy's attention: --policy {args.policy} has none")
     attention_unit = None
     if args.attention_unit is not None:
@@ -158,7 +161,7 @@ def parse_args(argv=None) -> RunOptions:
         if layer < 0 or head < 0:
             fail("--attention-unit: layer and head must be >= 0")
         attention_unit = (layer, head)
-    if "knows" in methods and kind == "pi05" and attention_unit is None:
+    if reads_attention and kind == "pi05" and attention_unit is None:
         fail("method knows with pi0.5 needs --attention-unit LAYER,HEAD")
     default_actions, default_size = VLA_DEFAULTS.get(kind, (4, 128))
     actions_per_chunk = args.actions_per_chunk or default_actions
@@ -300,11 +303,15 @@ def episode_runner(method: str, scenario, options: RunOptions):
         )  # fmt: skip
         kwargs = {}
         if method != "no_cbf":
-            kwargs = dict(filter_config=libero_filter_config(), solver=options.solver)
-        if method == "knows":
+            velocity = method != "knows_static"
+            filter_config = libero_filter_config(use_obstacle_velocity=velocity)
+            kwargs = dict(filter_config=filter_config, solver=options.solver)
+        if method in ATTENTION_METHODS:
             layer, head = options.attention_unit or (None, None)
             kwargs["read_grid"] = attention_reader(policy, layer=layer, head=head)
-        diagram = MakeSafeLiberoDiagram(method, scene, policy, **kwargs)
+        diagram = MakeSafeLiberoDiagram(
+            "knows" if method in ATTENTION_METHODS else method, scene, policy, **kwargs
+        )
         _RUNNERS[key] = EpisodeRunner(method, diagram, scene, options.policy)
     return _RUNNERS[key]
 

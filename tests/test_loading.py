@@ -54,3 +54,9 @@ def test_pi05_runs_get_their_defaults_and_knows_needs_a_unit(pi05_folder):
     with pytest.raises(SystemExit):
         parse_args(["--policy", "house", "--attention-unit", "nine"])
     assert parse_args(["--policy", "house"]).image_size == 128
+
+
+def test_the_velocity_ablation_is_a_method_that_needs_attention():
+    assert parse_args(["--method", "knows,knows_static"]).methods == ("knows", "knows_static")
+    with pytest.raises(SystemExit):
+        parse_args(["--method", "knows_static", "--policy", "expert"])
