@@ -4,7 +4,7 @@
     python -m knows_drake.run --suite spatial --task 0 --level II --method naive --episodes 5 \\
         --policy expert
     python -m knows_drake.run --level III --policy runs/house_vla/policy  # a checkpoint folder
-    python -m knows_drake.run --level III --method knows --policy lerobot/pi05_libero_finetuned \
+    python -m knows_drake.run --level III --method knows --policy lerobot/pi05_libero_finetuned \\
         --attention-unit 9,0                                     # pi0.5 (weights in the cache)
     python -m knows_drake.run --safelibero-root /path/to/SafeLIBERO/libero/libero --level I
 
