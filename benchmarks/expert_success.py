@@ -98,6 +98,7 @@ def run_episode(
 ) -> dict:
     """One expert episode on one standard LIBERO task; a JSON-ready record."""
     from knows_drake.benchmark.init_states import load_init_states
+    from knows_drake.policies.demos import run_until_success
     from knows_drake.policies.scripted_expert import Phase, ScriptedExpert, derive_plan
     from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
 
@@ -108,24 +109,20 @@ def run_episode(
     scene.reset(init_states[episode], seed=seed, settle_steps=settle_steps)
     plan = derive_plan(task_bddl_file(suite, task))
     expert = ScriptedExpert.from_scene(plan, scene)
-    success, steps, phases = False, 0, []
-    policy_seconds = 0.0
-    last_phase = None
-    for steps in range(1, max_steps + 1):
-        tick = time.perf_counter()
+    phases, last_phase, scene_steps = [], [None], [0]
+
+    def act():
         state = expert.state
-        action = expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
-        policy_seconds += time.perf_counter() - tick
         phase = (expert.step_index(state), expert.phase(state).name)
-        if phase != last_phase:
-            phases.append([steps - 1, *phase])
-            last_phase = phase
+        if phase != last_phase[0]:  # a new plan step or phase starts at this control step
+            phases.append([scene_steps[0], *phase])
+            last_phase[0] = phase
             if trace:
-                print(f"  step {steps - 1:3d}: plan step {phase[0]} {phase[1]}", flush=True)
-        scene.step(action)
-        if scene.success():
-            success = True
-            break
+                print(f"  step {scene_steps[0]:3d}: plan step {phase[0]} {phase[1]}", flush=True)
+        scene_steps[0] += 1
+        return expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
+
+    success, steps, policy_seconds = run_until_success(scene, act, max_steps)
     final = expert.state
     return {
         "suite": suite,

@@ -44,6 +44,7 @@ def run_policy_episode(
     from knows_drake.policies.demos import (
         max_steps_for,
         reset_task_scene,
+        run_until_success,
         scene_observation,
         task_scene,
     )
@@ -59,16 +60,11 @@ def run_policy_episode(
     scene, init_states = task_scene(suite, task, image_size)
     reset_task_scene(scene, init_states, episode)
     executor.reset()
-    success, steps, policy_seconds = False, 0, 0.0
-    for step in range(1, (max_steps or max_steps_for(suite)) + 1):
-        steps = step
-        tick = time.perf_counter()
-        action, _ = executor.act(scene_observation(scene, instruction))
-        policy_seconds += time.perf_counter() - tick
-        scene.step(action)
-        if scene.success():
-            success = True
-            break
+    success, steps, policy_seconds = run_until_success(
+        scene,
+        lambda: executor.act(scene_observation(scene, instruction))[0],
+        max_steps or max_steps_for(suite),
+    )
     return {
         "success": success,
         "steps": steps,

@@ -6,11 +6,11 @@ SafeLIBERO's protocol env.seed(7)) or fresh layouts from LIBERO's own placement 
 (`layouts="sampled"`: episode e is env.seed(SAMPLED_LAYOUT_SEED + e) with no init state, so
 any number of demonstrations can be recorded without touching the 50 fixed layouts that
 evaluation uses); 20 settling steps, at most 300 steps (550 for libero_10); the expert runs on
-privileged object poses while both cameras are rendered at the policy's resolution. Only successful episodes are kept
-(unless asked otherwise). Frames: `observation.images.image` (agent view) and
-`observation.images.wrist_image` (upright, uint8), `observation.state` (end-effector position,
-axis-angle, two finger positions: 8), `action` (7), `task` (the LIBERO instruction), at 20 fps.
-Episodes are written as they finish.
+privileged object poses while both cameras are rendered at the policy's resolution. Only
+successful episodes are kept (unless asked otherwise). Frames: `observation.images.image`
+(agent view) and `observation.images.wrist_image` (upright, uint8), `observation.state`
+(end-effector position, axis-angle, two finger positions: 8), `action` (7), `task` (the LIBERO
+instruction), at 20 fps. Episodes are written as they finish.
 
     python -m knows_drake.policies.demos --out data/demos --episodes 20 --image-size 128
     python -m knows_drake.policies.demos --out data/demos --episodes 70 --layouts sampled
@@ -137,6 +137,20 @@ def reset_task_scene(scene, init_states, episode: int, layouts: str = "libero") 
         raise ValueError(f"layouts must be one of {LAYOUTS}, got {layouts!r}")
 
 
+def run_until_success(scene, act, max_steps: int) -> tuple[bool, int, float]:
+    """Steps `scene` with `act()` (called once per control step, before it) until the task
+    succeeds or `max_steps` pass: (success, steps taken, seconds spent in `act`)."""
+    seconds = 0.0
+    for step in range(1, max_steps + 1):
+        tick = time.perf_counter()
+        action = act()
+        seconds += time.perf_counter() - tick
+        scene.step(action)
+        if scene.success():
+            return True, step, seconds
+    return False, max_steps, seconds
+
+
 def record_episode(
     libero_suite: str,
     name: str,
@@ -154,7 +168,8 @@ def record_episode(
     reset_task_scene(scene, init_states, episode, layouts)
     expert = ScriptedExpert.from_scene(derive_plan(task_bddl_file(libero_suite, name)), scene)
     frames = []
-    for _ in range(max_steps or max_steps_for(libero_suite)):
+
+    def act():
         action = expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
         observation = scene_observation(scene, instruction)
         frames.append(
@@ -166,10 +181,10 @@ def record_episode(
                 "task": instruction,
             }
         )
-        scene.step(action)
-        if scene.success():
-            return True, frames
-    return False, frames
+        return action
+
+    success, _, _ = run_until_success(scene, act, max_steps or max_steps_for(libero_suite))
+    return success, frames
 
 
 def record_demonstrations(
