@@ -52,6 +52,7 @@ class TrainConfig:
     heads: int = 4
     kv_heads: int = 1
     chunk: int = 8
+    wrist_grid: int = 8  # side of the wrist camera's token grid (the agent view's is 16)
     shift: int = 4
     time_limit: float = 0.0  # seconds; > 0: save and stop (resumably) once exceeded
 
@@ -146,8 +147,11 @@ def _model_config(config: TrainConfig, dataset):
     from knows_drake.policies.house_vla import HouseVlaConfig, build_vocabulary
 
     size = dataset.meta.features["observation.images.image"]["shape"][0]
+    if config.wrist_grid < 1 or size % config.wrist_grid:
+        raise ValueError(f"wrist_grid {config.wrist_grid} does not divide the {size} px images")
     return HouseVlaConfig.for_image_size(
         size,
+        wrist_patch=size // config.wrist_grid,
         width=config.width,
         layers=config.layers,
         heads=config.heads,

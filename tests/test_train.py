@@ -113,3 +113,14 @@ def test_the_random_shift_translates_whole_images():
         assert len(matches) == 1
         offsets.add(matches[0])
     assert len(offsets) > 10  # samples are shifted independently
+
+
+def test_the_wrist_grid_is_a_training_option(tiny_dataset, tmp_path):
+    import dataclasses
+
+    config = dataclasses.replace(tiny(tiny_dataset, tmp_path / "run", 2), wrist_grid=16)
+    train(config, progress=False)
+    model, _ = load_checkpoint(tmp_path / "run" / "policy")
+    assert (model.config.grid("wrist"), model.config.grid("agentview")) == (16, 16)
+    with pytest.raises(ValueError, match="does not divide"):
+        train(dataclasses.replace(config, out=tmp_path / "other", wrist_grid=5), progress=False)

@@ -55,12 +55,15 @@ class HouseVlaConfig:
 
     @classmethod
     def for_image_size(cls, image_size: int, **fields) -> HouseVlaConfig:
-        """The default token grids (16 x 16 agent view, 8 x 8 wrist) at `image_size` px."""
+        """The default token grids (16 x 16 agent view, 8 x 8 wrist) at `image_size` px;
+        `fields` override any of them."""
         return cls(
-            image_size=image_size,
-            agentview_patch=max(1, image_size // 16),
-            wrist_patch=max(1, image_size // 8),
-            **fields,
+            **{
+                "image_size": image_size,
+                "agentview_patch": max(1, image_size // 16),
+                "wrist_patch": max(1, image_size // 8),
+                **fields,
+            }
         )
 
     @property
