@@ -677,7 +677,12 @@ def main(argv=None) -> None:
         policy = HouseVlaPolicy(model, hooked_layers=hooked, device=arguments.device or "cpu")
         attention = house_attention(policy, layer, head) if reads_attention else None
     else:
-        policy = load_vla(checkpoint, device=arguments.device, hooked_layers=hooked)
+        from knows_drake.policies.pi05 import Pi05WeightsError
+
+        try:
+            policy = load_vla(checkpoint, device=arguments.device, hooked_layers=hooked)
+        except (Pi05WeightsError, OSError, ValueError) as error:
+            parser.error(f"--policy {checkpoint}: {error}")
         attention = pi05_attention(policy, layer, head) if reads_attention else None
     server = PolicyServer(
         policy,
