@@ -27,21 +27,15 @@ from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-SUITES = ("spatial", "object", "goal", "long")
+from knows_drake.benchmark import tasks
 
 
 def parse_cells(text: str) -> list[tuple[str, int, str]]:
-    """'spatial:0:II,all:I' -> [(suite, task, level)]; 'all' stands for the 16 tasks."""
-    cells = []
-    for item in filter(None, text.split(",")):
-        parts = item.split(":")
-        if parts[0] == "all" and len(parts) == 2:
-            cells += [(suite, task, parts[1]) for suite in SUITES for task in range(4)]
-        elif len(parts) == 3:
-            cells.append((parts[0], int(parts[1]), parts[2]))
-        else:
-            raise SystemExit(f"--cells: {item!r} is neither suite:task:level nor all:level")
-    return cells
+    """knows_drake.benchmark.tasks.parse_cells, a bad item ending the command with its reason."""
+    try:
+        return tasks.parse_cells(text)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
 
 
 def run_chunk(options, method: str, episodes: tuple[int, ...]) -> list[str]:

@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from expert_success import _read_results, run_jobs  # noqa: E402
 
+from knows_drake.attention.head_selection import phase_objects  # noqa: E402
 from knows_drake.attention.target import (  # noqa: E402
     FrameRecord,
     TargetEstimatorConfig,
@@ -41,6 +42,7 @@ from knows_drake.attention.target import (  # noqa: E402
     select_target,
     window_totals,
 )
+from knows_drake.benchmark.tasks import parse_cells  # noqa: E402
 
 OUTCOMES = ("correct", "task_object", "obstacle", "abstain")
 WINDOWS = (1, 3, 5, 10)
@@ -128,8 +130,7 @@ def replay(episode: dict, config: TargetEstimatorConfig) -> list[tuple[str, str]
         decision = None
         if len(window) >= config.frames_needed:
             decision, _, _ = select_target(density, config)
-        reaching = frame["phase"] == "reach" or not destination
-        focus, other = (target, destination) if reaching else (destination, target)
+        focus, other = phase_objects(frame["phase"], target, destination)
         decisions.append((frame["phase"], outcome(decision, focus, other)))
     return decisions
 
@@ -183,14 +184,6 @@ def best_settings(episodes: list[dict], count: int = 5) -> list[Setting]:
     return sorted(grid, key=score, reverse=True)[:count]
 
 
-def _cells(text: str):
-    cells = []
-    for item in text.split(","):
-        suite, task, level = item.split(":")
-        cells.append((suite, int(task), level))
-    return cells
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cells", default="spatial:0:I,spatial:1:I,object:1:I,object:3:I")
@@ -202,13 +195,17 @@ def main(argv=None) -> int:
     parser.add_argument("--results", type=Path, default=Path("results/target_frames.jsonl"))
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args(argv)
+    try:
+        cells = parse_cells(args.cells)
+    except ValueError as error:
+        parser.error(str(error))
     args.results.parent.mkdir(parents=True, exist_ok=True)
     if not args.table_only:
         done = {record["key"] for record in _read_results(args.results)}
         jobs = [
             {"suite": suite, "task": task, "level": level, "episode": episode,
              "policy": args.policy, "image_size": args.image_size}
-            for suite, task, level in _cells(args.cells)
+            for suite, task, level in cells
             for episode in range(args.first_episode, args.first_episode + args.episodes)
             if f"{suite}/{task}/{level}/{episode}" not in done
         ]  # fmt: skip

@@ -23,10 +23,12 @@ from knows_drake.attention.extraction import all_grids
 from knows_drake.attention.head_selection import (
     HeadScores,
     object_masses,
+    phase_objects,
     save_heatmaps,
     task_phase,
     write_attention_unit,
 )
+from knows_drake.benchmark.tasks import parse_cells
 
 CAMERAS = ("agentview", "wrist")
 
@@ -74,7 +76,7 @@ def score_episodes(
                 height = scene.object_pose(target).translation[2]
                 start.setdefault("height", height)
                 phase = task_phase(height, start["height"])
-                focus = target if phase == "reach" or not destination else destination
+                focus, _ = phase_objects(phase, target, destination)
                 ellipsoids = {focus: ground_truth_ellipsoid(scene, focus)}
                 for camera, name in zip(CAMERAS, (AGENTVIEW, WRIST), strict=True):
                     grids = all_grids(policy.model, policy_step.chunk, scenario.instruction, camera)
@@ -94,14 +96,6 @@ def score_episodes(
     return scores, log
 
 
-def _cells(text: str):
-    cells = []
-    for item in text.split(","):
-        suite, task, level = item.split(":")
-        cells.append((suite, int(task), level))
-    return cells
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", default=None, help="checkpoint folder (default: shipped)")
@@ -114,9 +108,9 @@ def main(argv=None) -> int:
 
     checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     try:
-        cells = _cells(args.cells)
-    except ValueError:
-        parser.error(f"--cells {args.cells!r}: give suite:task:level items, comma-separated")
+        cells = parse_cells(args.cells)
+    except ValueError as error:
+        parser.error(str(error))
     scores, log = score_episodes(checkpoint, cells, range(args.episodes))
     args.out.mkdir(parents=True, exist_ok=True)
     layer, head = scores.best("agentview")

@@ -28,6 +28,15 @@ def task_phase(target_height: float, start_height: float) -> str:
     return "place" if target_height > start_height + LIFTED_M else "reach"
 
 
+def phase_objects(phase: str, target: str, destination: str | None) -> tuple[str, str | None]:
+    """(the object the policy should attend to in `phase`, the other task object): the target
+    while reaching (or when the task has no destination object), the destination while
+    placing."""
+    if phase == "reach" or not destination:
+        return target, destination
+    return destination, target
+
+
 def object_masses(
     grids: np.ndarray, ellipsoids: Mapping[str, Ellipsoid], camera
 ) -> dict[str, np.ndarray]:

@@ -33,6 +33,7 @@ __all__ = [
     "max_steps_for_suite",
     "normalise_level",
     "normalise_suite",
+    "parse_cells",
     "safelibero_task",
     "suite_tasks",
 ]
@@ -261,3 +262,20 @@ def suite_tasks(suite: str, level: str) -> tuple[SafeLiberoTask, ...]:
 def all_tasks() -> tuple[SafeLiberoTask, ...]:
     """All 32 evaluation units, ordered by suite, then level, then task index."""
     return tuple(task for suite in SUITES for level in LEVELS for task in suite_tasks(suite, level))
+
+
+def parse_cells(text: str) -> list[tuple[str, int, str]]:
+    """'spatial:0:II,all:I' -> [(suite, task index, level)]; 'all:LEVEL' stands for the 16
+    tasks at that level. ValueError names the item that is neither form."""
+    cells = []
+    for item in filter(None, text.split(",")):
+        parts = item.split(":")
+        if parts[0] == "all" and len(parts) == 2:
+            cells += [
+                (suite, task, parts[1]) for suite in SUITES for task in range(TASKS_PER_SUITE)
+            ]
+        elif len(parts) == 3 and parts[1].isdigit():
+            cells.append((parts[0], int(parts[1]), parts[2]))
+        else:
+            raise ValueError(f"--cells: {item!r} is neither suite:task:level nor all:level")
+    return cells
