@@ -17,6 +17,11 @@ grid is re-scored offline from one set of episodes. Each decision is one of:
     python benchmarks/target_accuracy.py --cells spatial:0:I,object:1:III --episodes 5 \\
         --first-episode 30 --workers 2 --results results/target_frames.jsonl
     python benchmarks/target_accuracy.py --results results/target_frames.jsonl --table-only
+
+With `--drive oracle` the estimator still runs on the policy's attention, but the filter also
+spares the privileged target and destination (as `tracked_oracle` does), so that the policy's
+grasps are not blocked by the estimator's own mistakes and episodes reach the place phase.
+Records keep their `drive`; the table pools all records of the results file.
 """
 
 from __future__ import annotations
@@ -64,6 +69,7 @@ def record_episode(job: dict) -> dict:
     )  # fmt: skip
     runner = episode_runner("knows", scenario, options)
     port = runner.diagram.GetOutputPort("target_estimate")
+
     frames, start, last = [], {}, [None]
 
     def on_step(step, scene, context):
@@ -86,7 +92,9 @@ def record_episode(job: dict) -> dict:
         )
 
     started = time.perf_counter()
-    result = runner.run(scenario, on_step=on_step)
+    result = runner.run(
+        scenario, on_step=on_step, spare_task_objects=job.get("drive") == "oracle"
+    )
     return {
         **job,
         "key": scenario.key,
@@ -193,6 +201,13 @@ def main(argv=None) -> int:
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--results", type=Path, default=Path("results/target_frames.jsonl"))
+    parser.add_argument(
+        "--drive",
+        choices=("knows", "oracle"),
+        default="knows",
+        help="knows: the filter spares only the estimated target; oracle: also the privileged "
+        "target and destination (episodes then reach the place phase)",
+    )
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args(argv)
     try:
@@ -201,13 +216,15 @@ def main(argv=None) -> int:
         parser.error(str(error))
     args.results.parent.mkdir(parents=True, exist_ok=True)
     if not args.table_only:
-        done = {record["key"] for record in _read_results(args.results)}
+        done = {
+            (record["key"], record.get("drive", "knows")) for record in _read_results(args.results)
+        }
         jobs = [
             {"suite": suite, "task": task, "level": level, "episode": episode,
-             "policy": args.policy, "image_size": args.image_size}
+             "policy": args.policy, "image_size": args.image_size, "drive": args.drive}
             for suite, task, level in cells
             for episode in range(args.first_episode, args.first_episode + args.episodes)
-            if f"{suite}/{task}/{level}/{episode}" not in done
+            if (f"{suite}/{task}/{level}/{episode}", args.drive) not in done
         ]  # fmt: skip
 
         def finished(record):

@@ -332,16 +332,20 @@ class EpisodeRunner:
         self.scene_system = self.diagram.GetSubsystemByName("scene")
         self._has_filter = self.diagram.HasSubsystemNamed("cbf_qp_filter")
 
-    def run(self, scenario, *, on_step=None) -> EpisodeResult:
+    def run(self, scenario, *, on_step=None, spare_task_objects: bool = False) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
 
         `on_step(step, scene, context)`, if given, is called after every control step (e.g. for
-        video, or to read a subsystem through `context`).
+        video, or to read a subsystem through `context`). `spare_task_objects` makes any tracked
+        method spare the privileged target and destination as `tracked_oracle` always does (for
+        benchmarks that study KNOWS' estimator on episodes it does not steer).
         Any exception inside the episode ends it as errored, with the reason; the caller's sweep
         goes on.
         """
         from knows_drake.benchmark.scenarios import reset_scene
 
+        if spare_task_objects and not self.diagram.HasSubsystemNamed("tracked_obstacles"):
+            raise ValueError(f"spare_task_objects needs a tracked method, not {self.method!r}")
         start = time.perf_counter()
         fields = dict(
             key=scenario.key,
@@ -371,7 +375,7 @@ class EpisodeRunner:
                 scenario.active_obstacle,
                 self.scene.object_pose(scenario.active_obstacle).translation.copy(),
             )
-            if self.method == "tracked_oracle":  # privileged: never for KNOWS
+            if self.method == "tracked_oracle" or spare_task_objects:  # privileged
                 targets = self.diagram.GetSubsystemByName("tracked_obstacles")
                 targets.SetExcluded(
                     targets.GetMyMutableContextFromRoot(context), privileged_targets(scenario)

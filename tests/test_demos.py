@@ -108,3 +108,25 @@ def test_sampled_layouts_are_reproducible_and_none_is_a_fixed_evaluation_layout(
         assert np.abs(positions(episode, "libero") - first).max() > 0.01
     with pytest.raises(ValueError, match="layouts"):
         reset_task_scene(scene, init_states, 0, "random")
+
+
+def test_action_noise_moves_the_arm_off_the_experts_path_but_labels_stay_clean():
+    from knows_drake.policies.demos import record_episode
+
+    suite, name, instruction = demo_tasks()[0]
+
+    def episode(noise):
+        _, frames = record_episode(suite, name, instruction, 0, 32, 12, "sampled", noise)
+        states = np.array([f["observation.state"] for f in frames])
+        actions = np.array([f["action"] for f in frames])
+        return states, actions
+
+    clean_states, clean_actions = episode(0.0)
+    noisy_states, noisy_actions = episode(0.3)
+    np.testing.assert_array_equal(noisy_states[0], clean_states[0])
+    np.testing.assert_array_equal(noisy_actions[0], clean_actions[0])  # the expert's, unnoised
+    assert np.abs(noisy_states[-1, :3] - clean_states[-1, :3]).max() > 0.003  # metres
+    assert np.abs(noisy_actions).max() <= 1.0
+    np.testing.assert_array_equal(episode(0.3)[0], noisy_states)  # seeded by the episode
+    with pytest.raises(ValueError, match="action_noise"):
+        record_demonstrations("unused", episodes=1, action_noise=-0.1, progress=False)

@@ -5,7 +5,7 @@ LIBERO's fixed initial states (`layouts="libero"`: episode e uses init state e, 
 SafeLIBERO's protocol env.seed(7)) or fresh layouts from LIBERO's own placement sampler
 (`layouts="sampled"`: episode e is env.seed(SAMPLED_LAYOUT_SEED + e) with no init state, so
 any number of demonstrations can be recorded without touching the 50 fixed layouts that
-evaluation uses); 20 settling steps, at most 300 steps (550 for libero_10); the expert runs on
+evaluation uses), optionally with noise on the executed actions (`--action-noise`, DART); 20 settling steps, at most 300 steps (550 for libero_10); the expert runs on
 privileged object poses while both cameras are rendered at the policy's resolution. Only
 successful episodes are kept (unless asked otherwise). Frames: `observation.images.image`
 (agent view) and `observation.images.wrist_image` (upright, uint8), `observation.state`
@@ -123,6 +123,7 @@ LAYOUTS = ("libero", "sampled")
 # Sampled layouts are seeded far from SafeLIBERO's env.seed(7), so no sampled episode
 # reproduces the placement draw of an evaluation episode.
 SAMPLED_LAYOUT_SEED = 100_000
+NOISE_SEED = 7_000  # with the episode index: the executed-action noise of `action_noise`
 
 
 def reset_task_scene(scene, init_states, episode: int, layouts: str = "libero") -> None:
@@ -159,8 +160,14 @@ def record_episode(
     image_size: int,
     max_steps,
     layouts: str = "libero",
+    action_noise: float = 0.0,
 ) -> tuple[bool, list[dict]]:
-    """One expert episode of a standard LIBERO task: (success, frames)."""
+    """One expert episode of a standard LIBERO task: (success, frames).
+
+    With `action_noise` > 0 the arm executes the expert's action plus Gaussian noise of that
+    standard deviation on the six arm dimensions (normalised units, seeded by the episode),
+    while each frame is labelled with the expert's clean action (DART): the demonstrations then
+    show how the expert recovers from the small deviations a learned policy makes."""
     from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
     from knows_drake.sim.libero_setup import task_bddl_file
 
@@ -168,6 +175,7 @@ def record_episode(
     reset_task_scene(scene, init_states, episode, layouts)
     expert = ScriptedExpert.from_scene(derive_plan(task_bddl_file(libero_suite, name)), scene)
     frames = []
+    noise = np.random.default_rng([NOISE_SEED, episode])
 
     def act():
         action = expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
@@ -181,6 +189,9 @@ def record_episode(
                 "task": instruction,
             }
         )
+        if action_noise > 0.0:
+            action = np.array(action, dtype=float)
+            action[:6] = np.clip(action[:6] + noise.normal(0.0, action_noise, 6), -1.0, 1.0)
         return action
 
     success, _, _ = run_until_success(scene, act, max_steps or max_steps_for(libero_suite))
@@ -196,6 +207,7 @@ def record_demonstrations(
     max_steps: int | None = None,
     keep_failures: bool = False,
     layouts: str = "libero",
+    action_noise: float = 0.0,
     workers: int = 1,
     episodes_per_shard: int = 5,
     repo_id: str = "knows-drake/expert-demos",
@@ -221,6 +233,8 @@ def record_demonstrations(
 
     if layouts not in LAYOUTS:
         raise ValueError(f"layouts must be one of {LAYOUTS}, got {layouts!r}")
+    if not 0.0 <= action_noise <= 1.0:
+        raise ValueError(f"action_noise must be in [0, 1] (normalised units), got {action_noise}")
     tasks = demo_tasks() if tasks is None else list(tasks)
     root = Path(root)
     shards_root = root.with_name(root.name + ".shards")
@@ -245,7 +259,7 @@ def record_demonstrations(
             jobs.append(
                 _ShardJob(
                     shard, repo_id, libero_suite, name, instruction, tuple(episode_range),
-                    image_size, max_steps, keep_failures, layouts,
+                    image_size, max_steps, keep_failures, layouts, action_noise,
                 )
             )  # fmt: skip
     bar = tqdm(total=len(jobs), unit="shard", disable=not progress)
@@ -292,6 +306,7 @@ def record_demonstrations(
                 **stats.__dict__,
                 "image_size": image_size,
                 "layouts": layouts,
+                "action_noise": action_noise,
                 "fingerprint": fingerprint(root),
             }
         )
@@ -311,6 +326,7 @@ class _ShardJob:
     max_steps: int | None
     keep_failures: bool
     layouts: str = "libero"
+    action_noise: float = 0.0
 
 
 _SHARD_DONE = "knows_drake_shard.json"
@@ -329,7 +345,7 @@ def _finished_shard(job: _ShardJob) -> tuple[int, int] | None:
 
 def _job_key(job: _ShardJob) -> list:
     return [job.libero_suite, job.name, list(job.episodes), job.image_size, job.max_steps,
-            job.keep_failures, job.layouts]  # fmt: skip
+            job.keep_failures, job.layouts, job.action_noise]  # fmt: skip
 
 
 def record_shard(job: _ShardJob) -> tuple[int, int]:
@@ -345,7 +361,7 @@ def record_shard(job: _ShardJob) -> tuple[int, int]:
     for episode in job.episodes:
         success, frames = record_episode(
             job.libero_suite, job.name, job.instruction, episode, job.image_size, job.max_steps,
-            job.layouts,
+            job.layouts, job.action_noise,
         )  # fmt: skip
         if not (success or job.keep_failures):
             continue
@@ -394,6 +410,12 @@ def main(argv=None) -> int:
         help="libero: LIBERO's fixed init states 0..N-1; sampled: fresh layouts from LIBERO's "
         "placement sampler (none of the fixed 50 that evaluation uses)",
     )
+    parser.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="std of Gaussian noise added to the executed arm actions (labels stay clean)",
+    )
     parser.add_argument("--workers", type=int, default=1, help="spawned rendering processes")
     args = parser.parse_args(argv)
     tasks = demo_tasks()
@@ -409,6 +431,7 @@ def main(argv=None) -> int:
         episodes=args.episodes,
         image_size=args.image_size,
         layouts=args.layouts,
+        action_noise=args.action_noise,
         workers=args.workers,
     )
     print(
