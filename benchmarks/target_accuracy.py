@@ -92,9 +92,7 @@ def record_episode(job: dict) -> dict:
         )
 
     started = time.perf_counter()
-    result = runner.run(
-        scenario, on_step=on_step, spare_task_objects=job.get("drive") == "oracle"
-    )
+    result = runner.run(scenario, on_step=on_step, spare_task_objects=job.get("drive") == "oracle")
     return {
         **job,
         "key": scenario.key,
