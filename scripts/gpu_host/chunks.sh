@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# A run carries at most 64 MiB including the working tree (about 6 MB), so the hostpack and
+# A run carries at most 64 MiB including the working tree (about 7 MB), so the hostpack and
 # lerobot parts are re-cut into chunks that fill a run each:
 #   here:  bash scripts/gpu_host/chunks.sh split      # .hostpack/part-* .lerobot/part-* -> .transfer/
 #   host:  bash scripts/gpu_host/chunks.sh gather     # each run: .transfer/chunk-NN -> /tmp/transfer
@@ -7,7 +7,7 @@
 # (carry .transfer/manifest and one chunk per run). After `join`, .hostpack/unpack.sh (carried)
 # and .device/host_env.sh unpack them as usual.
 set -euo pipefail
-CHUNK=${CHUNK:-60293120}  # 57.5 MiB
+CHUNK=${CHUNK:-58720256}  # 56 MiB
 case $1 in
   split)
     mkdir -p .transfer && rm -f .transfer/*
