@@ -5,30 +5,35 @@
 #   host:  bash scripts/gpu_host/chunks.sh gather     # each run: .transfer/chunk-NN -> /tmp/transfer
 #   host:  bash scripts/gpu_host/chunks.sh join       # all there: parts back into .hostpack/ .lerobot/
 # (carry .transfer/manifest and one chunk per run). After `join`, .hostpack/unpack.sh (carried)
-# and .device/host_env.sh unpack them as usual.
+# and .device/host_env.sh unpack them as usual. The lerobot stack alone (enough for pi0.5):
+#   here:  PARTS=".lerobot/part-*" TRANSFER=.transfer-lerobot CHUNK=40000000 bash ... split
+#   host:  TRANSFER=.transfer-lerobot bash ... gather / join
 set -euo pipefail
 CHUNK=${CHUNK:-58720256}  # 56 MiB
+PARTS=${PARTS:-.hostpack/part-* .lerobot/part-*}
+T=${TRANSFER:-.transfer}
+HOST=/tmp/$(basename "$T")
 case $1 in
   split)
-    mkdir -p .transfer && rm -f .transfer/*
-    for part in .hostpack/part-* .lerobot/part-*; do echo "$part $(stat -c %s "$part")"; done \
-      > .transfer/manifest
-    cat $(cut -d' ' -f1 .transfer/manifest) | split -b "$CHUNK" -d -a 2 - .transfer/chunk-
-    ls -la .transfer ;;
+    mkdir -p "$T" && rm -f "$T"/*
+    for part in $PARTS; do echo "$part $(stat -c %s "$part")"; done > "$T/manifest"
+    cat $(cut -d' ' -f1 "$T/manifest") | split -b "$CHUNK" -d -a 2 - "$T/chunk-"
+    ls -la "$T" ;;
   gather)
-    mkdir -p /tmp/transfer
-    for c in .transfer/chunk-*; do [ -f "$c" ] && cp -f "$c" /tmp/transfer/; done
-    ls /tmp/transfer ;;
+    mkdir -p "$HOST"
+    for c in "$T"/chunk-*; do [ -f "$c" ] && cp -f "$c" "$HOST/"; done
+    ls "$HOST" ;;
   join)
-    total=$(awk '{s += $2} END {print s}' .transfer/manifest)
-    have=$(cat /tmp/transfer/chunk-* | wc -c)
+    total=$(awk '{s += $2} END {print s}' "$T/manifest")
+    have=$(cat "$HOST"/chunk-* | wc -c)
     [ "$have" = "$total" ] || { echo "chunks: $have of $total bytes so far" >&2; exit 1; }
-    python3 - <<'PY'
+    T="$T" HOST="$HOST" python3 - <<'PY'
+import os
 import pathlib
-chunks = sorted(pathlib.Path("/tmp/transfer").glob("chunk-*"))
+chunks = sorted(pathlib.Path(os.environ["HOST"]).glob("chunk-*"))
 stream = (open(c, "rb") for c in chunks)
 current = next(stream)
-for line in pathlib.Path(".transfer/manifest").read_text().split("\n"):
+for line in pathlib.Path(os.environ["T"], "manifest").read_text().split("\n"):
     if not line:
         continue
     name, size = line.split()
@@ -44,5 +49,5 @@ for line in pathlib.Path(".transfer/manifest").read_text().split("\n"):
             out.write(data)
             size -= len(data)
 PY
-    echo "chunks: joined into $(cut -d' ' -f1 .transfer/manifest | tr '\n' ' ')" ;;
+    echo "chunks: joined into $(cut -d' ' -f1 "$T/manifest" | tr '\n' ' ')" ;;
 esac
