@@ -53,6 +53,9 @@ class TrainConfig:
     kv_heads: int = 1
     chunk: int = 8
     wrist_grid: int = 8  # side of the wrist camera's token grid (the agent view's is 16)
+    # The orientation features (house_vla.encode_state): "rotation_6d" is continuous where the
+    # dataset's axis-angle flips sign (a gripper pointing down), "axis_angle" as recorded.
+    state_encoding: str = "rotation_6d"
     shift: int = 4
     time_limit: float = 0.0  # seconds; > 0: save and stop (resumably) once exceeded
 
@@ -157,6 +160,7 @@ def _model_config(config: TrainConfig, dataset):
         heads=config.heads,
         kv_heads=config.kv_heads,
         chunk=config.chunk,
+        state_encoding=config.state_encoding,
         vocabulary=build_vocabulary(list(dataset.meta.tasks.index)),
     )
 

@@ -155,3 +155,34 @@ def test_the_shipped_checkpoint_loads_with_its_provenance():
     other = HouseVlaConfig(**{**dataclasses.asdict(config), "width": config.width * 2})
     with pytest.raises(ValueError, match="different config"):
         load_checkpoint(SHIPPED_CHECKPOINT, expected=other)
+
+
+def test_rotation_6d_state_features_are_continuous_where_axis_angle_flips():
+    from scipy.spatial.transform import Rotation
+
+    from knows_drake.policies.house_vla import axis_angle_to_matrix, encode_state
+
+    rotvecs = torch.tensor(
+        np.r_[np.random.default_rng(0).normal(size=(20, 3)), [[0.0, 0.0, 0.0], [1e-8, 0, 0]]]
+    )
+    np.testing.assert_allclose(
+        axis_angle_to_matrix(rotvecs).numpy(), Rotation.from_rotvec(rotvecs.numpy()).as_matrix(),
+        atol=1e-12,
+    )  # fmt: skip
+    # A gripper pointing down (a half turn about a horizontal axis), rolled a little about
+    # that axis: the axis-angle vector of LIBERO's state jumps to its antipode where the angle
+    # passes pi (as seen in a filtered episode), the rotation matrix does not.
+    axis = np.array([0.6, 0.8, 0.0])
+    before, after = (Rotation.from_rotvec((np.pi + t) * axis) for t in (-0.01, 0.01))
+    states = torch.zeros(2, 8, dtype=torch.float64)
+    states[0, 3:6] = torch.tensor(before.as_rotvec())
+    states[1, 3:6] = torch.tensor(after.as_rotvec())
+    assert (states[0, 3:6] - states[1, 3:6]).norm() > 5.0  # the flip
+    features = encode_state(states, "rotation_6d")
+    assert features.shape == (2, 11)
+    assert (features[0] - features[1]).norm() < 0.05
+    assert torch.equal(encode_state(states, "axis_angle"), states)
+    model = HouseVla(tiny_config(state_encoding="rotation_6d"))
+    assert model.state_projection.in_features == 11
+    with pytest.raises(ValueError, match="state_encoding"):
+        tiny_config(state_encoding="quaternion")

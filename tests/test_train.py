@@ -124,3 +124,18 @@ def test_the_wrist_grid_is_a_training_option(tiny_dataset, tmp_path):
     assert (model.config.grid("wrist"), model.config.grid("agentview")) == (16, 16)
     with pytest.raises(ValueError, match="does not divide"):
         train(dataclasses.replace(config, out=tmp_path / "other", wrist_grid=5), progress=False)
+
+
+def test_the_state_encoding_is_a_training_option(tiny_dataset, tmp_path):
+    import dataclasses
+
+    config = tiny(tiny_dataset, tmp_path / "run", 2)
+    assert config.state_encoding == "rotation_6d"  # new checkpoints: the continuous features
+    train(dataclasses.replace(config, state_encoding="axis_angle"), progress=False)
+    model, _ = load_checkpoint(tmp_path / "run" / "policy")
+    assert model.config.state_encoding == "axis_angle"
+    assert model.state_projection.in_features == 8
+    with pytest.raises(ValueError, match="state_encoding"):
+        train(
+            dataclasses.replace(config, out=tmp_path / "o", state_encoding="euler"), progress=False
+        )

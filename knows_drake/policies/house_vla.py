@@ -45,10 +45,20 @@ class HouseVlaConfig:
     # The (layer, head) KNOWS reads, written by head selection (None: not selected yet).
     attention_layer: int | None = None
     attention_head: int | None = None
+    # How the 8-D LIBERO state's orientation (axis-angle) reaches the model: "axis_angle" as is,
+    # or "rotation_6d", the first two columns of its rotation matrix. A gripper pointing down
+    # is a rotation of about pi, where the axis-angle vector flips sign under a small turn; the
+    # rotation matrix does not (see encode_state).
+    state_encoding: str = "axis_angle"
 
     def __post_init__(self):
         if self.width % self.heads or self.heads % self.kv_heads:
             raise ValueError("width must divide into heads, and heads into kv_heads groups")
+        if self.state_encoding not in STATE_ENCODINGS:
+            raise ValueError(
+                f"state_encoding must be one of {sorted(STATE_ENCODINGS)}, "
+                f"got {self.state_encoding!r}"
+            )
         for patch in (self.agentview_patch, self.wrist_patch):
             if self.image_size % patch:
                 raise ValueError(f"image_size {self.image_size} is not a multiple of {patch}")
@@ -77,6 +87,33 @@ class HouseVlaConfig:
     @property
     def prefix_length(self) -> int:
         return self.grid("agentview") ** 2 + self.grid("wrist") ** 2 + self.max_words + 1
+
+
+STATE_ENCODINGS = {"axis_angle": 8, "rotation_6d": 11}  # -> features per state
+
+
+def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
+    """(..., 3) axis-angle -> (..., 3, 3) rotation matrices (Rodrigues; exact near zero too)."""
+    angle = rotvec.norm(dim=-1, keepdim=True)[..., None]  # (..., 1, 1)
+    x, y, z = rotvec.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*rotvec.shape[:-1], 3, 3)
+    small = angle < 1e-6
+    safe = torch.where(small, torch.ones_like(angle), angle)
+    a = torch.where(small, 1.0 - angle**2 / 6.0, torch.sin(safe) / safe)
+    b = torch.where(small, 0.5 - angle**2 / 24.0, (1.0 - torch.cos(safe)) / safe**2)
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).expand_as(K)
+    return eye + a * K + b * (K @ K)
+
+
+def encode_state(state: torch.Tensor, encoding: str) -> torch.Tensor:
+    """(B, 8) LIBERO state [p_WE, axis-angle of R_WE, 2 finger positions] -> the model's state
+    features: unchanged for "axis_angle"; [p_WE, R_WE[:, 0], R_WE[:, 1], fingers] (11) for
+    "rotation_6d", which is continuous in the gripper's orientation."""
+    if encoding == "axis_angle":
+        return state
+    R = axis_angle_to_matrix(state[:, 3:6])
+    return torch.cat([state[:, :3], R[..., 0], R[..., 1], state[:, 6:]], -1)
 
 
 def words(text: str) -> list[str]:
@@ -173,7 +210,7 @@ class HouseVla(nn.Module):
         self.wrist_patches = nn.Conv2d(3, w, config.wrist_patch, config.wrist_patch)
         self.camera_embedding = nn.Parameter(torch.zeros(2, w))
         self.word_embedding = nn.Embedding(max(len(config.vocabulary), 2), w, padding_idx=PAD)
-        self.state_projection = nn.Linear(8, w)
+        self.state_projection = nn.Linear(STATE_ENCODINGS[config.state_encoding], w)
         self.action_queries = nn.Parameter(torch.randn(config.chunk, w) * 0.02)
         self.layers = nn.ModuleList(Layer(config) for _ in range(config.layers))
         self.final_norm = RMSNorm(w)
@@ -209,7 +246,7 @@ class HouseVla(nn.Module):
                 a,
                 v,
                 self.word_embedding(word_ids),
-                self.state_projection(state)[:, None, :],
+                self.state_projection(encode_state(state, self.config.state_encoding))[:, None],
                 self.action_queries[None].expand(b, -1, -1),
             ],
             1,
