@@ -20,8 +20,10 @@ grid is re-scored offline from one set of episodes. Each decision is one of:
 
 With `--drive oracle` the estimator still runs on the policy's attention, but the filter also
 spares the privileged target and destination (as `tracked_oracle` does), so that the policy's
-grasps are not blocked by the estimator's own mistakes and episodes reach the place phase.
-Records keep their `drive`; the table pools all records of the results file.
+grasps are not blocked by the estimator's own mistakes; with `--drive none` the filter spares
+every object, so the episode is the policy's own (as No CBF) and the estimator only watches:
+the way to reach the place phase with a policy that any filtering derails. Records keep their
+`drive`; the table pools all records of the results file.
 """
 
 from __future__ import annotations
@@ -92,7 +94,8 @@ def record_episode(job: dict) -> dict:
         )
 
     started = time.perf_counter()
-    result = runner.run(scenario, on_step=on_step, spare_task_objects=job.get("drive") == "oracle")
+    spare = {"knows": None, "oracle": "task_objects", "none": "all"}[job.get("drive", "knows")]
+    result = runner.run(scenario, on_step=on_step, spare=spare)
     return {
         **job,
         "key": scenario.key,
@@ -201,10 +204,10 @@ def main(argv=None) -> int:
     parser.add_argument("--results", type=Path, default=Path("results/target_frames.jsonl"))
     parser.add_argument(
         "--drive",
-        choices=("knows", "oracle"),
+        choices=("knows", "oracle", "none"),
         default="knows",
         help="knows: the filter spares only the estimated target; oracle: also the privileged "
-        "target and destination (episodes then reach the place phase)",
+        "target and destination; none: every object (the policy runs unfiltered)",
     )
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args(argv)

@@ -332,20 +332,23 @@ class EpisodeRunner:
         self.scene_system = self.diagram.GetSubsystemByName("scene")
         self._has_filter = self.diagram.HasSubsystemNamed("cbf_qp_filter")
 
-    def run(self, scenario, *, on_step=None, spare_task_objects: bool = False) -> EpisodeResult:
+    def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
 
         `on_step(step, scene, context)`, if given, is called after every control step (e.g. for
-        video, or to read a subsystem through `context`). `spare_task_objects` makes any tracked
-        method spare the privileged target and destination as `tracked_oracle` always does (for
-        benchmarks that study KNOWS' estimator on episodes it does not steer).
+        video, or to read a subsystem through `context`). `spare` is for benchmarks that study
+        KNOWS' estimator on episodes it does not steer: "task_objects" makes a tracked method
+        spare the privileged target and destination as `tracked_oracle` always does, "all"
+        spares every object (the filter then passes the policy's actions through).
         Any exception inside the episode ends it as errored, with the reason; the caller's sweep
         goes on.
         """
         from knows_drake.benchmark.scenarios import reset_scene
 
-        if spare_task_objects and not self.diagram.HasSubsystemNamed("tracked_obstacles"):
-            raise ValueError(f"spare_task_objects needs a tracked method, not {self.method!r}")
+        if spare not in (None, "task_objects", "all"):
+            raise ValueError(f"spare must be None, 'task_objects' or 'all', got {spare!r}")
+        if spare and not self.diagram.HasSubsystemNamed("tracked_obstacles"):
+            raise ValueError(f"spare={spare!r} needs a tracked method, not {self.method!r}")
         start = time.perf_counter()
         fields = dict(
             key=scenario.key,
@@ -375,11 +378,14 @@ class EpisodeRunner:
                 scenario.active_obstacle,
                 self.scene.object_pose(scenario.active_obstacle).translation.copy(),
             )
-            if self.method == "tracked_oracle" or spare_task_objects:  # privileged
-                targets = self.diagram.GetSubsystemByName("tracked_obstacles")
-                targets.SetExcluded(
-                    targets.GetMyMutableContextFromRoot(context), privileged_targets(scenario)
+            if self.method == "tracked_oracle" or spare:  # privileged: never for KNOWS itself
+                spared = (
+                    self.scene.movable_object_names
+                    if spare == "all"
+                    else privileged_targets(scenario)
                 )
+                targets = self.diagram.GetSubsystemByName("tracked_obstacles")
+                targets.SetExcluded(targets.GetMyMutableContextFromRoot(context), spared)
             if self.diagram.HasSubsystemNamed("end_effector_shape"):
                 shape = self.diagram.GetSubsystemByName("end_effector_shape")
                 shape.SetCandidates(

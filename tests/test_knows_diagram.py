@@ -53,6 +53,20 @@ def test_knows_filters_every_tracked_object_but_the_attended_target():
     assert [e.frames for e, _, _ in seen] == [1, 2, 2, 2, 2, 2]  # a frame per inference, K = 2
     assert seen[-1][0].reason  # says why it chose or abstained
 
+    # For benchmarks of the estimator on episodes it does not steer: spare the task objects,
+    # or everything (the filter is then given no obstacle at all).
+    from knows_drake.diagrams.safelibero import privileged_targets
+
+    for spare in ("task_objects", "all"):
+        seen.clear()
+        runner.run(scenario, on_step=on_step, spare=spare)
+        spared = set(privileged_targets(scenario))
+        assert seen
+        for estimate, tracked, given in seen:
+            assert given == (set() if spare == "all" else tracked - spared - {estimate.target})
+    with pytest.raises(ValueError, match="spare"):
+        runner.run(scenario, spare="target")
+
 
 def _grid(policy, chunk, instruction):
     from knows_drake.attention.extraction import extract_grid
