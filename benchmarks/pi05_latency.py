@@ -89,6 +89,46 @@ def _timed(device: str, function, repeats: int, warmup: int) -> tuple[list[float
     return samples, result
 
 
+def breakdown(policy: Pi05Policy, observation: Observation, noise, device: str) -> dict:
+    """Where one chunk's time goes: the preprocessor (tokens, resize, normalisation) alone,
+    and the whole chunk under torch.profiler: its wall time against the time the GPU spent in
+    kernels (far below the wall time: the chunk is bound by launches and host work, and
+    a faster attention kernel cannot shorten it much)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from knows_drake.policies.pi05 import observation_to_batch
+
+    resolution = policy.config.image_resolution[0]
+    samples, _ = _timed(
+        device,
+        lambda: policy.preprocessor(observation_to_batch(observation, image_size=resolution)),
+        5,
+        1,
+    )
+    activities = [ProfilerActivity.CPU]
+    if device.startswith("cuda"):
+        activities.append(ProfilerActivity.CUDA)
+    with profile(activities=activities) as profiler:
+        _synchronise(device)
+        start = time.perf_counter()
+        policy.infer(observation, noise=noise)
+        _synchronise(device)
+        wall_ms = (time.perf_counter() - start) * 1e3
+    events = profiler.key_averages()
+    device_us = sum(
+        getattr(e, "self_device_time_total", getattr(e, "self_cuda_time_total", 0.0))
+        for e in events
+    )
+    return {
+        "preprocess_ms": float(np.median(samples)),
+        "profiled_wall_ms": wall_ms,
+        "gpu_kernel_ms": device_us / 1e3 if device.startswith("cuda") else None,
+        "kernel_launches": int(
+            sum(e.count for e in events if e.key in ("cudaLaunchKernel", "cuLaunchKernel"))
+        ),
+    }
+
+
 def measure(policy: Pi05Policy, *, device: str, repeats: int, warmup: int, layer: int, head: int):
     """Rows of the table: one per attention implementation, plus the extraction."""
     observation = random_observation()
@@ -110,6 +150,7 @@ def measure(policy: Pi05Policy, *, device: str, repeats: int, warmup: int, layer
                 torch.cuda.max_memory_allocated() / 2**30 if device.startswith("cuda") else None
             ),
             "max_action_diff_vs_eager": float(np.abs(chunk.actions - actions["eager"]).max()),
+            **breakdown(policy, observation, noise, device),
         }
     samples, grid = _timed(
         device, lambda: pi05_grid(policy.model, chunk, layer, head), repeats * 5, warmup
@@ -132,6 +173,14 @@ def print_table(rows: dict, *, weights: str, device_name: str, parameters: int) 
         print(
             f"{'chunk, ' + attention:28s}{row['median_ms']:11.1f}{row['p95_ms']:9.1f}"
             f"{gib:>10s}{row['max_action_diff_vs_eager']:10.1e}"
+        )
+    for attention in ATTENTION_IMPLEMENTATIONS[::-1]:
+        row = rows[attention]
+        kernels = f"{row['gpu_kernel_ms']:.1f}" if row["gpu_kernel_ms"] is not None else "-"
+        print(
+            f"  {attention}: preprocessing {row['preprocess_ms']:.1f} ms; profiled chunk "
+            f"{row['profiled_wall_ms']:.1f} ms wall, {kernels} ms in GPU kernels, "
+            f"{row['kernel_launches']} kernel launches"
         )
     extraction = rows["extraction"]
     print(f"{'extraction, one head':28s}{extraction['median_ms']:11.2f}{extraction['p95_ms']:9.2f}")

@@ -355,3 +355,6 @@ def test_the_latency_benchmark_runs_on_a_tiny_model(tmp_path):
     assert rows["sdpa"]["max_action_diff_vs_eager"] < 1e-4
     assert rows["extraction"]["grid_shape"] == [16, 16]
     assert 0.0 < rows["extraction"]["grid_mass"] <= 1.0 + 1e-6
+    for attention in ("eager", "sdpa"):  # the breakdown: preprocessing, profiled chunk
+        assert 0.0 < rows[attention]["preprocess_ms"] < rows[attention]["profiled_wall_ms"]
+        assert rows[attention]["gpu_kernel_ms"] is None  # on CPU
