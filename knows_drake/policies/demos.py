@@ -7,8 +7,8 @@ SafeLIBERO's protocol env.seed(7)) or fresh layouts from LIBERO's own placement 
 any number of demonstrations can be recorded without touching the 50 fixed layouts that
 evaluation uses), optionally with noise on the executed actions (`--action-noise`, DART);
 20 settling steps, at most 300 steps (550 for libero_10); the expert runs on privileged object
-poses while both cameras are rendered at the policy's resolution. Only
-successful episodes are kept (unless asked otherwise). Frames: `observation.images.image`
+poses while both cameras are rendered at the policy's resolution. Only successful episodes are
+kept (unless asked otherwise). Frames: `observation.images.image`
 (agent view) and `observation.images.wrist_image` (upright, uint8), `observation.state`
 (end-effector position, axis-angle, two finger positions: 8), `action` (7), `task` (the LIBERO
 instruction), at 20 fps. Episodes are written as they finish.

@@ -47,8 +47,8 @@ class HouseVlaConfig:
     attention_head: int | None = None
     # How the 8-D LIBERO state's orientation (axis-angle) reaches the model: "axis_angle" as is,
     # or "rotation_6d", the first two columns of its rotation matrix. A gripper pointing down
-    # is a rotation of about pi, where the axis-angle vector flips sign under a small turn; the
-    # rotation matrix does not (see encode_state).
+    # is a rotation of about pi, where a small turn makes the axis-angle vector jump to its
+    # antipode; the rotation matrix stays continuous (see encode_state).
     state_encoding: str = "axis_angle"
 
     def __post_init__(self):
