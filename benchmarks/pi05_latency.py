@@ -91,9 +91,10 @@ def _timed(device: str, function, repeats: int, warmup: int) -> tuple[list[float
 
 def breakdown(policy: Pi05Policy, observation: Observation, noise, device: str) -> dict:
     """Where one chunk's time goes: the preprocessor (tokens, resize, normalisation) alone,
-    and the whole chunk under torch.profiler: its wall time against the time the GPU spent in
-    kernels (far below the wall time: the chunk is bound by launches and host work, and
-    a faster attention kernel cannot shorten it much)."""
+    and the whole chunk under torch.profiler: its wall time beside the time the GPU spent in
+    kernels and the number of kernel launches. If the kernels fill only a small part of the
+    wall time, the chunk is bound by host work and launches, which a faster attention kernel
+    cannot shorten."""
     from torch.profiler import ProfilerActivity, profile
 
     from knows_drake.policies.pi05 import observation_to_batch

@@ -71,7 +71,6 @@ def record_episode(job: dict) -> dict:
     )  # fmt: skip
     runner = episode_runner("knows", scenario, options)
     port = runner.diagram.GetOutputPort("target_estimate")
-
     frames, start, last = [], {}, [None]
 
     def on_step(step, scene, context):
