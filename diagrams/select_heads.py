@@ -99,7 +99,8 @@ def score_episodes(
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", default=None, help="checkpoint folder (default: shipped)")
-    parser.add_argument("--cells", default="spatial:0:I,spatial:1:I,object:0:I,object:1:I")
+    # The shipped checkpoint's four tasks (a checkpoint of your own: pass the tasks it learned).
+    parser.add_argument("--cells", default="spatial:0:I,spatial:1:I,object:1:I,object:3:I")
     parser.add_argument("--episodes", type=int, default=2, help="episodes per cell")
     parser.add_argument("--out", type=Path, default=Path("runs/heads"))
     parser.add_argument("--write", action="store_true", help="store the unit in the checkpoint")
