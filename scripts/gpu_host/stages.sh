@@ -3,6 +3,8 @@
 # from the repository root after the hostpack and lerobot parts (README.md beside this file):
 #   bash scripts/gpu_host/stages.sh record EPISODES SECONDS [demos args]   # -> /tmp/demos
 #   bash scripts/gpu_host/stages.sh train STEPS SECONDS [train args]       # -> /tmp/run/policy
+#     (RUN=/tmp/runB: another run folder, so that two trainings can share the GPU; each comes
+#     back as $OUT/<run folder name>/)
 #   bash scripts/gpu_host/stages.sh success CHECKPOINTS SECONDS TASKS FIRST_EPISODE
 #   bash scripts/gpu_host/stages.sh sweep CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE
 #   bash scripts/gpu_host/stages.sh latency CHECKPOINT    # house VLA, then full-size pi0.5
@@ -29,9 +31,10 @@ case $stage in
     cp /tmp/demos/knows_drake_demos.json "$OUT/" 2>/dev/null; du -sh /tmp/demos* ;;
   train)
     steps=$1; seconds=$2; shift 2
-    python3 -m knows_drake.train --data /tmp/demos --out /tmp/run --device cuda --steps "$steps" \
-      --time-limit "$seconds" --workers 12 "$@" 2>&1 | quiet | tail -25
-    mkdir -p "$OUT/policy" && cp /tmp/run/policy/* "$OUT/policy/" && cp /tmp/run/loss.* "$OUT/" ;;
+    run=${RUN:-/tmp/run}; back=$OUT/$(basename "$run")
+    python3 -m knows_drake.train --data /tmp/demos --out "$run" --device cuda --steps "$steps" \
+      --time-limit "$seconds" --workers "${WORKERS:-12}" "$@" 2>&1 | quiet | tail -25
+    mkdir -p "$back/policy" && cp "$run"/policy/* "$back/policy/" && cp "$run"/loss.* "$back/" ;;
   success)  # CHECKPOINTS (comma-separated, or expert) SECONDS TASKS FIRST_EPISODE
     timeout "$2" python3 benchmarks/policy_success.py --policies "$1" --tasks "$3" \
       --start-episode "$4" --episodes 20 --workers 16 --results /tmp/policy_success.jsonl \
