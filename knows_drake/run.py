@@ -31,8 +31,9 @@ from pathlib import Path
 LEVELS = ("I", "II", "III")
 SUITES = ("spatial", "object", "goal", "long")
 # tracked_oracle and knows render the cameras; knows needs a VLA policy (house or a checkpoint).
-# knows_static: the velocity ablation (obstacles held where they are seen, no extrapolation).
-METHODS = ("no_cbf", "naive", "tracked_oracle", "knows", "knows_static")
+# *_static: the velocity ablation (obstacles held where they are seen, no extrapolation);
+# tracked_oracle_static measures it free of attention errors, with any policy.
+METHODS = ("no_cbf", "naive", "tracked_oracle", "knows", "tracked_oracle_static", "knows_static")
 ATTENTION_METHODS = ("knows", "knows_static")
 # house: the shipped house VLA; idle: holds still (measures the displacement rule's false alarms).
 # House-VLA and pi0.5 checkpoints, hub ids and ws:// policy servers are accepted too
@@ -303,15 +304,14 @@ def episode_runner(method: str, scenario, options: RunOptions):
         )  # fmt: skip
         kwargs = {}
         if method != "no_cbf":
-            velocity = method != "knows_static"
-            filter_config = libero_filter_config(use_obstacle_velocity=velocity)
+            filter_config = libero_filter_config(
+                use_obstacle_velocity=not method.endswith("_static")
+            )
             kwargs = dict(filter_config=filter_config, solver=options.solver)
         if method in ATTENTION_METHODS:
             layer, head = options.attention_unit or (None, None)
             kwargs["read_grid"] = attention_reader(policy, layer=layer, head=head)
-        diagram = MakeSafeLiberoDiagram(
-            "knows" if method in ATTENTION_METHODS else method, scene, policy, **kwargs
-        )
+        diagram = MakeSafeLiberoDiagram(method.removesuffix("_static"), scene, policy, **kwargs)
         _RUNNERS[key] = EpisodeRunner(method, diagram, scene, options.policy)
     return _RUNNERS[key]
 

@@ -60,3 +60,19 @@ def test_the_velocity_ablation_is_a_method_that_needs_attention():
     assert parse_args(["--method", "knows,knows_static"]).methods == ("knows", "knows_static")
     with pytest.raises(SystemExit):
         parse_args(["--method", "knows_static", "--policy", "expert"])
+
+
+def test_tracked_oracle_static_is_the_velocity_ablation_for_any_policy():
+    from knows_drake.benchmark.scenarios import episode_scenarios
+    from knows_drake.run import RunOptions, episode_runner
+
+    assert parse_args(["--method", "tracked_oracle_static", "--policy", "expert"]).methods == (
+        "tracked_oracle_static",
+    )
+    (scenario,) = episode_scenarios("spatial", 0, "III", episodes=(0,))
+    options = RunOptions(level="III", policy="expert", image_size=64)
+    for method, velocity in (("tracked_oracle", True), ("tracked_oracle_static", False)):
+        runner = episode_runner(method, scenario, options)
+        assert runner.method == method
+        qp_filter = runner.diagram.GetSubsystemByName("cbf_qp_filter")
+        assert qp_filter.qp.config.use_obstacle_velocity is velocity
