@@ -331,6 +331,9 @@ class EpisodeRunner:
         self.simulator = Simulator(self.diagram)
         self.scene_system = self.diagram.GetSubsystemByName("scene")
         self._has_filter = self.diagram.HasSubsystemNamed("cbf_qp_filter")
+        # An ablation's label (tracked_oracle_static) runs its base method's diagram and keeps
+        # its privilege: the target and destination are never obstacles.
+        self._privileged = self.method.removesuffix("_static") == "tracked_oracle"
 
     def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
@@ -378,7 +381,7 @@ class EpisodeRunner:
                 scenario.active_obstacle,
                 self.scene.object_pose(scenario.active_obstacle).translation.copy(),
             )
-            if self.method == "tracked_oracle" or spare:  # privileged: never for KNOWS itself
+            if self._privileged or spare:  # never for KNOWS itself
                 spared = (
                     self.scene.movable_object_names
                     if spare == "all"

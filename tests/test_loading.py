@@ -76,3 +76,14 @@ def test_tracked_oracle_static_is_the_velocity_ablation_for_any_policy():
         assert runner.method == method
         qp_filter = runner.diagram.GetSubsystemByName("cbf_qp_filter")
         assert qp_filter.qp.config.use_obstacle_velocity is velocity
+        # Both are privileged: the target is never one of the filter's obstacles.
+        seen = []
+
+        def first_step(step, scene, context, qp_filter=qp_filter, seen=seen):
+            status = qp_filter.GetOutputPort("status").Eval(qp_filter.GetMyContextFromRoot(context))
+            seen.append(status.obstacle_names)
+            raise RuntimeError("enough")  # ends the episode, as errored
+
+        result = runner.run(scenario, on_step=first_step)
+        assert result.error == "RuntimeError: enough"
+        assert seen[0] and scenario.target_object not in seen[0], seen
