@@ -486,7 +486,7 @@ def test_no_tracked_objects_abstains():
         (dict(delta=1.5), "relative"),
         (dict(delta=-1.0, margin="absolute"), "non-negative"),
         (dict(margin="ratio"), "margin"),
-        (dict(min_frames=6), "min_frames"),
+        (dict(window=5, min_frames=6), "min_frames"),
         (dict(min_area=1.0), "min_area"),
         (dict(grid_size=0), "grid_size"),
     ],
@@ -524,7 +524,7 @@ def test_window_pieces():
     )
     density = densities(mass, area, beta=-0.5, min_area=0.006, frames=2)
     assert density == pytest.approx({"a": 0.0, "b": 0.4 / 0.08**0.5})  # a: mean area too small
-    config = TargetEstimatorConfig()
+    config = TargetEstimatorConfig(delta=0.1)
     assert select_target({"a": 0.0, "b": 0.0}, config)[0] is None
     assert select_target({"a": 1.0, "b": 0.95}, config)[0] is None
     assert select_target({"a": 1.0, "b": 0.85}, config)[0] == "a"

@@ -72,7 +72,10 @@ class Margin(enum.StrEnum):
 class TargetEstimatorConfig:
     """Target estimator parameters (YAML-loadable: pydrake.common.yaml.yaml_load_typed).
 
-    The defaults are placeholders, to be tuned from measured attention on recorded episodes.
+    The defaults are the best of benchmarks/target_accuracy.py's grid by correct - 2 x obstacle
+    answers on 40 episodes of the shipped house VLA (2802 attention frames, 4 tasks;
+    benchmarks/RESULTS.md): a longer window and a wide margin halve the dangerous answers
+    (an obstacle named as the target) at the price of abstaining, which is safe.
 
     Attributes:
         window: K, the frames whose masses and areas are summed.
@@ -92,9 +95,9 @@ class TargetEstimatorConfig:
             the frame is rejected as not a probability grid.
     """
 
-    window: int = 5
+    window: int = 10
     beta: float = -0.5
-    delta: float = 0.1
+    delta: float = 0.5
     margin: str = "relative"
     grid_size: int = 16
     min_frames: int = 0
