@@ -331,9 +331,11 @@ class EpisodeRunner:
         self.simulator = Simulator(self.diagram)
         self.scene_system = self.diagram.GetSubsystemByName("scene")
         self._has_filter = self.diagram.HasSubsystemNamed("cbf_qp_filter")
-        # An ablation's label (tracked_oracle_static) runs its base method's diagram and keeps
-        # its privilege: the target and destination are never obstacles.
-        self._privileged = self.method.removesuffix("_static") == "tracked_oracle"
+        # The oracle's privilege (target and destination are never obstacles) follows from its
+        # diagram, tracked obstacles without a target estimator, not from its label: ablations
+        # such as tracked_oracle_static keep it.
+        tracked = self.diagram.HasSubsystemNamed("tracked_obstacles")
+        self._privileged = tracked and not self.diagram.HasSubsystemNamed("target_estimator")
 
     def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
