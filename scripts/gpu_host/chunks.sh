@@ -9,7 +9,7 @@
 #   here:  PARTS=".lerobot/part-*" TRANSFER=.transfer-lerobot CHUNK=40000000 bash ... split
 #   host:  TRANSFER=.transfer-lerobot bash ... gather / join
 set -euo pipefail
-CHUNK=${CHUNK:-58720256}  # 56 MiB
+CHUNK=${CHUNK:-57000000}  # 54.4 MiB: a chunk plus the 8.6 MB tree stays under 64 MiB
 PARTS=${PARTS:-.hostpack/part-* .lerobot/part-*}
 T=${TRANSFER:-.transfer}
 HOST=/tmp/$(basename "$T")
