@@ -58,6 +58,9 @@ class TrainConfig:
     state_encoding: str = "rotation_6d"
     shift: int = 4
     time_limit: float = 0.0  # seconds; > 0: save and stop (resumably) once exceeded
+    # A trained checkpoint to start from (fine-tuning; house_vla.warm_start says what carries
+    # over); "" trains from scratch. Ignored when resuming from <out>/last.pt.
+    init_from: str = ""
 
 
 def _seed_everything(seed: int) -> None:
@@ -191,7 +194,7 @@ def train(
     from tqdm import tqdm
 
     from knows_drake.policies.demos import fingerprint
-    from knows_drake.policies.house_vla import HouseVla, save_checkpoint
+    from knows_drake.policies.house_vla import HouseVla, save_checkpoint, warm_start
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -199,7 +202,12 @@ def train(
     model_config = _model_config(config, dataset)
     _seed_everything(config.seed)
     device = torch.device(config.device)
-    model = HouseVla(model_config).to(device).train()
+    model = HouseVla(model_config)
+    last = out / "last.pt"
+    if config.init_from and not last.exists():
+        adapted = warm_start(model, config.init_from)
+        print(f"warm start from {config.init_from}; adapted: {adapted or 'none'}", file=sys.stderr)
+    model = model.to(device).train()
     optimiser = torch.optim.AdamW(
         model.parameters(), lr=config.lr, weight_decay=config.weight_decay
     )
@@ -212,7 +220,6 @@ def train(
 
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lr_at)
     step, losses = 0, []
-    last = out / "last.pt"
     if last.exists():
         saved = torch.load(last, map_location=device, weights_only=False)
         if saved["model_config"] != dataclasses.asdict(model_config):
@@ -293,6 +300,7 @@ def train(
         dataset_episodes=dataset.num_episodes,
         dataset_frames=dataset.num_frames,
         command=command,
+        init_from=config.init_from,
         steps=step,
         planned_steps=config.steps,
     )

@@ -186,3 +186,39 @@ def test_rotation_6d_state_features_are_continuous_where_axis_angle_flips():
     assert model.state_projection.in_features == 11
     with pytest.raises(ValueError, match="state_encoding"):
         tiny_config(state_encoding="quaternion")
+
+
+def test_a_warm_start_copies_the_weights_and_drops_only_the_axis_angle_columns(tmp_path):
+    from knows_drake.policies.house_vla import warm_start
+
+    torch.manual_seed(2)
+    source = HouseVla(tiny_config())
+    save_checkpoint(source, tmp_path / "source")
+    # The same words in another order, one new word: rows follow the words, not the indices.
+    vocabulary = source.config.vocabulary[:2] + source.config.vocabulary[2:][::-1] + ["teapot"]
+    target = HouseVla(tiny_config(state_encoding="rotation_6d", vocabulary=vocabulary))
+    fresh_teapot = target.word_embedding.weight[-1].clone()
+    adapted = warm_start(target, tmp_path / "source")
+    assert adapted == ["word_embedding.weight", "state_projection.weight"]
+    assert torch.equal(
+        target.layers[1].attention.q_proj.weight, source.layers[1].attention.q_proj.weight
+    )
+    for word in source.config.vocabulary:
+        assert torch.equal(
+            target.word_embedding.weight[vocabulary.index(word)],
+            source.word_embedding.weight[source.config.vocabulary.index(word)],
+        )
+    assert torch.equal(target.word_embedding.weight[-1], fresh_teapot)
+    # The warm-started model acts as the source would with its orientation inputs cut.
+    with torch.no_grad():
+        source.state_projection.weight[:, 3:6] = 0.0
+    obs = observation(3)
+    np.testing.assert_allclose(
+        HouseVlaPolicy(target).infer(obs).actions, HouseVlaPolicy(source).infer(obs).actions,
+        atol=1e-6,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="architecture differs in.*width"):
+        warm_start(HouseVla(tiny_config(width=64)), tmp_path / "source")
+    save_checkpoint(target, tmp_path / "six")
+    with pytest.raises(ValueError, match="rotation_6d"):
+        warm_start(HouseVla(tiny_config()), tmp_path / "six")

@@ -139,3 +139,22 @@ def test_the_state_encoding_is_a_training_option(tiny_dataset, tmp_path):
         train(
             dataclasses.replace(config, out=tmp_path / "o", state_encoding="euler"), progress=False
         )
+
+
+def test_a_run_can_fine_tune_a_trained_checkpoint(tiny_dataset, tmp_path):
+    import dataclasses
+
+    first = dataclasses.replace(tiny(tiny_dataset, tmp_path / "a", 5), state_encoding="axis_angle")
+    train(first, progress=False)
+    tuned = dataclasses.replace(
+        tiny(tiny_dataset, tmp_path / "b", 5), init_from=str(tmp_path / "a" / "policy")
+    )
+    summary = train(tuned, progress=False)
+    _, metadata = load_checkpoint(tmp_path / "b" / "policy")
+    assert metadata["init_from"] == str(tmp_path / "a" / "policy")
+    # It started where the first run ended, not from a fresh initialisation.
+    assert summary["first_loss"] < float(
+        (tmp_path / "a" / "loss.csv").read_text().splitlines()[1].split(",")[1]
+    )
+    with pytest.raises(ValueError, match="architecture differs"):
+        train(dataclasses.replace(tuned, out=tmp_path / "c", width=64), progress=False)

@@ -305,6 +305,62 @@ def load_checkpoint(directory, expected: HouseVlaConfig | None = None) -> tuple[
     return model.eval(), record.get("metadata", {})
 
 
+# Config fields that fix the shapes and meaning of the weights; a warm start needs them equal.
+ARCHITECTURE_FIELDS = (
+    "image_size", "agentview_patch", "wrist_patch", "width", "layers", "heads", "kv_heads",
+    "mlp_ratio", "max_words", "chunk", "rope_theta",
+)  # fmt: skip
+
+
+def warm_start(model: HouseVla, directory) -> list[str]:
+    """Copies a trained checkpoint's weights into `model` (fine-tuning) and returns the names of
+    the tensors that were adapted rather than copied. The architecture must match
+    (ValueError otherwise); the vocabulary and the state encoding may differ:
+    - word embeddings are copied row by row for the words both vocabularies share (new words
+      keep their fresh initialisation);
+    - from "axis_angle" to "rotation_6d" the state projection keeps its position, finger and
+      bias weights, and its six rotation-matrix columns start at zero, so the warm-started model
+      first ignores the orientation (whose axis-angle sign flips it should not have read)."""
+    from safetensors.torch import load_file
+
+    directory = Path(directory)
+    if not (directory / WEIGHTS).is_file() or not (directory / CONFIG).is_file():
+        raise ValueError(f"{directory} is not a house-VLA checkpoint ({WEIGHTS} + {CONFIG})")
+    source = HouseVlaConfig(**json.loads((directory / CONFIG).read_text())["config"])
+    differing = [f for f in ARCHITECTURE_FIELDS if getattr(source, f) != getattr(model.config, f)]
+    if differing:
+        raise ValueError(
+            f"cannot warm-start from {directory}: its architecture differs in {differing}"
+        )
+    weights = load_file(directory / WEIGHTS)
+    state = model.state_dict()
+    adapted = []
+    with torch.no_grad():
+        for name, tensor in state.items():
+            if name == "word_embedding.weight":
+                rows = {w: i for i, w in enumerate(source.vocabulary)}
+                for i, word in enumerate(model.config.vocabulary):
+                    if word in rows:
+                        tensor[i] = weights[name][rows[word]]
+                if model.config.vocabulary != source.vocabulary:
+                    adapted.append(name)
+            elif name == "state_projection.weight" and tensor.shape != weights[name].shape:
+                if (source.state_encoding, model.config.state_encoding) != (
+                    "axis_angle", "rotation_6d",
+                ):  # fmt: skip
+                    raise ValueError(
+                        f"cannot warm-start a {model.config.state_encoding} state projection "
+                        f"from {source.state_encoding}"
+                    )
+                tensor.zero_()
+                tensor[:, :3] = weights[name][:, :3]  # position
+                tensor[:, 9:] = weights[name][:, 6:]  # fingers
+                adapted.append(name)
+            else:
+                tensor.copy_(weights[name])
+    return adapted
+
+
 # ------------------------------------------------------------------ the policy interface
 
 
