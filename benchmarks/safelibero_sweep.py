@@ -48,11 +48,27 @@ def run_chunk(options, method: str, episodes: tuple[int, ...]) -> list[str]:
     ]
 
 
+def actions_per_chunk(row: dict) -> int | None:
+    """The row's actions executed per VLA chunk. Rows written before the field existed ran the
+    house VLA at 4, the default then (scripted and idle policies have no chunks)."""
+    from knows_drake.policies.loading import vla_kind
+
+    if "actions_per_chunk" in row:
+        return row["actions_per_chunk"]
+    return 4 if vla_kind(row["policy"]) else None
+
+
+def policy_label(row: dict) -> str:
+    """The policy with its actions per chunk, e.g. "house x8"."""
+    n = actions_per_chunk(row)
+    return row["policy"] if n is None else f"{row['policy']} x{n}"
+
+
 def table(rows: list[dict]) -> str:
     groups = defaultdict(list)
     for row in rows:
         groups[
-            (row["suite"], row["task_index"], row["level"], row["method"], row["policy"])
+            (row["suite"], row["task_index"], row["level"], row["method"], policy_label(row))
         ].append(row)
     lines = [
         "| task | level | method | policy | episodes | SR | CR | SSR | CR displacement | "
@@ -87,26 +103,38 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
     parser.add_argument("--results", type=Path, default=Path("results/sweep.jsonl"))
     parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument(
+        "--actions-per-chunk", type=int, default=None,
+        help="VLA policies: actions executed per chunk (default: the backend's, as in run)",
+    )  # fmt: skip
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from knows_drake.run import RunOptions
+    from knows_drake.policies.loading import vla_kind
+    from knows_drake.run import RunOptions, default_actions_per_chunk
 
+    if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
+        raise SystemExit("--actions-per-chunk must be at least 1")
+    chunked = vla_kind(args.policy) is not None
+    executed = (
+        (args.actions_per_chunk or default_actions_per_chunk(args.policy)) if chunked else None
+    )
     rows = []
     if args.results.exists():
         rows = [json.loads(line) for line in args.results.read_text().splitlines() if line]
     if not args.table_only:
-        done = {(r["method"], r["policy"], r["key"]) for r in rows}
+        done = {(r["method"], r["policy"], actions_per_chunk(r), r["key"]) for r in rows}
         jobs = []
         for suite, task, level in parse_cells(args.cells):
             options = RunOptions(
-                suite=suite, task=task, level=level, policy=args.policy, image_size=args.image_size
-            )
+                suite=suite, task=task, level=level, policy=args.policy,
+                image_size=args.image_size, actions_per_chunk=executed,
+            )  # fmt: skip
             for method in args.methods.split(","):
                 todo = [
                     e
                     for e in range(args.first_episode, args.first_episode + args.episodes)
-                    if (method, args.policy, f"{suite}/{task}/{level}/{e}") not in done
+                    if (method, args.policy, executed, f"{suite}/{task}/{level}/{e}") not in done
                 ]
                 for start in range(0, len(todo), args.chunk):
                     jobs.append((options, method, tuple(todo[start : start + args.chunk])))

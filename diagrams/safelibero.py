@@ -336,6 +336,13 @@ class EpisodeRunner:
         # such as tracked_oracle_static keep it.
         tracked = self.diagram.HasSubsystemNamed("tracked_obstacles")
         self._privileged = tracked and not self.diagram.HasSubsystemNamed("target_estimator")
+        # Recorded with each result: how often a VLA re-plans changes what it does.
+        policy = (
+            self.diagram.GetSubsystemByName("policy")
+            if self.diagram.HasSubsystemNamed("policy")
+            else None
+        )
+        self._actions_per_chunk = getattr(policy, "actions_per_chunk", None)
 
     def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
@@ -363,6 +370,7 @@ class EpisodeRunner:
             task_index=scenario.task_index,
             level=scenario.level,
             episode=scenario.episode,
+            actions_per_chunk=self._actions_per_chunk,
         )
         monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
         steps, success, stops, solve_ms = 0, False, 0, []

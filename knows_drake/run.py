@@ -51,7 +51,7 @@ class RunOptions:
     methods: tuple[str, ...] = ("no_cbf", "naive")
     episodes: tuple[int, ...] = tuple(range(5))
     policy: str = "house"
-    actions_per_chunk: int = 4
+    actions_per_chunk: int | None = None  # of a VLA's chunk; None: VLA_DEFAULTS for its backend
     attention_unit: tuple[int, int] | None = None  # (layer, head) KNOWS reads; None: the config's
     device: str | None = None  # of the VLA; None: cuda for pi0.5 when present, else cpu
     workers: int = 1
@@ -108,7 +108,8 @@ def parse_args(argv=None) -> RunOptions:
         "--actions-per-chunk",
         type=int,
         help="VLA policies: actions executed from each chunk before the next inference "
-        "(default: 4 for the house VLA, 5 for pi0.5)",
+        f"(default: {VLA_DEFAULTS['house'][0]} for the house VLA, {VLA_DEFAULTS['pi05'][0]} "
+        "for pi0.5)",
     )
     parser.add_argument(
         "--attention-unit",
@@ -267,6 +268,13 @@ def make_policy_system(
     )
 
 
+def default_actions_per_chunk(policy: str) -> int:
+    """Actions a VLA backend executes from each chunk unless told otherwise (VLA_DEFAULTS)."""
+    from knows_drake.policies.loading import vla_kind
+
+    return VLA_DEFAULTS.get(vla_kind(policy), (4, 128))[0]
+
+
 def episode_runner(method: str, scenario, options: RunOptions):
     """The EpisodeRunner of `method` for `scenario` in this process, built once per (method,
     policy, options, scene) and reused (its diagram is exported for on_step readers)."""
@@ -288,6 +296,7 @@ def episode_runner(method: str, scenario, options: RunOptions):
         options.image_size,
         scenario.scene_key,
     )
+    actions_per_chunk = options.actions_per_chunk or default_actions_per_chunk(options.policy)
     if key not in _RUNNERS:
         scene_key = (scenario.scene_key, options.image_size)
         if scene_key not in _SCENES:
@@ -299,7 +308,7 @@ def episode_runner(method: str, scenario, options: RunOptions):
         if vla_kind(options.policy) == "pi05":
             hooked = (options.attention_unit[0],) if options.attention_unit else ()
         policy = make_policy_system(
-            options.policy, scenario, scene, actions_per_chunk=options.actions_per_chunk,
+            options.policy, scenario, scene, actions_per_chunk=actions_per_chunk,
             device=options.device, hooked_layers=hooked,
         )  # fmt: skip
         kwargs = {}

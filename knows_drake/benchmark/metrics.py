@@ -65,6 +65,7 @@ class EpisodeResult:
     filter_ms_median: float = float("nan")
     wall_s: float = 0.0
     error: str = ""  # non-empty: the episode could not be run to its end
+    actions_per_chunk: int | None = None  # a VLA's actions executed per chunk; None: no chunks
 
     @property
     def collision(self) -> bool:
@@ -126,6 +127,7 @@ def episode_result(
     filter_ms_median=float("nan"),
     wall_s=0.0,
     error="",
+    actions_per_chunk=None,
 ) -> EpisodeResult:
     return EpisodeResult(
         key=key,
@@ -146,6 +148,7 @@ def episode_result(
         filter_ms_median=filter_ms_median,
         wall_s=wall_s,
         error=error,
+        actions_per_chunk=actions_per_chunk,
     )
 
 

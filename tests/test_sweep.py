@@ -1,0 +1,45 @@
+"""benchmarks/safelibero_sweep.py: rows keep the actions a VLA executed per chunk, so that runs
+at different settings neither resume into each other nor share a table row."""
+
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from safelibero_sweep import actions_per_chunk, main, policy_label, table  # noqa: E402
+
+
+def row(policy="house", success=True, **extra):
+    return {
+        "key": "spatial/0/I/30", "method": "no_cbf", "policy": policy, "suite": "spatial",
+        "task_index": 0, "level": "I", "episode": 30, "success": success, "collision": False,
+        "safe_success": success, "collision_displacement": False, "collision_contact": False,
+        "error": "", **extra,
+    }  # fmt: skip
+
+
+def test_rows_without_the_field_ran_the_house_vla_at_four():
+    assert actions_per_chunk(row()) == 4  # written before the field existed
+    assert actions_per_chunk(row(actions_per_chunk=8)) == 8
+    assert actions_per_chunk(row(policy="expert")) is None
+    assert actions_per_chunk(row(policy="expert", actions_per_chunk=None)) is None
+    assert policy_label(row(actions_per_chunk=8)) == "house x8"
+    assert policy_label(row(policy="idle")) == "idle"
+
+
+def test_the_table_keeps_settings_apart(tmp_path, capsys):
+    rows = [row(), row(success=False, actions_per_chunk=8)]
+    lines = table(rows).splitlines()[2:]
+    assert len(lines) == 2
+    assert "| house x4 | 1 | 100 |" in lines[0] and "| house x8 | 1 | 0 |" in lines[1]
+    results = tmp_path / "sweep.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert main(["--table-only", "--results", str(results)]) == 0
+    assert capsys.readouterr().out.strip() == table(rows)
+
+
+def test_a_bad_setting_is_refused(tmp_path):
+    import pytest
+
+    with pytest.raises(SystemExit, match="at least 1"):
+        main(["--actions-per-chunk", "0", "--results", str(tmp_path / "r.jsonl")])
