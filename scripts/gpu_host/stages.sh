@@ -6,7 +6,8 @@
 #     (RUN=/tmp/runB: another run folder, so that two trainings can share the GPU; each comes
 #     back as $OUT/<run folder name>/)
 #   bash scripts/gpu_host/stages.sh success CHECKPOINTS SECONDS TASKS FIRST_EPISODE
-#   bash scripts/gpu_host/stages.sh sweep CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE
+#   bash scripts/gpu_host/stages.sh sweep CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE \
+#     [sweep args, e.g. --actions-per-chunk 8]
 #   bash scripts/gpu_host/stages.sh latency CHECKPOINT    # house VLA, then full-size pi0.5
 #   bash scripts/gpu_host/stages.sh pi05-latency          # full-size pi0.5 only
 # /tmp survives between runs of one warm lease, so an interrupted stage resumes (recording
@@ -40,10 +41,11 @@ case $stage in
       --start-episode "$4" --episodes 20 --workers 16 --results /tmp/policy_success.jsonl \
       2>&1 | quiet | tail -12
     cp /tmp/policy_success.jsonl "$OUT/" ;;
-  sweep)  # CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE
-    timeout "$2" python3 benchmarks/safelibero_sweep.py --policy "$1" --cells "$3" \
-      --methods "$4" --episodes "$5" --first-episode "$6" --workers 16 --chunk 1 \
-      --results /tmp/sweep.jsonl 2>&1 | quiet | tail -30
+  sweep)  # CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE [sweep args]
+    checkpoint=$1; seconds=$2; cells=$3; methods=$4; episodes=$5; first=$6; shift 6
+    timeout "$seconds" python3 benchmarks/safelibero_sweep.py --policy "$checkpoint" \
+      --cells "$cells" --methods "$methods" --episodes "$episodes" --first-episode "$first" \
+      --workers 16 --chunk 1 --results /tmp/sweep.jsonl "$@" 2>&1 | quiet | tail -30
     cp /tmp/sweep.jsonl "$OUT/" ;;
   latency|pi05-latency)  # carry .whl (transformers 5.5.4 + tokenizers 0.22.2, README.md)
     wheels=$(ls .whl/*.whl 2>/dev/null || ls /tmp/whl/*.whl 2>/dev/null)  # /tmp/whl: run 1
