@@ -74,9 +74,19 @@ def run_policy_episode(
     }
 
 
+def label(record: dict) -> str:
+    """The policy with the actions it executes per chunk ("house x8"); records written before
+    that was recorded ran VLAs at 4, the default then."""
+    if record["policy"] == "expert":
+        return "expert"
+    return f"{record['policy']} x{record.get('actions_per_chunk', 4)}"
+
+
 def _job(job: dict) -> dict:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     fields = {k: job[k] for k in ("policy", "suite", "task", "episode")}
+    if job["policy"] != "expert":
+        fields["actions_per_chunk"] = job["actions_per_chunk"]
     try:
         if job["policy"] == "expert":
             record = run_expert_episode(job["suite"], job["task"], job["episode"])
@@ -92,10 +102,10 @@ def _job(job: dict) -> dict:
 
 
 def table(records: list[dict], policies: list[str]) -> str:
-    """One row per task: successes / episodes and SR for each policy (errors counted)."""
+    """One row per task: successes / episodes and SR for each policy label (errors counted)."""
     by = defaultdict(list)
     for r in records:
-        by[(r["suite"], r["task"], r["policy"])].append(r)
+        by[(r["suite"], r["task"], label(r))].append(r)
     tasks = list(dict.fromkeys((r["suite"], r["task"]) for r in records))
     header = "| suite | task | " + " | ".join(f"{p} SR" for p in policies) + " |"
     lines = [header, "|" + "---|" * (2 + len(policies))]
@@ -130,11 +140,20 @@ def main(argv=None) -> int:
     parser.add_argument("--policies", default="house,expert", help="house, expert, or folders")
     parser.add_argument("--episodes", type=int, default=20, help="episodes per task")
     parser.add_argument("--start-episode", type=int, default=FIRST_HELD_OUT_EPISODE)
-    parser.add_argument("--actions-per-chunk", type=int, default=4)
+    parser.add_argument(
+        "--actions-per-chunk", type=int, default=None,
+        help="actions executed per chunk (default: the house VLA's, as in run)",
+    )  # fmt: skip
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--results", type=Path)
     args = parser.parse_args(argv)
+    from knows_drake.run import default_actions_per_chunk
+
+    if args.actions_per_chunk is None:
+        args.actions_per_chunk = default_actions_per_chunk("house")
+    if args.actions_per_chunk < 1:
+        parser.error("--actions-per-chunk must be at least 1")
     from knows_drake.policies.scripted_expert import UnsupportedTaskError, derive_plan
     from knows_drake.sim.libero_setup import task_bddl_file
 
@@ -150,7 +169,8 @@ def main(argv=None) -> int:
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     episodes = range(args.start_episode, args.start_episode + args.episodes)
     previous = _read_results(args.results) if args.results else []
-    done = {(r["policy"], r["task"], r["episode"]) for r in previous}
+    done = {(label(r), r["task"], r["episode"]) for r in previous}
+    labels = [label({"policy": p, "actions_per_chunk": args.actions_per_chunk}) for p in policies]
     jobs = [
         dict(
             policy=policy,
@@ -163,11 +183,11 @@ def main(argv=None) -> int:
         )  # fmt: skip
         for suite, name, instruction in tasks
         for episode in episodes
-        for policy in policies
-        if (policy, name, episode) not in done
+        for policy, tag in zip(policies, labels, strict=True)
+        if (tag, name, episode) not in done
     ]
-    wanted = {(p, name, e) for p in policies for _, name, _ in tasks for e in episodes}
-    records = [r for r in previous if (r["policy"], r["task"], r["episode"]) in wanted]
+    wanted = {(p, name, e) for p in labels for _, name, _ in tasks for e in episodes}
+    records = [r for r in previous if (label(r), r["task"], r["episode"]) in wanted]
     out = args.results.open("a") if args.results else None
     started = time.perf_counter()
 
@@ -182,7 +202,7 @@ def main(argv=None) -> int:
     finally:
         if out is not None:
             out.close()
-    print(table(records, policies))
+    print(table(records, labels))
     print(f"episodes {episodes.start}..{episodes.stop - 1}; {time.perf_counter() - started:.0f} s")
     return 0
 
