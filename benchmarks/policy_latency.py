@@ -20,6 +20,7 @@ import torch
 
 from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig, HouseVlaPolicy
 from knows_drake.policies.interface import Observation
+from knows_drake.policies.loading import default_actions_per_chunk
 
 INSTRUCTION = "pick up the black bowl between the plate and the ramekin and place it on the plate"
 
@@ -63,7 +64,7 @@ def main(argv=None) -> int:
     parser.add_argument("--chunk", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--checkpoint", help="'house' (shipped) or a checkpoint folder")
-    parser.add_argument("--actions-per-chunk", type=int, default=4)
+    parser.add_argument("--actions-per-chunk", type=int, default=default_actions_per_chunk("house"))
     args = parser.parse_args(argv)
     from knows_drake.policies.house_vla import build_vocabulary, load_house_policy
 

@@ -148,7 +148,7 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--results", type=Path)
     args = parser.parse_args(argv)
-    from knows_drake.run import default_actions_per_chunk
+    from knows_drake.policies.loading import default_actions_per_chunk
 
     if args.actions_per_chunk is None:
         args.actions_per_chunk = default_actions_per_chunk("house")

@@ -110,8 +110,8 @@ def main(argv=None) -> int:
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from knows_drake.policies.loading import vla_kind
-    from knows_drake.run import RunOptions, default_actions_per_chunk
+    from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
+    from knows_drake.run import RunOptions
 
     if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
         raise SystemExit("--actions-per-chunk must be at least 1")

@@ -29,12 +29,13 @@ from knows_drake.attention.head_selection import (
     write_attention_unit,
 )
 from knows_drake.benchmark.tasks import parse_cells
+from knows_drake.policies.loading import default_actions_per_chunk
 
 CAMERAS = ("agentview", "wrist")
 
 
 def score_episodes(
-    checkpoint, cells, episodes, *, image_size=128, actions_per_chunk=4, max_steps=None
+    checkpoint, cells, episodes, *, image_size=128, actions_per_chunk=None, max_steps=None
 ):
     """HeadScores over `episodes` of each (suite, task, level) cell, and a per-episode log
     (`max_steps` cuts episodes short, e.g. for tests)."""
@@ -56,7 +57,10 @@ def score_episodes(
     for suite, task, level in cells:
         scenarios = episode_scenarios(suite, task, level, episodes=tuple(episodes))
         scene = make_scene(scenarios[0], image_size=image_size)
-        block = VlaPolicy(policy, scenarios[0].instruction, actions_per_chunk=actions_per_chunk)
+        block = VlaPolicy(
+            policy, scenarios[0].instruction,
+            actions_per_chunk=actions_per_chunk or default_actions_per_chunk("house"),
+        )  # fmt: skip
         runner = EpisodeRunner(
             "naive", MakeNaiveDiagram(scene, block, filter_config=libero_filter_config()),
             scene, str(checkpoint),
@@ -104,7 +108,13 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=2, help="episodes per cell")
     parser.add_argument("--out", type=Path, default=Path("runs/heads"))
     parser.add_argument("--write", action="store_true", help="store the unit in the checkpoint")
+    parser.add_argument(
+        "--actions-per-chunk", type=int, default=default_actions_per_chunk("house"),
+        help="actions the policy executes per chunk while it is scored",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.actions_per_chunk < 1:
+        parser.error("--actions-per-chunk must be at least 1")
     from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT
 
     checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
@@ -112,7 +122,9 @@ def main(argv=None) -> int:
         cells = parse_cells(args.cells)
     except ValueError as error:
         parser.error(str(error))
-    scores, log = score_episodes(checkpoint, cells, range(args.episodes))
+    scores, log = score_episodes(
+        checkpoint, cells, range(args.episodes), actions_per_chunk=args.actions_per_chunk
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     layer, head = scores.best("agentview")
     summary = {"best_agentview_unit": [layer, head], "episodes": log, **scores.to_json()}
@@ -122,6 +134,7 @@ def main(argv=None) -> int:
     if args.write:
         write_attention_unit(
             checkpoint, layer, head, cells=args.cells, episodes=args.episodes,
+            actions_per_chunk=args.actions_per_chunk,
             mean_mass=float(scores.mean("agentview")[layer, head]),
         )  # fmt: skip
         print(f"written into {checkpoint / 'config.json'}")

@@ -28,6 +28,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
+from knows_drake.policies.loading import VLA_DEFAULTS, default_actions_per_chunk
+
 LEVELS = ("I", "II", "III")
 SUITES = ("spatial", "object", "goal", "long")
 # tracked_oracle and knows render the cameras; knows needs a VLA policy (house or a checkpoint).
@@ -39,8 +41,6 @@ ATTENTION_METHODS = ("knows", "knows_static")
 # House-VLA and pi0.5 checkpoints, hub ids and ws:// policy servers are accepted too
 # (knows_drake.policies.loading).
 POLICIES = ("house", "expert", "idle")
-# Per VLA backend: (actions executed per chunk, rendered image size) unless given.
-VLA_DEFAULTS = {"house": (4, 128), "pi05": (5, 224), "remote": (5, 224)}
 
 
 @dataclass(frozen=True)
@@ -165,7 +165,7 @@ def parse_args(argv=None) -> RunOptions:
         attention_unit = (layer, head)
     if reads_attention and kind == "pi05" and attention_unit is None:
         fail("method knows with pi0.5 needs --attention-unit LAYER,HEAD")
-    default_actions, default_size = VLA_DEFAULTS.get(kind, (4, 128))
+    default_actions, default_size = VLA_DEFAULTS.get(kind, VLA_DEFAULTS["house"])
     actions_per_chunk = args.actions_per_chunk or default_actions
     if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
         fail("--actions-per-chunk must be at least 1")
@@ -266,13 +266,6 @@ def make_policy_system(
     return ScriptedExpertPolicy(
         ScriptedExpert(plan, fixed_targets=fixed_targets_from_scene(plan, scene))
     )
-
-
-def default_actions_per_chunk(policy: str) -> int:
-    """Actions a VLA backend executes from each chunk unless told otherwise (VLA_DEFAULTS)."""
-    from knows_drake.policies.loading import vla_kind
-
-    return VLA_DEFAULTS.get(vla_kind(policy), (4, 128))[0]
 
 
 def episode_runner(method: str, scenario, options: RunOptions):

@@ -22,7 +22,7 @@ def test_defaults_are_sensible():
     options = parse_args(["--level", "II"])
     assert (options.suite, options.task, options.level) == ("spatial", 0, "II")
     assert options.methods == ("no_cbf", "naive") and options.policy == "house"
-    assert options.actions_per_chunk == 4  # the house VLA's default (VLA_DEFAULTS)
+    assert options.actions_per_chunk == 8  # the house VLA's default: its whole chunk
     assert options.episodes == (0, 1, 2, 3, 4)
     assert str(options.results_path) == "results/spatial_0_II.jsonl"
     assert parse_args(["--episodes", "10-12"]).episodes == (10, 11, 12)
@@ -77,4 +77,4 @@ def test_the_default_policy_is_the_shipped_house_vla(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     line = results.read_text().splitlines()[0]
     assert '"policy": "house"' in line and '"error": ""' in line
-    assert '"actions_per_chunk": 4' in line  # recorded: re-planning changes what a VLA does
+    assert '"actions_per_chunk": 8' in line  # recorded: re-planning changes what a VLA does

@@ -204,6 +204,7 @@ def record_demonstrations(
     *,
     tasks=None,
     episodes: int = 20,
+    first_episode: int = 0,
     image_size: int = 128,
     max_steps: int | None = None,
     keep_failures: bool = False,
@@ -236,6 +237,8 @@ def record_demonstrations(
         raise ValueError(f"layouts must be one of {LAYOUTS}, got {layouts!r}")
     if not 0.0 <= action_noise <= 1.0:
         raise ValueError(f"action_noise must be in [0, 1] (normalised units), got {action_noise}")
+    if first_episode < 0:
+        raise ValueError(f"first_episode must be >= 0, got {first_episode}")
     tasks = demo_tasks() if tasks is None else list(tasks)
     root = Path(root)
     shards_root = root.with_name(root.name + ".shards")
@@ -256,7 +259,9 @@ def record_demonstrations(
         stats.per_task[name] = [0, episodes]
         for first in range(0, episodes, episodes_per_shard):
             shard = shards_root / f"{len(jobs):04d}"
-            episode_range = range(first, min(episodes, first + episodes_per_shard))
+            episode_range = range(
+                first_episode + first, first_episode + min(episodes, first + episodes_per_shard)
+            )
             jobs.append(
                 _ShardJob(
                     shard, repo_id, libero_suite, name, instruction, tuple(episode_range),
@@ -402,6 +407,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, required=True, help="a new folder for the dataset")
     parser.add_argument("--episodes", type=int, default=20, help="per task")
+    parser.add_argument(
+        "--first-episode", type=int, default=0,
+        help="index of the first episode (its layout: init state or sampler seed), e.g. to add "
+        "layouts to an earlier recording",
+    )  # fmt: skip
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--task", action="append", help="LIBERO task name(s); default: all")
     parser.add_argument(
@@ -430,6 +440,7 @@ def main(argv=None) -> int:
         args.out,
         tasks=tasks,
         episodes=args.episodes,
+        first_episode=args.first_episode,
         image_size=args.image_size,
         layouts=args.layouts,
         action_noise=args.action_noise,

@@ -16,6 +16,10 @@ import re
 from pathlib import Path
 
 VLA_KINDS = ("house", "pi05", "remote")
+# Per VLA backend: (actions executed per chunk, rendered image size) unless given. openpi runs
+# pi0.5 with 5 of 10; the house VLA executes its whole chunk of 8, which succeeded at least as
+# often as 2, 4 or 6 on every task measured (benchmarks/RESULTS.md, "actions per chunk").
+VLA_DEFAULTS = {"house": (8, 128), "pi05": (5, 224), "remote": (5, 224)}
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
@@ -88,3 +92,8 @@ def load_vla(
 
 
 __all__ = ["VLA_KINDS", "load_vla", "vla_kind"]
+
+
+def default_actions_per_chunk(name: str) -> int:
+    """Actions the VLA backend of `name` executes from each chunk unless told otherwise."""
+    return VLA_DEFAULTS.get(vla_kind(name), VLA_DEFAULTS["house"])[0]
