@@ -293,6 +293,10 @@ def train(
     bar.close()
     flush()
     save()
+    provenance = {}
+    if config.init_from:  # a fine-tune: keep the chain back to the first dataset
+        parent = json.loads((Path(config.init_from) / "config.json").read_text())
+        provenance = {"init_from": config.init_from, "parent": parent.get("metadata", {})}
     export = save_checkpoint(
         model.eval().cpu(),
         out / "policy",
@@ -300,9 +304,9 @@ def train(
         dataset_episodes=dataset.num_episodes,
         dataset_frames=dataset.num_frames,
         command=command,
-        init_from=config.init_from,
         steps=step,
         planned_steps=config.steps,
+        **provenance,
     )
     _write_loss_curve(out, losses)
     return {

@@ -152,6 +152,7 @@ def test_a_run_can_fine_tune_a_trained_checkpoint(tiny_dataset, tmp_path):
     summary = train(tuned, progress=False)
     _, metadata = load_checkpoint(tmp_path / "b" / "policy")
     assert metadata["init_from"] == str(tmp_path / "a" / "policy")
+    assert metadata["parent"]["dataset_fingerprint"] == metadata["dataset_fingerprint"]
     # It started where the first run ended, not from a fresh initialisation.
     assert summary["first_loss"] < float(
         (tmp_path / "a" / "loss.csv").read_text().splitlines()[1].split(",")[1]
