@@ -91,9 +91,9 @@ def load_vla(
     )
 
 
-__all__ = ["VLA_KINDS", "load_vla", "vla_kind"]
-
-
 def default_actions_per_chunk(name: str) -> int:
     """Actions the VLA backend of `name` executes from each chunk unless told otherwise."""
     return VLA_DEFAULTS.get(vla_kind(name), VLA_DEFAULTS["house"])[0]
+
+
+__all__ = ["VLA_DEFAULTS", "VLA_KINDS", "default_actions_per_chunk", "load_vla", "vla_kind"]
