@@ -77,9 +77,11 @@ def run_policy_episode(
 def label(record: dict) -> str:
     """The policy with the actions it executes per chunk ("house x8"); records written before
     that was recorded ran VLAs at 4, the default then."""
+    from knows_drake.policies.loading import LEGACY_ACTIONS_PER_CHUNK
+
     if record["policy"] == "expert":
         return "expert"
-    return f"{record['policy']} x{record.get('actions_per_chunk', 4)}"
+    return f"{record['policy']} x{record.get('actions_per_chunk', LEGACY_ACTIONS_PER_CHUNK)}"
 
 
 def _job(job: dict) -> dict:

@@ -51,11 +51,11 @@ def run_chunk(options, method: str, episodes: tuple[int, ...]) -> list[str]:
 def actions_per_chunk(row: dict) -> int | None:
     """The row's actions executed per VLA chunk. Rows written before the field existed ran the
     house VLA at 4, the default then (scripted and idle policies have no chunks)."""
-    from knows_drake.policies.loading import vla_kind
+    from knows_drake.policies.loading import LEGACY_ACTIONS_PER_CHUNK, vla_kind
 
     if "actions_per_chunk" in row:
         return row["actions_per_chunk"]
-    return 4 if vla_kind(row["policy"]) else None
+    return LEGACY_ACTIONS_PER_CHUNK if vla_kind(row["policy"]) else None
 
 
 def policy_label(row: dict) -> str:

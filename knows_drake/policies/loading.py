@@ -20,6 +20,8 @@ VLA_KINDS = ("house", "pi05", "remote")
 # pi0.5 with 5 of 10; the house VLA executes its whole chunk of 8, which succeeded at least as
 # often as 2, 4 or 6 on every task measured (benchmarks/RESULTS.md, "actions per chunk").
 VLA_DEFAULTS = {"house": (8, 128), "pi05": (5, 224), "remote": (5, 224)}
+# What result rows written before they recorded the setting ran VLAs at (the default then).
+LEGACY_ACTIONS_PER_CHUNK = 4
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
@@ -96,4 +98,11 @@ def default_actions_per_chunk(name: str) -> int:
     return VLA_DEFAULTS.get(vla_kind(name), VLA_DEFAULTS["house"])[0]
 
 
-__all__ = ["VLA_DEFAULTS", "VLA_KINDS", "default_actions_per_chunk", "load_vla", "vla_kind"]
+__all__ = [
+    "LEGACY_ACTIONS_PER_CHUNK",
+    "VLA_DEFAULTS",
+    "VLA_KINDS",
+    "default_actions_per_chunk",
+    "load_vla",
+    "vla_kind",
+]
