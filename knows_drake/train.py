@@ -194,7 +194,7 @@ def train(
     from tqdm import tqdm
 
     from knows_drake.policies.demos import fingerprint
-    from knows_drake.policies.house_vla import HouseVla, save_checkpoint, warm_start
+    from knows_drake.policies.house_vla import CONFIG, HouseVla, save_checkpoint, warm_start
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -295,7 +295,7 @@ def train(
     save()
     provenance = {}
     if config.init_from:  # a fine-tune: keep the chain back to the first dataset
-        parent = json.loads((Path(config.init_from) / "config.json").read_text())
+        parent = json.loads((Path(config.init_from) / CONFIG).read_text())
         provenance = {"init_from": config.init_from, "parent": parent.get("metadata", {})}
     export = save_checkpoint(
         model.eval().cpu(),
