@@ -62,6 +62,33 @@ def test_parallel_recording_writes_the_same_episodes(tmp_path):
             np.testing.assert_array_equal(serial[index][key].numpy(), parallel[index][key].numpy())
 
 
+def test_video_recording_decodes_close_to_the_png_one(tmp_path):
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    # Two shards, so that lerobot's aggregation has to join video files too.
+    kwargs = dict(
+        tasks=demo_tasks()[:1], episodes=2, image_size=32, max_steps=6, keep_failures=True,
+        episodes_per_shard=1, progress=False,
+    )  # fmt: skip
+    record_demonstrations(tmp_path / "png", **kwargs)
+    record_demonstrations(tmp_path / "video", video=True, **kwargs)
+    png, video = (
+        LeRobotDataset("knows-drake/expert-demos", root=tmp_path / name)
+        for name in ("png", "video")
+    )
+    assert video.meta.video_keys == [
+        "observation.images.image", "observation.images.wrist_image"
+    ]  # fmt: skip
+    assert video.num_frames == png.num_frames == 12
+    for index in (0, 6, 11):  # first and last frames of both episodes
+        for key in video.meta.video_keys:
+            error = (video[index][key] - png[index][key]).abs().mean()
+            assert float(error) < 0.03, (index, key)  # lossy, yet the same images
+        np.testing.assert_array_equal(video[index]["action"].numpy(), png[index]["action"].numpy())
+    assert json.loads((tmp_path / "video" / "knows_drake_demos.json").read_text())["video"]
+
+
 @pytest.mark.slow
 def test_an_interrupted_recording_resumes_from_its_finished_shards(tmp_path, monkeypatch):
     import lerobot.datasets.aggregate as aggregate

@@ -50,9 +50,9 @@ def demo_tasks() -> list[tuple[str, str, str]]:
     return list(seen.values())
 
 
-def features(image_size: int) -> dict:
+def features(image_size: int, video: bool = False) -> dict:
     image = {
-        "dtype": "image",
+        "dtype": "video" if video else "image",
         "shape": (image_size, image_size, 3),
         "names": ["height", "width", "channel"],
     }  # noqa: E501
@@ -210,6 +210,7 @@ def record_demonstrations(
     keep_failures: bool = False,
     layouts: str = "libero",
     action_noise: float = 0.0,
+    video: bool = False,
     workers: int = 1,
     episodes_per_shard: int = 5,
     repo_id: str = "knows-drake/expert-demos",
@@ -221,6 +222,8 @@ def record_demonstrations(
     rendered *and written* as its own LeRobotDataset by one process (writing costs about as much
     as rendering, so it must run in parallel too), then lerobot's `aggregate_datasets` joins the
     shards in task and episode order: the dataset does not depend on `workers` or on timing.
+    `video` stores the images as AV1 videos (lerobot's encoder) instead of PNGs, 12-13 times
+    smaller at 128 px (lossy): for a dataset that must travel, e.g. to a GPU host.
     Finished shards are kept in `<root>.shards` until the end, so a killed run that is started
     again with the same arguments records only the shards it had not finished.
     """
@@ -265,7 +268,7 @@ def record_demonstrations(
             jobs.append(
                 _ShardJob(
                     shard, repo_id, libero_suite, name, instruction, tuple(episode_range),
-                    image_size, max_steps, keep_failures, layouts, action_noise,
+                    image_size, max_steps, keep_failures, layouts, action_noise, video,
                 )
             )  # fmt: skip
     bar = tqdm(total=len(jobs), unit="shard", disable=not progress)
@@ -313,6 +316,7 @@ def record_demonstrations(
                 "image_size": image_size,
                 "layouts": layouts,
                 "action_noise": action_noise,
+                "video": video,
                 "fingerprint": fingerprint(root),
             }
         )
@@ -333,6 +337,7 @@ class _ShardJob:
     keep_failures: bool
     layouts: str = "libero"
     action_noise: float = 0.0
+    video: bool = False
 
 
 _SHARD_DONE = "knows_drake_shard.json"
@@ -351,7 +356,7 @@ def _finished_shard(job: _ShardJob) -> tuple[int, int] | None:
 
 def _job_key(job: _ShardJob) -> list:
     return [job.libero_suite, job.name, list(job.episodes), job.image_size, job.max_steps,
-            job.keep_failures, job.layouts, job.action_noise]  # fmt: skip
+            job.keep_failures, job.layouts, job.action_noise, job.video]  # fmt: skip
 
 
 def record_shard(job: _ShardJob) -> tuple[int, int]:
@@ -373,8 +378,8 @@ def record_shard(job: _ShardJob) -> tuple[int, int]:
             continue
         if dataset is None:
             dataset = LeRobotDataset.create(
-                job.repo_id, fps=FPS, features=features(job.image_size), root=job.shard,
-                use_videos=False, robot_type="panda", image_writer_threads=4,
+                job.repo_id, fps=FPS, features=features(job.image_size, job.video),
+                root=job.shard, use_videos=job.video, robot_type="panda", image_writer_threads=4,
             )  # fmt: skip
         for frame in frames:
             dataset.add_frame(frame)
@@ -427,6 +432,11 @@ def main(argv=None) -> int:
         default=0.0,
         help="std of Gaussian noise added to the executed arm actions (labels stay clean)",
     )
+    parser.add_argument(
+        "--video",
+        action="store_true",
+        help="store the images as AV1 videos (12-13x smaller, lossy) instead of PNGs",
+    )
     parser.add_argument("--workers", type=int, default=1, help="spawned rendering processes")
     args = parser.parse_args(argv)
     tasks = demo_tasks()
@@ -444,6 +454,7 @@ def main(argv=None) -> int:
         image_size=args.image_size,
         layouts=args.layouts,
         action_noise=args.action_noise,
+        video=args.video,
         workers=args.workers,
     )
     print(

@@ -2,7 +2,9 @@
 # Long runs on the GPU host, in stages that each fit one device run (at most 10 minutes); run
 # from the repository root after the hostpack and lerobot parts (README.md beside this file):
 #   bash scripts/gpu_host/stages.sh record EPISODES SECONDS [demos args]   # -> /tmp/demos
+#   bash scripts/gpu_host/stages.sh demos     # a recording carried here (.demos/demos.tar) -> /tmp/demos
 #   bash scripts/gpu_host/stages.sh train STEPS SECONDS [train args]       # -> /tmp/run/policy
+#     (needs only the lerobot stack when the demos were carried: no hostpack, README.md)
 #     (RUN=/tmp/runB: another run folder, so that two trainings can share the GPU; each comes
 #     back as $OUT/<run folder name>/)
 #   bash scripts/gpu_host/stages.sh success CHECKPOINTS SECONDS TASKS FIRST_EPISODE
@@ -14,7 +16,9 @@
 # keeps finished shards, training resumes from last.pt, result files are appended to).
 # Results are copied under $OUT as they finish.
 set -uo pipefail
-if [ "${1:-}" = pi05-latency ]; then  # the lerobot stack alone, no hostpack (README.md)
+if [ "${1:-}" = pi05-latency ] || [ "${1:-}" = demos ] ||
+  { [ "${1:-}" = train ] && [ ! -d /tmp/hostpack ]; }; then
+  # the lerobot stack alone, no hostpack (README.md): pi0.5, or training on carried demos
   mkdir -p /tmp/extra
   [ -d /tmp/extra/numpy ] || tar xzf .device/numpy.tgz -C /tmp/extra
   [ -d /tmp/extra/gymnasium ] || tar xzf .device/gym.tgz -C /tmp/extra
@@ -30,6 +34,9 @@ case $stage in
     timeout "$seconds" python3 -m knows_drake.policies.demos --out /tmp/demos \
       --episodes "$episodes" --image-size 128 --workers 16 "$@" 2>&1 | quiet | tail -15
     cp /tmp/demos/knows_drake_demos.json "$OUT/" 2>/dev/null; du -sh /tmp/demos* ;;
+  demos)  # after `TRANSFER=.transfer-demos bash scripts/gpu_host/chunks.sh join`
+    mkdir -p /tmp/demos && tar xf .demos/demos.tar -C /tmp/demos --strip-components 1 &&
+      rm .demos/demos.tar && du -sh /tmp/demos && cat /tmp/demos/knows_drake_demos.json ;;
   train)
     steps=$1; seconds=$2; shift 2
     run=${RUN:-/tmp/run}; back=$OUT/$(basename "$run")
