@@ -81,7 +81,7 @@ def test_video_recording_decodes_close_to_the_png_one(tmp_path):
         "observation.images.image", "observation.images.wrist_image"
     ]  # fmt: skip
     assert video.num_frames == png.num_frames == 12
-    for index in (0, 6, 11):  # first and last frames of both episodes
+    for index in (0, 6, 11):  # both episodes' first frames, the second's last
         for key in video.meta.video_keys:
             error = (video[index][key] - png[index][key]).abs().mean()
             assert float(error) < 0.03, (index, key)  # lossy, yet the same images

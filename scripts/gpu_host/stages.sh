@@ -2,7 +2,7 @@
 # Long runs on the GPU host, in stages that each fit one device run (at most 10 minutes); run
 # from the repository root after the hostpack and lerobot parts (README.md beside this file):
 #   bash scripts/gpu_host/stages.sh record EPISODES SECONDS [demos args]   # -> /tmp/demos
-#   bash scripts/gpu_host/stages.sh demos     # a recording carried here (.demos/demos.tar) -> /tmp/demos
+#   bash scripts/gpu_host/stages.sh demos    # a carried recording, .demos/demos.tar -> /tmp/demos
 #   bash scripts/gpu_host/stages.sh train STEPS SECONDS [train args]       # -> /tmp/run/policy
 #     (needs only the lerobot stack when the demos were carried: no hostpack, README.md)
 #     (RUN=/tmp/runB: another run folder, so that two trainings can share the GPU; each comes
