@@ -16,8 +16,9 @@
 # keeps finished shards, training resumes from last.pt, result files are appended to).
 # Results are copied under $OUT as they finish.
 set -uo pipefail
-if [ "${1:-}" = pi05-latency ] || [ "${1:-}" = demos ] ||
-  { [ "${1:-}" = train ] && [ ! -d /tmp/hostpack ]; }; then
+if [ "${1:-}" = demos ]; then
+  :  # only unpacks a tarball: no Python stack needed
+elif [ "${1:-}" = pi05-latency ] || { [ "${1:-}" = train ] && [ ! -d /tmp/hostpack ]; }; then
   # the lerobot stack alone, no hostpack (README.md): pi0.5, or training on carried demos
   mkdir -p /tmp/extra
   [ -d /tmp/extra/numpy ] || tar xzf .device/numpy.tgz -C /tmp/extra
