@@ -183,6 +183,39 @@ def _loss(model, batch):
     return error.sum() / (valid.sum() * target.shape[-1]).clamp(min=1.0)
 
 
+def chunk_errors(model, frames: PreloadedFrames, batch_size: int = 256) -> dict:
+    """How far `model`'s action chunks are from the labels of every frame in `frames` (no image
+    shift, eval mode): "per_offset" (H, 7) mean absolute error at each chunk step and action
+    dimension, "label_size" (7,) the labels' mean magnitude, and "l1" the training loss's
+    average over all of them (padding after an episode's end left out, as in training)."""
+    import torch
+
+    model.eval()
+    error = torch.zeros(model.config.chunk, 7, dtype=torch.float64)
+    count = torch.zeros(model.config.chunk, 1, dtype=torch.float64)
+    generator = torch.Generator(device=frames.device).manual_seed(0)  # unused at shift 0
+    with torch.no_grad():
+        for start in range(0, len(frames), batch_size):
+            indices = torch.arange(
+                start, min(start + batch_size, len(frames)), device=frames.device
+            )
+            batch = frames.batch(indices, generator, shift=0)
+            predicted = model(
+                batch["observation.images.image"],
+                batch["observation.images.wrist_image"],
+                batch["words"],
+                batch["observation.state"],
+            )
+            valid = (~batch["action_is_pad"]).double()[..., None]
+            error += (torch.abs(predicted.double() - batch["action"].double()) * valid).sum(0).cpu()
+            count += valid.sum(0).cpu()
+    return {
+        "per_offset": (error / count.clamp(min=1.0)).numpy(),
+        "label_size": frames.actions.abs().double().mean(0).cpu().numpy(),
+        "l1": float(error.sum() / (count.sum() * 7).clamp(min=1.0)),
+    }
+
+
 def train(
     config: TrainConfig, *, command: str = "", progress: bool = True, stop_at: int | None = None
 ) -> dict:

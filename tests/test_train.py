@@ -159,3 +159,25 @@ def test_a_run_can_fine_tune_a_trained_checkpoint(tiny_dataset, tmp_path):
     )
     with pytest.raises(ValueError, match="architecture differs"):
         train(dataclasses.replace(tuned, out=tmp_path / "c", width=64), progress=False)
+
+
+def test_chunk_errors_break_the_training_loss_down(tiny_dataset, tmp_path):
+    import torch
+
+    from knows_drake.train import PreloadedFrames, _loss, chunk_errors
+
+    train(tiny(tiny_dataset, tmp_path / "run", 3), progress=False)
+    model, _ = load_checkpoint(tmp_path / "run" / "policy")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    frames = PreloadedFrames(
+        LeRobotDataset("knows-drake/expert-demos", root=tiny_dataset), model, 4, "cpu"
+    )
+    errors = chunk_errors(model.eval(), frames, batch_size=5)  # batches that split episodes
+    whole = frames.batch(torch.arange(len(frames)), torch.Generator().manual_seed(0), shift=0)
+    with torch.no_grad():
+        assert errors["l1"] == pytest.approx(_loss(model, whole).item(), rel=1e-5)
+    assert errors["per_offset"].shape == (4, 7) and np.all(errors["per_offset"] >= 0)
+    np.testing.assert_allclose(
+        errors["label_size"], frames.actions.abs().mean(0).numpy(), rtol=1e-6
+    )
