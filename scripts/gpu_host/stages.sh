@@ -6,7 +6,8 @@
 #   bash scripts/gpu_host/stages.sh train STEPS SECONDS [train args]       # -> /tmp/run/policy
 #     (needs only the lerobot stack when the demos were carried: no hostpack, README.md)
 #     (RUN=/tmp/runB: another run folder, so that two trainings can share the GPU; each comes
-#     back as $OUT/<run folder name>/)
+#     back as $OUT/<run folder name>/; DATA=/tmp/demos05: another carried recording, unpacked
+#     with TAR=.demos/demos05.tar DEST=/tmp/demos05 bash scripts/gpu_host/stages.sh demos)
 #   bash scripts/gpu_host/stages.sh success CHECKPOINTS SECONDS TASKS FIRST_EPISODE
 #   bash scripts/gpu_host/stages.sh sweep CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE \
 #     [sweep args, e.g. --actions-per-chunk 8]
@@ -36,12 +37,13 @@ case $stage in
       --episodes "$episodes" --image-size 128 --workers 16 "$@" 2>&1 | quiet | tail -15
     cp /tmp/demos/knows_drake_demos.json "$OUT/" 2>/dev/null; du -sh /tmp/demos* ;;
   demos)  # after `TRANSFER=.transfer-demos bash scripts/gpu_host/chunks.sh join`
-    mkdir -p /tmp/demos && tar xf .demos/demos.tar -C /tmp/demos --strip-components 1 &&
-      rm .demos/demos.tar && du -sh /tmp/demos && cat /tmp/demos/knows_drake_demos.json ;;
+    tarball=${TAR:-.demos/demos.tar}; dest=${DEST:-/tmp/demos}  # a second: TAR=.. DEST=..
+    mkdir -p "$dest" && tar xf "$tarball" -C "$dest" --strip-components 1 &&
+      rm "$tarball" && du -sh "$dest" && cat "$dest/knows_drake_demos.json" ;;
   train)
     steps=$1; seconds=$2; shift 2
     run=${RUN:-/tmp/run}; back=$OUT/$(basename "$run")
-    python3 -m knows_drake.train --data /tmp/demos --out "$run" --device cuda --steps "$steps" \
+    python3 -m knows_drake.train --data "${DATA:-/tmp/demos}" --out "$run" --device cuda --steps "$steps" \
       --time-limit "$seconds" --workers "${WORKERS:-12}" "$@" 2>&1 | quiet | tail -25
     mkdir -p "$back/policy" && cp "$run"/policy/* "$back/policy/" && cp "$run"/loss.* "$back/" ;;
   success)  # CHECKPOINTS (comma-separated, or expert) SECONDS TASKS FIRST_EPISODE
