@@ -107,6 +107,11 @@ def main(argv=None) -> int:
         "--actions-per-chunk", type=int, default=None,
         help="VLA policies: actions executed per chunk (default: the backend's, as in run)",
     )  # fmt: skip
+    parser.add_argument(
+        "--initial-normal", choices=("separating", "centre"), default="separating",
+        help="filtered methods: where a new obstacle's normal starts (run's option of that "
+        "name; results files do not record it, so keep one file per setting)",
+    )  # fmt: skip
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -129,6 +134,7 @@ def main(argv=None) -> int:
             options = RunOptions(
                 suite=suite, task=task, level=level, policy=args.policy,
                 image_size=args.image_size, actions_per_chunk=executed,
+                initial_normal=args.initial_normal,
             )  # fmt: skip
             for method in args.methods.split(","):
                 todo = [

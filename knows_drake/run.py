@@ -59,6 +59,9 @@ class RunOptions:
     safelibero_root: Path | None = None
     solver: str = "osqp"
     image_size: int = 128
+    # Where a new obstacle's virtual normal starts (CbfQpConfig.initial_normal); "centre"
+    # reproduces the results recorded before 2026-12-19.
+    initial_normal: str = "separating"
 
     @property
     def results_path(self) -> Path:
@@ -128,6 +131,11 @@ def parse_args(argv=None) -> RunOptions:
     parser.add_argument(
         "--image-size", type=int, help="rendered camera size (default: 128 house, 224 pi0.5)"
     )
+    parser.add_argument(
+        "--initial-normal", choices=("separating", "centre"), default="separating",
+        help="where each new obstacle's virtual normal starts: the best separating hyperplane's "
+        "or along c_R - c_O (the results recorded before 2026-12-19)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
 
     def fail(message):
@@ -200,6 +208,7 @@ def parse_args(argv=None) -> RunOptions:
         safelibero_root=args.safelibero_root,
         solver=args.solver,
         image_size=args.image_size or default_size,
+        initial_normal=args.initial_normal,
     )
 
 
@@ -287,6 +296,7 @@ def episode_runner(method: str, scenario, options: RunOptions):
         options.attention_unit,
         options.solver,
         options.image_size,
+        options.initial_normal,
         scenario.scene_key,
     )
     actions_per_chunk = options.actions_per_chunk or default_actions_per_chunk(options.policy)
@@ -307,7 +317,8 @@ def episode_runner(method: str, scenario, options: RunOptions):
         kwargs = {}
         if method != "no_cbf":
             filter_config = libero_filter_config(
-                use_obstacle_velocity=not method.endswith("_static")
+                use_obstacle_velocity=not method.endswith("_static"),
+                initial_normal=options.initial_normal,
             )
             kwargs = dict(filter_config=filter_config, solver=options.solver)
         if method in ATTENTION_METHODS:

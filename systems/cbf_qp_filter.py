@@ -30,7 +30,7 @@ class CbfQpFilter(LeafSystem):
 
     State: the virtual hyperplane normal of each obstacle, by name, updated once per control
     period, in a discrete state vector of `max_remembered_obstacles` slots [name id, n_x, n_y,
-    n_z] (obstacles beyond that start each step from c_R - c_O).
+    n_z] (obstacles beyond that start each step afresh, as `CbfQpConfig.initial_normal` says).
 
     Timing: safe_action is a direct-feedthrough function of the inputs and of the normals in the
     Context, so a consumer that samples it at t_k gets the action for the observation at t_k: the

@@ -14,6 +14,7 @@ from knows_drake.cbf import (
     evaluate_barrier,
     initial_normal,
     make_solver,
+    max_barrier,
 )
 from knows_drake.geometry import Ellipsoid
 
@@ -37,12 +38,15 @@ def random_action(rng):
 
 
 def rows_for(qp, action_physical, p_WE, R_WE, obstacles):
-    """Independently recomputed linearised rows (first step: normals along c_R - c_O)."""
+    """Independently recomputed linearised rows (first step: the configured initial normals)."""
     cfg = qp.config
     robot = qp.end_effector_ellipsoid(p_WE, R_WE)
     rows = []
     for o in obstacles:
-        n = initial_normal(robot, o.ellipsoid)
+        if cfg.initial_normal == "centre":
+            n = initial_normal(robot, o.ellipsoid)
+        else:
+            n = max_barrier(robot, o.ellipsoid)[1]
         g = evaluate_barrier(robot, o.ellipsoid, n, lever_arm=robot.center - p_WE)
         a = np.concatenate([g.grad_robot_center, g.grad_robot_rotation])
         lower = -cfg.gamma * g.h + (n @ o.velocity) * cfg.time_step
@@ -262,7 +266,8 @@ def test_changing_obstacle_count_reuses_programs():
 
 
 def test_normals_persist_and_turn_towards_the_separating_direction():
-    qp = CbfQp(CONFIG)
+    # Started along c_R - c_O (as after an obstacle's jump), the normal has to turn.
+    qp = CbfQp(dataclasses.replace(CONFIG, initial_normal="centre"))
     # An elongated obstacle: the initial normal along c_R - c_O is far from the best one.
     obstacle = Obstacle("bar", Ellipsoid(np.zeros(3), np.eye(3), [0.3, 0.03, 0.03]))
     p_WE = np.array([0.25, 0.15, 0.0])
@@ -273,6 +278,32 @@ def test_normals_persist_and_turn_towards_the_separating_direction():
         h.append(result.status.barrier_values[0])
     assert h[-1] > h[0] + 0.02
     assert np.all(np.diff(h) >= -1e-9)
+
+
+def test_a_new_obstacle_starts_at_the_best_separating_normal():
+    # Separated ellipsoids that the centre direction makes look intersecting: a tall bar beside
+    # and below the gripper's long axis, as SafeLIBERO's wine bottle stands beside the Panda hand.
+    robot_axes = [0.135, 0.037, 0.092]
+    bar = Obstacle("bar", Ellipsoid([0.18, 0.0, -0.15], np.eye(3), [0.038, 0.038, 0.191]))
+    config = dataclasses.replace(CONFIG, ee_semi_axes=robot_axes)
+    robot = CbfQp(config).end_effector_ellipsoid(np.zeros(3), np.eye(3))
+    h_best, _ = max_barrier(robot, bar.ellipsoid)
+    h_centre = evaluate_barrier(robot, bar.ellipsoid, initial_normal(robot, bar.ellipsoid)).h
+    assert h_best > 0.01 and h_centre < -0.005
+    still = [0, 0, 0, 0, 0, 0, -1]
+    best = CbfQp(config).filter(still, np.zeros(3), np.eye(3), [bar])
+    assert best.status.barrier_values[0] == pytest.approx(h_best, abs=1e-6)
+    np.testing.assert_array_equal(best.action, still)
+    # Started along c_R - c_O, the status reports a violation of separated ellipsoids.
+    centre = CbfQp(dataclasses.replace(config, initial_normal="centre")).filter(
+        still, np.zeros(3), np.eye(3), [bar]
+    )
+    assert centre.status.barrier_values[0] == pytest.approx(h_centre, abs=1e-9)
+    # Intersecting ellipsoids keep the centre direction (no separating plane exists).
+    overlapping = Obstacle("overlap", Ellipsoid.sphere([0.0, 0.1, 0.0], 0.05))
+    result = CbfQp(config).filter(still, np.zeros(3), np.eye(3), [overlapping])
+    robot_overlap = evaluate_barrier(robot, overlapping.ellipsoid, np.array([0.0, -1.0, 0.0]))
+    assert result.status.barrier_values[0] == pytest.approx(robot_overlap.h, abs=1e-6)
 
 
 def test_approaching_obstacle_velocity_makes_the_filter_retreat():
@@ -313,6 +344,8 @@ def test_config_validation_and_yaml_round_trip(tmp_path):
         CbfQpConfig(gamma=0.0)
     with pytest.raises(ValueError, match="ee_semi_axes"):
         CbfQpConfig(ee_semi_axes=[0.1, 0.1])
+    with pytest.raises(ValueError, match="initial_normal"):
+        CbfQpConfig(initial_normal="center")
     path = tmp_path / "filter.yaml"
     path.write_text("gamma: 0.5\nsolver: clarabel\nsolver_options: {max_iter: 50}\n")
     loaded = yaml_load_typed(schema=CbfQpConfig, filename=str(path))

@@ -7,7 +7,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 
-from knows_drake.cbf import CbfQp, Obstacle, available_solver_names
+from knows_drake.cbf import CbfQp, CbfQpConfig, Obstacle, available_solver_names
 from knows_drake.diagrams.filter_demo import FilterDemoScenario, MakeFilterDemoDiagram, run
 from knows_drake.geometry import Ellipsoid
 from knows_drake.kinematic import rollout_goal_reaching
@@ -70,7 +70,8 @@ def test_status_port_reports_barriers_and_emergency_stops():
 
 
 def test_normals_live_in_the_context_and_persist_between_updates():
-    cbf_filter = CbfQpFilter()
+    # Started along c_R - c_O, so that the stored normal has somewhere to turn.
+    cbf_filter = CbfQpFilter(CbfQpConfig(initial_normal="centre"))
     context = cbf_filter.CreateDefaultContext()
     bar = Obstacle("bar", Ellipsoid(np.zeros(3), np.eye(3), [0.3, 0.03, 0.03]))
     cbf_filter.GetInputPort("nominal_action").FixValue(context, [0, 0, 0, 0, 0, 0, -1])

@@ -27,6 +27,8 @@ def test_defaults_are_sensible():
     assert str(options.results_path) == "results/spatial_0_II.jsonl"
     assert parse_args(["--episodes", "10-12"]).episodes == (10, 11, 12)
     assert parse_args(["--episodes", "3,7"]).episodes == (3, 7)
+    assert options.initial_normal == "separating"
+    assert parse_args(["--initial-normal", "centre"]).initial_normal == "centre"
 
 
 @pytest.mark.parametrize(
@@ -42,6 +44,7 @@ def test_defaults_are_sensible():
         (["--episodes", "a-b"], "give a count (5), a range (10-19) or a list"),
         (["--safelibero-root", "/nonexistent"], "is not a directory"),
         (["--solver", "quadprog"], "unknown solver 'quadprog'"),
+        (["--initial-normal", "center"], "invalid choice: 'center'"),
     ],
 )
 def test_bad_arguments_get_one_line_errors(args, message):

@@ -123,7 +123,8 @@ def evaluate_barriers(
 
 
 def initial_normal(robot: Ellipsoid, obstacle: Ellipsoid) -> np.ndarray:
-    """The normal a new obstacle's barrier starts from: along c_R - c_O (+z if they coincide)."""
+    """Along c_R - c_O (+z if the centres coincide): CbfQpConfig(initial_normal="centre")'s start,
+    and the fallback where no separating hyperplane exists."""
     d = robot.center - obstacle.center
     norm = np.linalg.norm(d)
     if norm < 1e-9:
@@ -138,7 +139,7 @@ def max_barrier(robot: Ellipsoid, obstacle: Ellipsoid) -> tuple[float, np.ndarra
     |L_O^T n| <= s_O, |n| <= 1 (h is concave and homogeneous, so the unit ball gives the same sign
     and, when positive, the same maximiser as the unit sphere). When the ellipsoids intersect the
     ball's maximum is 0 at n = 0; the returned value is then h at the initial normal, which is
-    negative but not the sphere's maximum. Used as a reference in tests.
+    negative but not the sphere's maximum. CbfQp starts each new obstacle's normal here.
     """
     from pydrake.solvers import ClarabelSolver, MathematicalProgram
 

@@ -11,8 +11,9 @@ over the end-effector translation dc, rotation dtheta (world frame, about the en
 origin) and one virtual-normal increment dn_j per obstacle. The rows are the first-order form of
 the discrete-time condition h_{k+1} - h_k >= -gamma h_k for the separating-hyperplane barrier
 h_j = h(n_j) between the end-effector ellipsoid and obstacle j; the last term accounts for the
-obstacle's own motion v_j over one step. The normals persist between steps (renormalised after
-each solve), so the hyperplane turns as the arm slides around an obstacle; the small reward
+obstacle's own motion v_j over one step. Each normal starts, when its obstacle is first seen, at
+the best separating hyperplane's and persists between steps (renormalised after each solve), so
+the hyperplane turns as the arm slides around an obstacle; the small reward
 kappa for raising h keeps each normal near the best separating direction.
 
 One MathematicalProgram is built per obstacle count, the first time that count is seen; after that
@@ -34,6 +35,7 @@ from pydrake.solvers import MathematicalProgram, SolverInterface, SolverOptions
 
 from knows_drake.cbf import _kernels
 from knows_drake.cbf.actions import ACTION_SIZE, OscActionScaling, emergency_stop_action
+from knows_drake.cbf.barrier import initial_normal, max_barrier
 from knows_drake.cbf.solvers import make_solver
 from knows_drake.geometry import Ellipsoid
 
@@ -91,6 +93,13 @@ class CbfQpConfig:
     skip_solve_when_nominal_safe: bool = True
     # Obstacles smaller than this in any semi-axis are treated as corrupt input [m].
     min_semi_axis: float = 1e-4
+    # Where an obstacle's virtual normal starts when the filter first sees it: "separating", the
+    # normal of the best separating hyperplane (max of h over unit normals, a small SOCP, about
+    # 0.1 ms once per obstacle), or "centre", along c_R - c_O. The centre direction can make
+    # separated ellipsoids look intersecting: on SafeLIBERO object/1 and object/3 level I
+    # (episodes 30..39) it started h below zero in 19 of 20 episodes where the best normal gives
+    # h > 0 in 19, and the filter pushed the arm away for its first steps (benchmarks/RESULTS.md).
+    initial_normal: str = "separating"
 
     def __post_init__(self):
         checks = {
@@ -106,6 +115,8 @@ class CbfQpConfig:
             "max_translation and max_rotation must be positive": self.max_translation > 0
             and self.max_rotation > 0,
             "time_step must be positive": self.time_step > 0,
+            "initial_normal must be 'separating' or 'centre'": self.initial_normal
+            in ("separating", "centre"),
         }
         for message, ok in checks.items():
             if not ok:
@@ -228,6 +239,16 @@ class _Program:
         self.linear_cost = np.zeros(self.num_vars)
 
 
+def _separating_normal(robot: Ellipsoid, obstacle: Obstacle) -> np.ndarray:
+    """The unit normal of the best separating hyperplane (for intersecting ellipsoids, the
+    direction c_R - c_O); c_R - c_O, logged, if the small SOCP fails."""
+    try:
+        return max_barrier(robot, obstacle.ellipsoid)[1]
+    except RuntimeError as error:
+        logger.warning("obstacle %r: %s; its normal starts along c_R - c_O", obstacle.name, error)
+        return initial_normal(robot, obstacle.ellipsoid)
+
+
 class CbfQp:
     """The CBF-QP filter. Stateless between calls except for its reusable programs: the virtual
     normals are passed in and returned, so that a Drake system can keep them in its Context."""
@@ -298,7 +319,7 @@ class CbfQp:
             p_WE, R_WE: the end-effector frame's position and orientation in W.
             obstacles: the obstacles to avoid (possibly none).
             normals: virtual normals from the previous step, by obstacle name; obstacles without
-                one start along c_R - c_O.
+                one start as `config.initial_normal` says.
             ee_shape: this step's end-effector ellipsoid [a_x, a_y, a_z, p_EC] in E, if not the
                 configured one (knows_drake.perception.end_effector_shape).
         """
@@ -380,9 +401,17 @@ class CbfQp:
         Q_R = (R_WE * ee_semi_axes**2) @ R_WE.T
         m = len(names)
 
-        # Rows for every obstacle, from the remembered normals (a missing one starts along
-        # c_R - c_O); `evaluate_barriers` is the numpy reference of this compiled kernel.
+        # Rows for every obstacle, from the remembered normals (a missing one starts as
+        # cfg.initial_normal says; the kernel's own fallback is c_R - c_O);
+        # `evaluate_barriers` is the numpy reference of this compiled kernel.
         remembered = np.array([normals.get(name, _NO_NORMAL) for name in names]).reshape(m, 3)
+        if cfg.initial_normal == "separating":
+            robot = None
+            for j, obstacle in enumerate(obstacles):
+                if not np.linalg.norm(remembered[j]) > 1e-9:  # also NaN: first sight
+                    if robot is None:
+                        robot = Ellipsoid(center=c_R, rotation=R_WE, semi_axes=ee_semi_axes)
+                    remembered[j] = _separating_normal(robot, obstacle)
         n, grad_normal = np.empty((m, 3)), np.empty((m, 3))
         h, lower, row_action = np.empty(m), np.empty(m), np.empty((m, _ACTION_DOFS))
         finite = _kernels.cbf_rows(
