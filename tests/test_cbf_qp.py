@@ -299,6 +299,12 @@ def test_a_new_obstacle_starts_at_the_best_separating_normal():
         still, np.zeros(3), np.eye(3), [bar]
     )
     assert centre.status.barrier_values[0] == pytest.approx(h_centre, abs=1e-9)
+    # A pose that passes the filter's rotation check (1e-4) but not Ellipsoid's (1e-6) still works.
+    R_WE = np.eye(3)
+    R_WE[0, 1] = 5e-5
+    nearly = CbfQp(config).filter(still, np.zeros(3), R_WE, [bar])
+    assert not nearly.status.emergency_stop
+    assert nearly.status.barrier_values[0] == pytest.approx(h_best, abs=1e-4)
     # Intersecting ellipsoids keep the centre direction (no separating plane exists).
     overlapping = Obstacle("overlap", Ellipsoid.sphere([0.0, 0.1, 0.0], 0.05))
     result = CbfQp(config).filter(still, np.zeros(3), np.eye(3), [overlapping])

@@ -409,8 +409,8 @@ class CbfQp:
             robot = None
             for j, obstacle in enumerate(obstacles):
                 if not np.linalg.norm(remembered[j]) > 1e-9:  # also NaN: first sight
-                    if robot is None:
-                        robot = Ellipsoid(center=c_R, rotation=R_WE, semi_axes=ee_semi_axes)
+                    if robot is None:  # from Q_R: R_WE passed the looser rotation check only
+                        robot = Ellipsoid.from_shape_matrix(c_R, Q_R)
                     remembered[j] = _separating_normal(robot, obstacle)
         n, grad_normal = np.empty((m, 3)), np.empty((m, 3))
         h, lower, row_action = np.empty(m), np.empty(m), np.empty((m, _ACTION_DOFS))
