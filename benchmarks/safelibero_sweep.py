@@ -58,10 +58,20 @@ def actions_per_chunk(row: dict) -> int | None:
     return LEGACY_ACTIONS_PER_CHUNK if vla_kind(row["policy"]) else None
 
 
+def initial_normal(row: dict) -> str | None:
+    """Where the row's filter started each new obstacle's normal. Rows written before the field
+    existed started along c_R - c_O ("centre"); unfiltered rows have none."""
+    if "initial_normal" in row:
+        return row["initial_normal"]
+    return None if row["method"] == "no_cbf" else "centre"
+
+
 def policy_label(row: dict) -> str:
     """The policy with its actions per chunk, e.g. "house x8"."""
     n = actions_per_chunk(row)
-    return row["policy"] if n is None else f"{row['policy']} x{n}"
+    label = row["policy"] if n is None else f"{row['policy']} x{n}"
+    # The filter's start is named only where it is not today's default.
+    return f"{label}, centre normals" if initial_normal(row) == "centre" else label
 
 
 def table(rows: list[dict]) -> str:
@@ -110,7 +120,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--initial-normal", choices=("separating", "centre"), default="separating",
         help="filtered methods: where a new obstacle's normal starts (run's option of that "
-        "name; results files do not record it, so keep one file per setting)",
+        "name; recorded in each row, and resuming skips only rows of the same setting)",
     )  # fmt: skip
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args(argv)
@@ -128,7 +138,10 @@ def main(argv=None) -> int:
     if args.results.exists():
         rows = [json.loads(line) for line in args.results.read_text().splitlines() if line]
     if not args.table_only:
-        done = {(r["method"], r["policy"], actions_per_chunk(r), r["key"]) for r in rows}
+        done = {
+            (r["method"], r["policy"], actions_per_chunk(r), initial_normal(r), r["key"])
+            for r in rows
+        }
         jobs = []
         for suite, task, level in parse_cells(args.cells):
             options = RunOptions(
@@ -137,10 +150,12 @@ def main(argv=None) -> int:
                 initial_normal=args.initial_normal,
             )  # fmt: skip
             for method in args.methods.split(","):
+                normals = None if method == "no_cbf" else args.initial_normal
                 todo = [
                     e
                     for e in range(args.first_episode, args.first_episode + args.episodes)
-                    if (method, args.policy, executed, f"{suite}/{task}/{level}/{e}") not in done
+                    if (method, args.policy, executed, normals, f"{suite}/{task}/{level}/{e}")
+                    not in done
                 ]
                 for start in range(0, len(todo), args.chunk):
                     jobs.append((options, method, tuple(todo[start : start + args.chunk])))

@@ -343,6 +343,11 @@ class EpisodeRunner:
             else None
         )
         self._actions_per_chunk = getattr(policy, "actions_per_chunk", None)
+        self._initial_normal = (
+            self.diagram.GetSubsystemByName("cbf_qp_filter").qp.config.initial_normal
+            if self._has_filter
+            else None
+        )
 
     def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
@@ -371,6 +376,7 @@ class EpisodeRunner:
             level=scenario.level,
             episode=scenario.episode,
             actions_per_chunk=self._actions_per_chunk,
+            initial_normal=self._initial_normal,
         )
         monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
         steps, success, stops, solve_ms = 0, False, 0, []

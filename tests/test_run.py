@@ -64,6 +64,7 @@ def test_one_episode_end_to_end_and_resume(tmp_path):
     assert "naive          spatial/0     II    1" in first.stdout
     lines = results.read_text().splitlines()
     assert len(lines) == 1 and '"key": "spatial/0/II/0"' in lines[0]
+    assert '"initial_normal": "separating"' in lines[0]  # the filter's setting is recorded
     again = run_module(*args, cwd=tmp_path)  # resumes: nothing left to run
     assert again.returncode == 0
     assert results.read_text().splitlines() == lines

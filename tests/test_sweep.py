@@ -1,12 +1,19 @@
-"""benchmarks/safelibero_sweep.py: rows keep the actions a VLA executed per chunk, so that runs
-at different settings neither resume into each other nor share a table row."""
+"""benchmarks/safelibero_sweep.py: rows keep the actions a VLA executed per chunk and where the
+filter started its normals, so that runs at different settings neither resume into each other
+nor share a table row."""
 
 import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from safelibero_sweep import actions_per_chunk, main, policy_label, table  # noqa: E402
+from safelibero_sweep import (  # noqa: E402
+    actions_per_chunk,
+    initial_normal,
+    main,
+    policy_label,
+    table,
+)
 
 
 def row(policy="house", success=True, **extra):
@@ -25,6 +32,16 @@ def test_rows_without_the_field_ran_the_house_vla_at_four():
     assert actions_per_chunk(row(policy="expert", actions_per_chunk=None)) is None
     assert policy_label(row(actions_per_chunk=8)) == "house x8"
     assert policy_label(row(policy="idle")) == "idle"
+
+
+def test_filtered_rows_without_the_field_started_along_the_centre_line():
+    assert initial_normal(row()) is None  # no_cbf: no filter
+    assert initial_normal(row(method="naive")) == "centre"  # written before the field existed
+    assert initial_normal(row(method="naive", initial_normal="separating")) == "separating"
+    old, new = row(method="naive", actions_per_chunk=8), row(method="naive", actions_per_chunk=8)
+    new["initial_normal"] = "separating"
+    assert policy_label(old) == "house x8, centre normals" and policy_label(new) == "house x8"
+    assert len(table([old, new]).splitlines()[2:]) == 2
 
 
 def test_the_table_keeps_settings_apart(tmp_path, capsys):

@@ -66,6 +66,9 @@ class EpisodeResult:
     wall_s: float = 0.0
     error: str = ""  # non-empty: the episode could not be run to its end
     actions_per_chunk: int | None = None  # a VLA's actions executed per chunk; None: no chunks
+    # Filtered methods: where each new obstacle's virtual normal started
+    # (CbfQpConfig.initial_normal); None: no filter.
+    initial_normal: str | None = None
 
     @property
     def collision(self) -> bool:
@@ -128,6 +131,7 @@ def episode_result(
     wall_s=0.0,
     error="",
     actions_per_chunk=None,
+    initial_normal=None,
 ) -> EpisodeResult:
     return EpisodeResult(
         key=key,
@@ -149,6 +153,7 @@ def episode_result(
         wall_s=wall_s,
         error=error,
         actions_per_chunk=actions_per_chunk,
+        initial_normal=initial_normal,
     )
 
 
