@@ -35,7 +35,7 @@ from pydrake.solvers import MathematicalProgram, SolverInterface, SolverOptions
 
 from knows_drake.cbf import _kernels
 from knows_drake.cbf.actions import ACTION_SIZE, OscActionScaling, emergency_stop_action
-from knows_drake.cbf.barrier import initial_normal, max_barrier
+from knows_drake.cbf.barrier import barrier_value, initial_normal, max_barrier
 from knows_drake.cbf.solvers import make_solver
 from knows_drake.geometry import Ellipsoid
 
@@ -95,7 +95,8 @@ class CbfQpConfig:
     min_semi_axis: float = 1e-4
     # Where an obstacle's virtual normal starts when the filter first sees it: "separating", the
     # normal of the best separating hyperplane (max of h over unit normals, a small SOCP, about
-    # 0.1 ms once per obstacle), or "centre", along c_R - c_O. The centre direction can make
+    # 0.1 ms once per obstacle; c_R - c_O where that gives a larger h, as for intersecting
+    # ellipsoids), or "centre", along c_R - c_O. The centre direction can make
     # separated ellipsoids look intersecting: on SafeLIBERO object/1 and object/3 level I
     # (episodes 30..39) it started h below zero in 19 of 20 episodes where the best normal gives
     # h > 0 in 19, and the filter pushed the arm away for its first steps (benchmarks/RESULTS.md).
@@ -239,11 +240,19 @@ class _Program:
         self.linear_cost = np.zeros(self.num_vars)
 
 
+def separating_start(robot: Ellipsoid, obstacle: Ellipsoid) -> np.ndarray:
+    """A new obstacle's first normal: the best separating hyperplane's, or c_R - c_O where that
+    gives the larger h. (Intersecting ellipsoids have no separating plane: the SOCP's maximiser
+    is then n = 0 and the direction it returns is solver noise.) Raises RuntimeError if the
+    SOCP fails."""
+    h_best, n_best = max_barrier(robot, obstacle)
+    n_centre = initial_normal(robot, obstacle)
+    return n_best if h_best > barrier_value(robot, obstacle, n_centre) else n_centre
+
+
 def _separating_normal(robot: Ellipsoid, obstacle: Obstacle) -> np.ndarray:
-    """The unit normal of the best separating hyperplane (for intersecting ellipsoids, the
-    direction c_R - c_O); c_R - c_O, logged, if the small SOCP fails."""
     try:
-        return max_barrier(robot, obstacle.ellipsoid)[1]
+        return separating_start(robot, obstacle.ellipsoid)
     except RuntimeError as error:
         logger.warning("obstacle %r: %s; its normal starts along c_R - c_O", obstacle.name, error)
         return initial_normal(robot, obstacle.ellipsoid)
@@ -290,6 +299,13 @@ class CbfQp:
         return Ellipsoid(
             center=np.asarray(p_WE, dtype=float) + R_WE @ p_EC, rotation=R_WE, semi_axes=semi_axes
         )
+
+    @staticmethod
+    def _robot_ellipsoid(c_R, R_WE, semi_axes, Q_R) -> Ellipsoid:
+        try:
+            return Ellipsoid(center=c_R, rotation=R_WE, semi_axes=semi_axes)
+        except ValueError:  # R_WE passed the filter's rotation check (1e-4), not Ellipsoid's
+            return Ellipsoid.from_shape_matrix(c_R, Q_R)
 
     def _ee_shape(self, ee_shape) -> tuple[np.ndarray, np.ndarray]:
         """(semi-axes along E's axes, p_EC): the configured shape, or a per-step one given as
@@ -409,8 +425,8 @@ class CbfQp:
             robot = None
             for j, obstacle in enumerate(obstacles):
                 if not np.linalg.norm(remembered[j]) > 1e-9:  # also NaN: first sight
-                    if robot is None:  # from Q_R: R_WE passed the looser rotation check only
-                        robot = Ellipsoid.from_shape_matrix(c_R, Q_R)
+                    if robot is None:
+                        robot = self._robot_ellipsoid(c_R, R_WE, ee_semi_axes, Q_R)
                     remembered[j] = _separating_normal(robot, obstacle)
         n, grad_normal = np.empty((m, 3)), np.empty((m, 3))
         h, lower, row_action = np.empty(m), np.empty(m), np.empty((m, _ACTION_DOFS))
