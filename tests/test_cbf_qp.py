@@ -269,7 +269,7 @@ def test_changing_obstacle_count_reuses_programs():
 
 
 def test_normals_persist_and_turn_towards_the_separating_direction():
-    # Started along c_R - c_O (as after an obstacle's jump), the normal has to turn.
+    # Started along c_R - c_O (initial_normal="centre"), the normal has to turn.
     qp = CbfQp(dataclasses.replace(CONFIG, initial_normal="centre"))
     # An elongated obstacle: the initial normal along c_R - c_O is far from the best one.
     obstacle = Obstacle("bar", Ellipsoid(np.zeros(3), np.eye(3), [0.3, 0.03, 0.03]))
