@@ -15,6 +15,7 @@ from knows_drake.cbf import (
     initial_normal,
     make_solver,
     max_barrier,
+    separating_normal,
 )
 from knows_drake.geometry import Ellipsoid
 
@@ -45,11 +46,8 @@ def rows_for(qp, action_physical, p_WE, R_WE, obstacles):
     for o in obstacles:
         if cfg.initial_normal == "centre":
             n = initial_normal(robot, o.ellipsoid)
-        else:  # the better of the best separating plane's normal and c_R - c_O
-            h_best, n = max_barrier(robot, o.ellipsoid)
-            centre = initial_normal(robot, o.ellipsoid)
-            if evaluate_barrier(robot, o.ellipsoid, centre).h >= h_best:
-                n = centre
+        else:
+            n = separating_normal(robot, o.ellipsoid)
         g = evaluate_barrier(robot, o.ellipsoid, n, lever_arm=robot.center - p_WE)
         a = np.concatenate([g.grad_robot_center, g.grad_robot_rotation])
         lower = -cfg.gamma * g.h + (n @ o.velocity) * cfg.time_step

@@ -7,6 +7,7 @@ from knows_drake.cbf.barrier import (
     evaluate_barrier,
     initial_normal,
     max_barrier,
+    separating_normal,
 )
 from knows_drake.cbf.qp import CbfQp, CbfQpConfig, FilterResult, FilterStatus, Obstacle
 from knows_drake.cbf.solvers import available_solver_names, make_solver, solver_names
@@ -27,5 +28,6 @@ __all__ = [
     "initial_normal",
     "make_solver",
     "max_barrier",
+    "separating_normal",
     "solver_names",
 ]

@@ -165,3 +165,13 @@ def max_barrier(robot: Ellipsoid, obstacle: Ellipsoid) -> tuple[float, np.ndarra
     norm = np.linalg.norm(n_star)
     n_unit = n_star / norm if norm > 1e-9 else initial_normal(robot, obstacle)
     return barrier_value(robot, obstacle, n_unit), n_unit
+
+
+def separating_normal(robot: Ellipsoid, obstacle: Ellipsoid) -> np.ndarray:
+    """A new obstacle's first normal: the best separating hyperplane's (max_barrier), or
+    c_R - c_O where that gives the larger h. (Intersecting ellipsoids have no separating plane:
+    the SOCP's maximiser is then n = 0 and the direction it returns is solver noise.) Raises
+    RuntimeError if the SOCP fails."""
+    h_best, n_best = max_barrier(robot, obstacle)
+    n_centre = initial_normal(robot, obstacle)
+    return n_best if h_best > barrier_value(robot, obstacle, n_centre) else n_centre

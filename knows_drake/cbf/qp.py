@@ -35,7 +35,7 @@ from pydrake.solvers import MathematicalProgram, SolverInterface, SolverOptions
 
 from knows_drake.cbf import _kernels
 from knows_drake.cbf.actions import ACTION_SIZE, OscActionScaling, emergency_stop_action
-from knows_drake.cbf.barrier import barrier_value, initial_normal, max_barrier
+from knows_drake.cbf.barrier import initial_normal, separating_normal
 from knows_drake.cbf.solvers import make_solver
 from knows_drake.geometry import Ellipsoid
 
@@ -240,19 +240,9 @@ class _Program:
         self.linear_cost = np.zeros(self.num_vars)
 
 
-def separating_start(robot: Ellipsoid, obstacle: Ellipsoid) -> np.ndarray:
-    """A new obstacle's first normal: the best separating hyperplane's, or c_R - c_O where that
-    gives the larger h. (Intersecting ellipsoids have no separating plane: the SOCP's maximiser
-    is then n = 0 and the direction it returns is solver noise.) Raises RuntimeError if the
-    SOCP fails."""
-    h_best, n_best = max_barrier(robot, obstacle)
-    n_centre = initial_normal(robot, obstacle)
-    return n_best if h_best > barrier_value(robot, obstacle, n_centre) else n_centre
-
-
-def _separating_normal(robot: Ellipsoid, obstacle: Obstacle) -> np.ndarray:
+def _first_normal(robot: Ellipsoid, obstacle: Obstacle) -> np.ndarray:
     try:
-        return separating_start(robot, obstacle.ellipsoid)
+        return separating_normal(robot, obstacle.ellipsoid)
     except RuntimeError as error:
         logger.warning("obstacle %r: %s; its normal starts along c_R - c_O", obstacle.name, error)
         return initial_normal(robot, obstacle.ellipsoid)
@@ -422,12 +412,11 @@ class CbfQp:
         # `evaluate_barriers` is the numpy reference of this compiled kernel.
         remembered = np.array([normals.get(name, _NO_NORMAL) for name in names]).reshape(m, 3)
         if cfg.initial_normal == "separating":
-            robot = None
-            for j, obstacle in enumerate(obstacles):
-                if not np.linalg.norm(remembered[j]) > 1e-9:  # also NaN: first sight
-                    if robot is None:
-                        robot = self._robot_ellipsoid(c_R, R_WE, ee_semi_axes, Q_R)
-                    remembered[j] = _separating_normal(robot, obstacle)
+            first_sight = ~(np.linalg.norm(remembered, axis=1) > 1e-9)  # also NaN rows
+            if first_sight.any():
+                robot = self._robot_ellipsoid(c_R, R_WE, ee_semi_axes, Q_R)
+                for j in np.flatnonzero(first_sight):
+                    remembered[j] = _first_normal(robot, obstacles[j])
         n, grad_normal = np.empty((m, 3)), np.empty((m, 3))
         h, lower, row_action = np.empty(m), np.empty(m), np.empty((m, _ACTION_DOFS))
         finite = _kernels.cbf_rows(
