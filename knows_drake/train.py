@@ -13,7 +13,12 @@ lerobot's `delta_timestamps` does (padding masked out of the loss). Both images 
 to `--shift` pixels per sample (replicate padding), the usual remedy for behaviour cloning
 from few demonstrations.
 
+Several recordings (`--data A --data B`, e.g. clean and DART-noisy demonstrations) train as one
+dataset: their frames are concatenated, episodes kept apart, the vocabulary is the union of their
+instructions, and the exported metadata lists each recording's fingerprint.
+
     python -m knows_drake.train --data data/demos --out runs/house_vla --steps 20000
+    python -m knows_drake.train --data data/clean --data data/dart05 --out runs/mixed
     python -m knows_drake.train --data data/demos --out runs/tiny --steps 200 --width 64
 """
 
@@ -35,7 +40,7 @@ import numpy as np
 
 @dataclass
 class TrainConfig:
-    data: Path
+    data: Path | list[Path]  # one LeRobotDataset folder, or several trained on together
     out: Path
     steps: int = 20000
     batch_size: int = 64
@@ -71,35 +76,61 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _dataset(config: TrainConfig):
+def _roots(config: TrainConfig) -> list[Path]:
+    roots = [config.data] if isinstance(config.data, (str, Path)) else list(config.data)
+    if not roots:
+        raise ValueError("no --data given")
+    return [Path(root) for root in roots]
+
+
+def _datasets(config: TrainConfig) -> list:
+    """One LeRobotDataset per --data folder; refuses folders that are not one, and recordings
+    whose images or state/action vectors differ in shape (they could not share a model)."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    root = Path(config.data)
-    if not (root / "meta").is_dir():
-        raise ValueError(f"{root} is not a LeRobotDataset (no meta/); record one first")
-    return LeRobotDataset("knows-drake/expert-demos", root=root)
+    datasets = []
+    for root in _roots(config):
+        if not (root / "meta").is_dir():
+            raise ValueError(f"{root} is not a LeRobotDataset (no meta/); record one first")
+        datasets.append(LeRobotDataset("knows-drake/expert-demos", root=root))
+    keys = ("observation.images.image", "observation.images.wrist_image", "observation.state")
+    shapes = [
+        tuple(tuple(d.meta.features[k]["shape"]) for k in (*keys, "action")) for d in datasets
+    ]
+    for root, shape in zip(_roots(config)[1:], shapes[1:], strict=True):
+        if shape != shapes[0]:
+            raise ValueError(
+                f"{root} has other image/state/action shapes than {_roots(config)[0]}: "
+                f"{shape} vs {shapes[0]}"
+            )
+    return datasets
 
 
 class PreloadedFrames:
-    """Every frame of a demonstration dataset as tensors on one device, and batches of them:
-    uint8 images, states, word ids, and H-step action chunks that stop at their episode's end."""
+    """Every frame of one or more demonstration datasets as tensors on one device, and batches
+    of them: uint8 images, states, word ids, and H-step action chunks that stop at their
+    episode's end (episodes of different datasets are numbered apart, so no chunk crosses)."""
 
-    def __init__(self, dataset, model, chunk: int, device, workers: int = 0):
+    def __init__(self, datasets, model, chunk: int, device, workers: int = 0):
         import torch
 
-        loader = torch.utils.data.DataLoader(
-            dataset, batch_size=256, shuffle=False, num_workers=workers
-        )
+        datasets = datasets if isinstance(datasets, (list, tuple)) else [datasets]
         columns = {k: [] for k in ("image", "wrist", "state", "action", "episode", "words")}
-        for batch in loader:
-            to_uint8 = lambda x: (x * 255.0).round().to(torch.uint8)  # noqa: E731
-            columns["image"].append(to_uint8(batch["observation.images.image"]))
-            columns["wrist"].append(to_uint8(batch["observation.images.wrist_image"]))
-            columns["state"].append(batch["observation.state"].float())
-            columns["action"].append(batch["action"].float())
-            columns["episode"].append(batch["episode_index"].long())
-            columns["words"].append(model.tokenize(list(batch["task"])))
+        first_episode = 0
+        for dataset in datasets:
+            loader = torch.utils.data.DataLoader(
+                dataset, batch_size=256, shuffle=False, num_workers=workers
+            )
+            for batch in loader:
+                to_uint8 = lambda x: (x * 255.0).round().to(torch.uint8)  # noqa: E731
+                columns["image"].append(to_uint8(batch["observation.images.image"]))
+                columns["wrist"].append(to_uint8(batch["observation.images.wrist_image"]))
+                columns["state"].append(batch["observation.state"].float())
+                columns["action"].append(batch["action"].float())
+                columns["episode"].append(batch["episode_index"].long() + first_episode)
+                columns["words"].append(model.tokenize(list(batch["task"])))
+            first_episode += dataset.num_episodes
         data = {k: torch.cat(v).to(device) for k, v in columns.items()}
         self.images, self.wrist = data["image"], data["wrist"]
         self.state, self.actions, self.words = data["state"], data["action"], data["words"]
@@ -149,10 +180,10 @@ def _shifted(images, shift: int, generator):
     return padded.permute(0, 2, 3, 1)[batch, rows, cols].permute(0, 3, 1, 2)
 
 
-def _model_config(config: TrainConfig, dataset):
+def _model_config(config: TrainConfig, datasets):
     from knows_drake.policies.house_vla import HouseVlaConfig, build_vocabulary
 
-    size = dataset.meta.features["observation.images.image"]["shape"][0]
+    size = datasets[0].meta.features["observation.images.image"]["shape"][0]
     if config.wrist_grid < 1 or size % config.wrist_grid:
         raise ValueError(f"wrist_grid {config.wrist_grid} does not divide the {size} px images")
     return HouseVlaConfig.for_image_size(
@@ -164,7 +195,7 @@ def _model_config(config: TrainConfig, dataset):
         kv_heads=config.kv_heads,
         chunk=config.chunk,
         state_encoding=config.state_encoding,
-        vocabulary=build_vocabulary(list(dataset.meta.tasks.index)),
+        vocabulary=build_vocabulary([t for d in datasets for t in d.meta.tasks.index]),
     )
 
 
@@ -231,8 +262,8 @@ def train(
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    dataset = _dataset(config)
-    model_config = _model_config(config, dataset)
+    datasets = _datasets(config)
+    model_config = _model_config(config, datasets)
     _seed_everything(config.seed)
     device = torch.device(config.device)
     model = HouseVla(model_config)
@@ -282,7 +313,7 @@ def train(
         )
         last.with_suffix(".tmp").replace(last)  # atomic: a killed run keeps the previous one
 
-    frames = PreloadedFrames(dataset, model, config.chunk, device, workers=config.workers)
+    frames = PreloadedFrames(datasets, model, config.chunk, device, workers=config.workers)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
     bar = tqdm(total=config.steps, initial=step, unit="step", disable=not progress)
     started = time.perf_counter()
@@ -330,12 +361,19 @@ def train(
     if config.init_from:  # a fine-tune: keep the chain back to the first dataset
         parent = json.loads((Path(config.init_from) / CONFIG).read_text())
         provenance = {"init_from": config.init_from, "parent": parent.get("metadata", {})}
+    roots = _roots(config)
+    prints = [fingerprint(root) for root in roots]
+    if len(roots) > 1:  # one fingerprint for the whole, and each recording's own
+        provenance["datasets"] = [
+            {"root": str(r), "fingerprint": f, "episodes": d.num_episodes, "frames": d.num_frames}
+            for r, f, d in zip(roots, prints, datasets, strict=True)
+        ]
     export = save_checkpoint(
         model.eval().cpu(),
         out / "policy",
-        dataset_fingerprint=fingerprint(config.data),
-        dataset_episodes=dataset.num_episodes,
-        dataset_frames=dataset.num_frames,
+        dataset_fingerprint=prints[0] if len(roots) == 1 else _combined(prints),
+        dataset_episodes=sum(d.num_episodes for d in datasets),
+        dataset_frames=sum(d.num_frames for d in datasets),
         command=command,
         steps=step,
         planned_steps=config.steps,
@@ -349,6 +387,12 @@ def train(
         "seconds": time.perf_counter() - started,
         "policy": str(export),
     }
+
+
+def _combined(fingerprints: list[str]) -> str:
+    import hashlib
+
+    return hashlib.sha256("".join(fingerprints).encode()).hexdigest()
 
 
 def _write_loss_curve(out: Path, losses: list[float]) -> None:
@@ -377,7 +421,12 @@ def main(argv=None) -> int:
     defaults = TrainConfig(data=Path(), out=Path())
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
-        if f.name in ("data", "out"):
+        if f.name == "data":
+            parser.add_argument(
+                flag, type=Path, action="append", required=True,
+                help="a LeRobotDataset folder; repeat to train on several recordings together",
+            )  # fmt: skip
+        elif f.name == "out":
             parser.add_argument(flag, type=Path, required=True)
         else:
             parser.add_argument(
@@ -385,6 +434,8 @@ def main(argv=None) -> int:
             )
     args = parser.parse_args(argv)
     config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    if len(config.data) == 1:
+        config.data = config.data[0]
     command = "python -m knows_drake.train " + " ".join(
         shlex.quote(a) for a in (argv or sys.argv[1:])
     )

@@ -181,3 +181,69 @@ def test_chunk_errors_break_the_training_loss_down(tiny_dataset, tmp_path):
     np.testing.assert_allclose(
         errors["label_size"], frames.actions.abs().mean(0).numpy(), rtol=1e-6
     )
+
+
+@pytest.fixture(scope="module")
+def second_dataset(tmp_path_factory):
+    """Another task's tiny recording, like a second (e.g. DART-noisy) recording."""
+    root = tmp_path_factory.mktemp("data2") / "demos"
+    record_demonstrations(
+        root, tasks=demo_tasks()[1:2], episodes=1, image_size=32, max_steps=10,
+        keep_failures=True, progress=False,
+    )  # fmt: skip
+    return root
+
+
+def test_several_recordings_train_as_one_dataset(tiny_dataset, second_dataset, tmp_path):
+    import dataclasses
+
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from knows_drake.policies.demos import fingerprint
+    from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig
+    from knows_drake.train import PreloadedFrames
+
+    both = [tiny_dataset, second_dataset]
+    config = dataclasses.replace(tiny(tiny_dataset, tmp_path / "run", 3), data=both)
+    train(config, progress=False)
+    model, metadata = load_checkpoint(tmp_path / "run" / "policy")
+    assert metadata["dataset_frames"] == 24 + 10 and metadata["dataset_episodes"] == 3
+    assert [d["fingerprint"] for d in metadata["datasets"]] == [fingerprint(r) for r in both]
+    assert metadata["dataset_fingerprint"] not in {fingerprint(r) for r in both}
+    for _, _, instruction in demo_tasks()[:2]:  # both tasks' words are in the vocabulary
+        assert all(t != 1 for t in model.tokenize([instruction])[0].tolist())  # 1: <unk>
+
+    # A chunk that starts at the first recording's last frame stops there (padded), and the
+    # second recording's frames come after the first's with their own actions.
+    vla = HouseVla(HouseVlaConfig.for_image_size(32, vocabulary=["<pad>", "<unk>"]))
+    plain = [LeRobotDataset("knows-drake/expert-demos", root=r) for r in both]
+    frames = PreloadedFrames(plain, vla, 4, torch.device("cpu"))
+    batch = frames.batch(torch.tensor([23, 24]), torch.Generator().manual_seed(0), shift=0)
+    assert batch["action_is_pad"][0].tolist() == [False, True, True, True]
+    np.testing.assert_allclose(batch["action"][1][0], plain[1][0]["action"])
+
+
+def test_recordings_of_different_shapes_are_refused(tiny_dataset, tmp_path):
+    import dataclasses
+
+    small = tmp_path / "small"
+    record_demonstrations(
+        small, tasks=demo_tasks()[:1], episodes=1, image_size=16, max_steps=3,
+        keep_failures=True, progress=False,
+    )  # fmt: skip
+    config = dataclasses.replace(
+        tiny(tiny_dataset, tmp_path / "run", 1), data=[tiny_dataset, small]
+    )
+    with pytest.raises(ValueError, match="other image/state/action shapes"):
+        train(config, progress=False)
+
+
+def test_the_command_line_takes_several_recordings(tiny_dataset, second_dataset, tmp_path):
+    out = tmp_path / "run"
+    argv = ["--data", str(tiny_dataset), "--data", str(second_dataset), "--out", str(out),
+            "--steps", "2", "--batch-size", "4", "--width", "32", "--layers", "1",
+            "--workers", "0", "--chunk", "4"]  # fmt: skip
+    assert main(argv) == 0
+    _, metadata = load_checkpoint(out / "policy")
+    assert len(metadata["datasets"]) == 2 and "--data" in metadata["command"]

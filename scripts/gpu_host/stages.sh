@@ -2,6 +2,8 @@
 # Long runs on the GPU host, in stages that each fit one device run (at most 10 minutes); run
 # from the repository root after the hostpack and lerobot parts (README.md beside this file):
 #   bash scripts/gpu_host/stages.sh record EPISODES SECONDS [demos args]   # -> /tmp/demos
+#     (DEMOS=/tmp/dart05: another recording folder, e.g. noisy demonstrations beside clean
+#     ones; train on both with `... train ... --data /tmp/dart05`)
 #   bash scripts/gpu_host/stages.sh demos    # a carried recording, .demos/demos.tar -> /tmp/demos
 #   bash scripts/gpu_host/stages.sh train STEPS SECONDS [train args]       # -> /tmp/run/policy
 #     (needs only the lerobot stack when the demos were carried: no hostpack, README.md)
@@ -33,9 +35,11 @@ stage=$1; shift
 case $stage in
   record)
     episodes=$1; seconds=$2; shift 2
-    timeout "$seconds" python3 -m knows_drake.policies.demos --out /tmp/demos \
-      --episodes "$episodes" --image-size 128 --workers 16 "$@" 2>&1 | quiet | tail -15
-    cp /tmp/demos/knows_drake_demos.json "$OUT/" 2>/dev/null; du -sh /tmp/demos* ;;
+    demos=${DEMOS:-/tmp/demos}
+    timeout "$seconds" python3 -m knows_drake.policies.demos --out "$demos" \
+      --episodes "$episodes" --image-size 128 --workers "${WORKERS:-16}" "$@" 2>&1 | quiet | tail -15
+    cp "$demos/knows_drake_demos.json" "$OUT/$(basename "$demos").json" 2>/dev/null
+    du -sh "$demos"* ;;
   demos)  # after `TRANSFER=.transfer-demos bash scripts/gpu_host/chunks.sh join`
     tarball=${TAR:-.demos/demos.tar}; dest=${DEST:-/tmp/demos}  # a second: TAR=.. DEST=..
     mkdir -p "$dest" && tar xf "$tarball" -C "$dest" --strip-components 1 &&
