@@ -173,6 +173,10 @@ def parse_args(argv=None) -> RunOptions:
         attention_unit = (layer, head)
     if reads_attention and kind == "pi05" and attention_unit is None:
         fail("method knows with pi0.5 needs --attention-unit LAYER,HEAD")
+    if reads_attention and kind == "house" and attention_unit is None:
+        problem = missing_attention_unit(args.policy)
+        if problem:
+            fail(problem + ", or give --attention-unit LAYER,HEAD")
     default_actions, default_size = VLA_DEFAULTS.get(kind, VLA_DEFAULTS["house"])
     actions_per_chunk = args.actions_per_chunk or default_actions
     if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
@@ -209,6 +213,20 @@ def parse_args(argv=None) -> RunOptions:
         solver=args.solver,
         image_size=args.image_size or default_size,
         initial_normal=args.initial_normal,
+    )
+
+
+def missing_attention_unit(policy: str) -> str | None:
+    """Why KNOWS cannot read house-VLA checkpoint `policy`'s attention (no unit chosen by head
+    selection), or None when it can."""
+    from knows_drake.policies.loading import house_attention_unit
+
+    if house_attention_unit(policy) is not None:
+        return None
+    return (
+        f"method knows reads the attention unit that head selection writes into the checkpoint: "
+        f"{policy} has none; run python -m knows_drake.diagrams.select_heads --checkpoint "
+        f"{policy} --write"
     )
 
 

@@ -82,3 +82,14 @@ def test_the_default_policy_is_the_shipped_house_vla(tmp_path):
     line = results.read_text().splitlines()[0]
     assert '"policy": "house"' in line and '"error": ""' in line
     assert '"actions_per_chunk": 8' in line  # recorded: re-planning changes what a VLA does
+
+
+def test_knows_on_a_checkpoint_without_head_selection_is_refused_up_front(unselected_checkpoint):
+    folder = unselected_checkpoint
+    with pytest.raises(SystemExit):
+        parse_args(["--policy", str(folder), "--method", "naive,knows"])
+    assert parse_args(["--policy", str(folder), "--method", "naive"]).methods == ("naive",)
+    given = parse_args(["--policy", str(folder), "--method", "knows", "--attention-unit", "1,0"])
+    assert given.attention_unit == (1, 0)
+    out = run_module("--policy", str(folder), "--method", "knows")
+    assert out.returncode == 2 and "select_heads" in out.stderr and "Traceback" not in out.stderr

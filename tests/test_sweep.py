@@ -60,3 +60,16 @@ def test_a_bad_setting_is_refused(tmp_path):
 
     with pytest.raises(SystemExit, match="at least 1"):
         main(["--actions-per-chunk", "0", "--results", str(tmp_path / "r.jsonl")])
+
+
+def test_knows_on_a_checkpoint_without_head_selection_stops_before_any_episode(
+    unselected_checkpoint, tmp_path
+):
+    import pytest
+
+    folder = unselected_checkpoint
+    results = tmp_path / "r.jsonl"
+    argv = ["--policy", str(folder), "--methods", "naive,knows", "--results", str(results)]
+    with pytest.raises(SystemExit, match="has none; run python -m knows_drake.diagrams.select"):
+        main(argv)
+    assert not results.exists()

@@ -50,6 +50,17 @@ def vla_kind(name: str) -> str | None:
     return None
 
 
+def house_attention_unit(name: str) -> tuple[int, int] | None:
+    """The (layer, head) that head selection wrote into house-VLA checkpoint `name` ('house':
+    the shipped one), or None when it has none (read from config.json, no model built)."""
+    from knows_drake.policies.house_vla import CONFIG, SHIPPED_CHECKPOINT
+
+    folder = SHIPPED_CHECKPOINT if name == "house" else Path(name)
+    config = json.loads((folder / CONFIG).read_text()).get("config", {})
+    layer, head = config.get("attention_layer"), config.get("attention_head")
+    return None if layer is None or head is None else (int(layer), int(head))
+
+
 def load_vla(
     name: str,
     *,
@@ -103,6 +114,7 @@ __all__ = [
     "VLA_DEFAULTS",
     "VLA_KINDS",
     "default_actions_per_chunk",
+    "house_attention_unit",
     "load_vla",
     "vla_kind",
 ]
