@@ -222,3 +222,23 @@ def test_a_warm_start_copies_the_weights_and_drops_only_the_axis_angle_columns(t
     save_checkpoint(target, tmp_path / "six")
     with pytest.raises(ValueError, match="rotation_6d"):
         warm_start(HouseVla(tiny_config()), tmp_path / "six")
+
+
+def test_the_retrained_candidate_loads_as_a_policy_knows_can_read():
+    """The H200 retrain committed under benchmarks/results (RESULTS.md, "The GPU retrain")."""
+    from pathlib import Path
+
+    from knows_drake.policies.loading import house_attention_unit, load_vla
+
+    folder = Path(__file__).parents[1] / "benchmarks/results/house_vla/dart05_h200/policy"
+    policy = load_vla(str(folder), hooked_layers=(1,))
+    assert policy.model.config.state_encoding == "rotation_6d"
+    assert house_attention_unit(str(folder)) == (1, 0)
+    assert policy.metadata["dataset_episodes"] == 176
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (128, 128, 3), dtype=np.uint8)
+    state = np.array([-0.2, 0.0, 1.1, 3.1, 0.1, 0.0, 0.04, -0.04])
+    instruction = "pick up the bbq sauce and place it in the basket"
+    first, again = (policy.infer(Observation(image, image, state, instruction)) for _ in "ab")
+    assert first.actions.shape == (8, 7) and np.all(np.isfinite(first.actions))
+    np.testing.assert_array_equal(first.actions, again.actions)
