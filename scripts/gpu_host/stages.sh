@@ -3,7 +3,7 @@
 # from the repository root after the hostpack and lerobot parts (README.md beside this file):
 #   bash scripts/gpu_host/stages.sh record EPISODES SECONDS [demos args]   # -> /tmp/demos
 #     (DEMOS=/tmp/dart05: another recording folder, e.g. noisy demonstrations beside clean
-#     ones; train on both with `... train ... --data /tmp/dart05`)
+#     ones; train on both with `... train ... --data /tmp/dart05`; not yet run on the host)
 #   bash scripts/gpu_host/stages.sh demos    # a carried recording, .demos/demos.tar -> /tmp/demos
 #   bash scripts/gpu_host/stages.sh train STEPS SECONDS [train args]       # -> /tmp/run/policy
 #     (needs only the lerobot stack when the demos were carried: no hostpack, README.md)
@@ -38,7 +38,8 @@ case $stage in
     demos=${DEMOS:-/tmp/demos}
     timeout "$seconds" python3 -m knows_drake.policies.demos --out "$demos" \
       --episodes "$episodes" --image-size 128 --workers "${WORKERS:-16}" "$@" 2>&1 | quiet | tail -15
-    cp "$demos/knows_drake_demos.json" "$OUT/$(basename "$demos").json" 2>/dev/null
+    back=knows_drake_demos.json; [ -n "${DEMOS:-}" ] && back=$(basename "$demos").json
+    cp "$demos/knows_drake_demos.json" "$OUT/$back" 2>/dev/null
     du -sh "$demos"* ;;
   demos)  # after `TRANSFER=.transfer-demos bash scripts/gpu_host/chunks.sh join`
     tarball=${TAR:-.demos/demos.tar}; dest=${DEST:-/tmp/demos}  # a second: TAR=.. DEST=..
