@@ -126,14 +126,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
-    from knows_drake.run import ATTENTION_METHODS, RunOptions, missing_attention_unit
+    from knows_drake.run import RunOptions, missing_attention_unit
 
     if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
         raise SystemExit("--actions-per-chunk must be at least 1")
-    if vla_kind(args.policy) == "house" and set(args.methods.split(",")) & set(ATTENTION_METHODS):
-        problem = missing_attention_unit(args.policy)
-        if problem:  # fail here, not once per episode in the workers
-            raise SystemExit(problem)
+    if problem := missing_attention_unit(args.policy, args.methods.split(",")):
+        raise SystemExit(problem)  # here, not once per episode in the workers
     chunked = vla_kind(args.policy) is not None
     executed = (
         (args.actions_per_chunk or default_actions_per_chunk(args.policy)) if chunked else None

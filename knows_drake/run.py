@@ -173,10 +173,8 @@ def parse_args(argv=None) -> RunOptions:
         attention_unit = (layer, head)
     if reads_attention and kind == "pi05" and attention_unit is None:
         fail("method knows with pi0.5 needs --attention-unit LAYER,HEAD")
-    if reads_attention and kind == "house" and attention_unit is None:
-        problem = missing_attention_unit(args.policy)
-        if problem:
-            fail(problem + ", or give --attention-unit LAYER,HEAD")
+    if attention_unit is None and (problem := missing_attention_unit(args.policy, methods)):
+        fail(problem + ", or give --attention-unit LAYER,HEAD")
     default_actions, default_size = VLA_DEFAULTS.get(kind, VLA_DEFAULTS["house"])
     actions_per_chunk = args.actions_per_chunk or default_actions
     if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
@@ -216,11 +214,14 @@ def parse_args(argv=None) -> RunOptions:
     )
 
 
-def missing_attention_unit(policy: str) -> str | None:
-    """Why KNOWS cannot read house-VLA checkpoint `policy`'s attention (no unit chosen by head
-    selection), or None when it can."""
-    from knows_drake.policies.loading import house_attention_unit
+def missing_attention_unit(policy: str, methods) -> str | None:
+    """Why `methods` cannot run on house-VLA checkpoint `policy`: one of them reads its
+    attention and head selection chose no unit in it; None when they can (or it is no house
+    checkpoint: the pi0.5 and policy checks are parse_args')."""
+    from knows_drake.policies.loading import house_attention_unit, vla_kind
 
+    if not set(methods) & set(ATTENTION_METHODS) or vla_kind(policy) != "house":
+        return None
     if house_attention_unit(policy) is not None:
         return None
     return (

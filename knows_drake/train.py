@@ -89,8 +89,8 @@ def _datasets(config: TrainConfig) -> list:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    datasets = []
-    for root in _roots(config):
+    roots, datasets = _roots(config), []
+    for root in roots:
         if not (root / "meta").is_dir():
             raise ValueError(f"{root} is not a LeRobotDataset (no meta/); record one first")
         datasets.append(LeRobotDataset("knows-drake/expert-demos", root=root))
@@ -98,10 +98,10 @@ def _datasets(config: TrainConfig) -> list:
     shapes = [
         tuple(tuple(d.meta.features[k]["shape"]) for k in (*keys, "action")) for d in datasets
     ]
-    for root, shape in zip(_roots(config)[1:], shapes[1:], strict=True):
+    for root, shape in zip(roots[1:], shapes[1:], strict=True):
         if shape != shapes[0]:
             raise ValueError(
-                f"{root} has other image/state/action shapes than {_roots(config)[0]}: "
+                f"{root} has other image/state/action shapes than {roots[0]}: "
                 f"{shape} vs {shapes[0]}"
             )
     return datasets
@@ -434,8 +434,6 @@ def main(argv=None) -> int:
             )
     args = parser.parse_args(argv)
     config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    if len(config.data) == 1:
-        config.data = config.data[0]
     command = "python -m knows_drake.train " + " ".join(
         shlex.quote(a) for a in (argv or sys.argv[1:])
     )
