@@ -3,8 +3,9 @@
 The issue-5 evidence: the house VLA (default: the checkpoint shipped in the package) and the
 privileged expert run the same episodes of the same tasks under SafeLIBERO's protocol without
 obstacles (LIBERO init state, env.seed(7), 20 settling steps, at most 300 control steps, 550
-for libero_10), No CBF. The demonstrations use init states 0..N-1 (N per task, 25 for the
-shipped checkpoint), so the default episodes 25..44 are layouts the policy never saw.
+for libero_10), No CBF. The shipped checkpoint learned from sampler-drawn layouts, so every
+LIBERO layout is new to it; older checkpoints learned from init states 0..N-1 (N = 25 or 30),
+hence the default episodes 25..44.
 
 One JSON line per finished episode goes to --results as soon as it finishes; a re-run skips the
 episodes already there.
@@ -75,20 +76,27 @@ def run_policy_episode(
 
 
 def label(record: dict) -> str:
-    """The policy with the actions it executes per chunk ("house x8"); records written before
-    that was recorded ran VLAs at 4, the default then."""
-    from knows_drake.policies.loading import LEGACY_ACTIONS_PER_CHUNK
+    """The policy with its weights and the actions it executes per chunk
+    ("house@3b3d1211b154 x8"); records written before those were recorded ran VLAs at 4, the
+    default then, and "house" was the checkpoint shipped then (loading.LEGACY_HOUSE_WEIGHTS)."""
+    from knows_drake.policies.loading import LEGACY_ACTIONS_PER_CHUNK, LEGACY_HOUSE_WEIGHTS
 
-    if record["policy"] == "expert":
+    policy = record["policy"]
+    if policy == "expert":
         return "expert"
-    return f"{record['policy']} x{record.get('actions_per_chunk', LEGACY_ACTIONS_PER_CHUNK)}"
+    weights = record.get("policy_weights") or (LEGACY_HOUSE_WEIGHTS if policy == "house" else None)
+    name = f"{policy}@{weights}" if weights else policy
+    return f"{name} x{record.get('actions_per_chunk', LEGACY_ACTIONS_PER_CHUNK)}"
 
 
 def _job(job: dict) -> dict:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     fields = {k: job[k] for k in ("policy", "suite", "task", "episode")}
     if job["policy"] != "expert":
+        from knows_drake.policies.loading import policy_weights
+
         fields["actions_per_chunk"] = job["actions_per_chunk"]
+        fields["policy_weights"] = policy_weights(job["policy"])
     try:
         if job["policy"] == "expert":
             record = run_expert_episode(job["suite"], job["task"], job["episode"])
@@ -172,7 +180,18 @@ def main(argv=None) -> int:
     episodes = range(args.start_episode, args.start_episode + args.episodes)
     previous = _read_results(args.results) if args.results else []
     done = {(label(r), r["task"], r["episode"]) for r in previous}
-    labels = [label({"policy": p, "actions_per_chunk": args.actions_per_chunk}) for p in policies]
+    from knows_drake.policies.loading import policy_weights
+
+    labels = [
+        label(
+            {
+                "policy": p,
+                "actions_per_chunk": args.actions_per_chunk,
+                "policy_weights": policy_weights(p),
+            }
+        )  # fmt: skip
+        for p in policies
+    ]
     jobs = [
         dict(
             policy=policy,

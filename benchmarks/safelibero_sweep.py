@@ -48,30 +48,18 @@ def run_chunk(options, method: str, episodes: tuple[int, ...]) -> list[str]:
     ]
 
 
-def actions_per_chunk(row: dict) -> int | None:
-    """The row's actions executed per VLA chunk. Rows written before the field existed ran the
-    house VLA at 4, the default then (scripted and idle policies have no chunks)."""
-    from knows_drake.policies.loading import LEGACY_ACTIONS_PER_CHUNK, vla_kind
-
-    if "actions_per_chunk" in row:
-        return row["actions_per_chunk"]
-    return LEGACY_ACTIONS_PER_CHUNK if vla_kind(row["policy"]) else None
-
-
-def initial_normal(row: dict) -> str | None:
-    """Where the row's filter started each new obstacle's normal. Rows written before the field
-    existed started along c_R - c_O ("centre"); unfiltered rows have none."""
-    if "initial_normal" in row:
-        return row["initial_normal"]
-    return None if row["method"] == "no_cbf" else "centre"
-
-
 def policy_label(row: dict) -> str:
-    """The policy with its actions per chunk, e.g. "house x8"."""
-    n = actions_per_chunk(row)
-    label = row["policy"] if n is None else f"{row['policy']} x{n}"
+    """The policy with its weights and actions per chunk, e.g. "house@3b3d1211b154 x8"."""
+    from knows_drake.benchmark.metrics import row_setting
+
+    setting = row_setting(row)
+    label = row["policy"]
+    if setting.policy_weights is not None:
+        label = f"{label}@{setting.policy_weights}"
+    if setting.actions_per_chunk is not None:
+        label = f"{label} x{setting.actions_per_chunk}"
     # The filter's start is named only where it is not today's default.
-    return f"{label}, centre normals" if initial_normal(row) == "centre" else label
+    return f"{label}, centre normals" if setting.initial_normal == "centre" else label
 
 
 def table(rows: list[dict]) -> str:
@@ -107,7 +95,7 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=10, help="episodes per cell")
     parser.add_argument(
         "--first-episode", type=int, default=0, help="first episode (layouts 0..29 trained the "
-        "shipped house VLA: evaluate it from 30)",
+        "house VLA shipped until 2026-12-20: its rows start at 30, and so do the shipped one's)",
     )  # fmt: skip
     parser.add_argument("--chunk", type=int, default=5, help="episodes per worker job")
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
@@ -125,8 +113,9 @@ def main(argv=None) -> int:
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from knows_drake.benchmark.metrics import row_setting
     from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
-    from knows_drake.run import RunOptions, missing_attention_unit
+    from knows_drake.run import RunOptions, missing_attention_unit, result_setting
 
     if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
         raise SystemExit("--actions-per-chunk must be at least 1")
@@ -140,10 +129,7 @@ def main(argv=None) -> int:
     if args.results.exists():
         rows = [json.loads(line) for line in args.results.read_text().splitlines() if line]
     if not args.table_only:
-        done = {
-            (r["method"], r["policy"], actions_per_chunk(r), initial_normal(r), r["key"])
-            for r in rows
-        }
+        done = {(row_setting(r), r["key"]) for r in rows}
         jobs = []
         for suite, task, level in parse_cells(args.cells):
             options = RunOptions(
@@ -152,12 +138,11 @@ def main(argv=None) -> int:
                 initial_normal=args.initial_normal,
             )  # fmt: skip
             for method in args.methods.split(","):
-                normals = None if method == "no_cbf" else args.initial_normal
+                setting = result_setting(method, options)
                 todo = [
                     e
                     for e in range(args.first_episode, args.first_episode + args.episodes)
-                    if (method, args.policy, executed, normals, f"{suite}/{task}/{level}/{e}")
-                    not in done
+                    if (setting, f"{suite}/{task}/{level}/{e}") not in done
                 ]
                 for start in range(0, len(todo), args.chunk):
                     jobs.append((options, method, tuple(todo[start : start + args.chunk])))

@@ -326,6 +326,7 @@ class EpisodeRunner:
     diagram: Diagram
     scene: LiberoScene
     policy_name: str
+    policy_weights: str | None = None  # recorded with each result (loading.policy_weights)
 
     def __post_init__(self):
         self.simulator = Simulator(self.diagram)
@@ -377,6 +378,7 @@ class EpisodeRunner:
             episode=scenario.episode,
             actions_per_chunk=self._actions_per_chunk,
             initial_normal=self._initial_normal,
+            policy_weights=self.policy_weights,
         )
         monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
         steps, success, stops, solve_ms = 0, False, 0, []

@@ -28,7 +28,12 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-from knows_drake.policies.loading import VLA_DEFAULTS, default_actions_per_chunk
+from knows_drake.policies.loading import (
+    VLA_DEFAULTS,
+    default_actions_per_chunk,
+    policy_weights,
+    vla_kind,
+)
 
 LEVELS = ("I", "II", "III")
 SUITES = ("spatial", "object", "goal", "long")
@@ -151,7 +156,6 @@ def parse_args(argv=None) -> RunOptions:
     for method in methods:
         if method not in METHODS:
             fail(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    from knows_drake.policies.loading import vla_kind
 
     kind = None if args.policy in ("expert", "idle") else vla_kind(args.policy)
     if args.policy not in POLICIES and kind is None:
@@ -259,7 +263,6 @@ def make_policy_system(
     name: str, scenario, scene, *, actions_per_chunk: int = 4, device=None, hooked_layers="all"
 ):
     """The policy as a LeafSystem whose input ports are named after the scene's outputs."""
-    from knows_drake.policies.loading import vla_kind
 
     if name == "idle":
         from knows_drake.systems.idle_policy import IdlePolicy
@@ -306,7 +309,6 @@ def episode_runner(method: str, scenario, options: RunOptions):
         attention_reader,
         libero_filter_config,
     )
-    from knows_drake.policies.loading import vla_kind
 
     key = (
         method,
@@ -344,8 +346,22 @@ def episode_runner(method: str, scenario, options: RunOptions):
             layer, head = options.attention_unit or (None, None)
             kwargs["read_grid"] = attention_reader(policy, layer=layer, head=head)
         diagram = MakeSafeLiberoDiagram(method.removesuffix("_static"), scene, policy, **kwargs)
-        _RUNNERS[key] = EpisodeRunner(method, diagram, scene, options.policy)
+        _RUNNERS[key] = EpisodeRunner(
+            method, diagram, scene, options.policy, policy_weights(options.policy)
+        )
     return _RUNNERS[key]
+
+
+def result_setting(method: str, options: RunOptions):
+    """The RowSetting that rows of `method` run under `options` record: a results file's rows
+    stand for an episode about to run only when they share it (run and the sweep resume so)."""
+    from knows_drake.benchmark.metrics import RowSetting
+
+    actions = None
+    if vla_kind(options.policy) is not None:
+        actions = options.actions_per_chunk or default_actions_per_chunk(options.policy)
+    normal = None if method == "no_cbf" else options.initial_normal
+    return RowSetting(method, options.policy, policy_weights(options.policy), actions, normal)
 
 
 def run_one(method: str, scenario, options: RunOptions):
@@ -362,7 +378,10 @@ def run(*, options: RunOptions, progress: bool = True):
     results_file = ResultsFile(options.results_path)
     finished = results_file.finished()
     scenarios = scenarios_for(options)
-    todo = [(m, s) for m in options.methods for s in scenarios if (m, s.key) not in finished]
+    settings = {m: result_setting(m, options) for m in options.methods}
+    todo = [
+        (m, s) for m in options.methods for s in scenarios if (settings[m], s.key) not in finished
+    ]
     bar = tqdm(
         total=len(todo),
         desc=f"{options.suite}/{options.task} level {options.level}",
@@ -385,8 +404,8 @@ def run(*, options: RunOptions, progress: bool = True):
                 results_file.append(future.result())
                 bar.update()
     bar.close()
-    keys = {(m, s.key) for m in options.methods for s in scenarios}
-    return [r for (m, k), r in results_file.finished().items() if (m, k) in keys]
+    keys = {(settings[m], s.key) for m in options.methods for s in scenarios}
+    return [r for key, r in results_file.finished().items() if key in keys]
 
 
 def main(argv=None) -> int:

@@ -224,16 +224,25 @@ def test_a_warm_start_copies_the_weights_and_drops_only_the_axis_angle_columns(t
         warm_start(HouseVla(tiny_config()), tmp_path / "six")
 
 
-def test_the_retrained_candidate_loads_as_a_policy_knows_can_read():
-    """The H200 retrain committed under benchmarks/results (RESULTS.md, "The GPU retrain")."""
+def test_the_shipped_checkpoint_is_the_retrain_and_knows_can_read_it():
+    """The H200 retrain (RESULTS.md, "The GPU retrain"), shipped since 2026-12-20; the model
+    shipped before it stays loadable from benchmarks/results for its recorded rows."""
     from pathlib import Path
 
-    from knows_drake.policies.loading import house_attention_unit, load_vla
+    from knows_drake.policies.loading import (
+        LEGACY_HOUSE_WEIGHTS,
+        house_attention_unit,
+        load_vla,
+        policy_weights,
+    )
 
-    folder = Path(__file__).parents[1] / "benchmarks/results/house_vla/dart05_h200/policy"
-    policy = load_vla(str(folder), hooked_layers=(1,))
+    assert policy_weights("house") == "3b3d1211b154"
+    previous = Path(__file__).parents[1] / "benchmarks/results/house_vla/clean219"
+    assert policy_weights(str(previous)) == LEGACY_HOUSE_WEIGHTS
+    assert load_vla(str(previous)).model.config.state_encoding == "axis_angle"
+    policy = load_vla("house", hooked_layers=(1,))
     assert policy.model.config.state_encoding == "rotation_6d"
-    assert house_attention_unit(str(folder)) == (1, 0)
+    assert house_attention_unit("house") == (1, 0)
     assert policy.metadata["dataset_episodes"] == 176
     rng = np.random.default_rng(0)
     image = rng.integers(0, 256, (128, 128, 3), dtype=np.uint8)

@@ -86,7 +86,8 @@ def test_results_file_round_trips_and_survives_a_cut_last_line(tmp_path):
     assert [r.key for r in loaded] == [first.key, second.key]
     assert loaded[1].to_json() == second.to_json()
     assert math.isnan(loaded[0].filter_ms_median)
-    assert set(results_file.finished()) == {("naive", first.key), ("naive", second.key)}
+    expected = {(r.setting, r.key) for r in (first, second)}
+    assert set(results_file.finished()) == expected
 
 
 def test_corrupt_line_in_the_middle_is_an_error(tmp_path):

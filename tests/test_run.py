@@ -71,6 +71,39 @@ def test_one_episode_end_to_end_and_resume(tmp_path):
     assert again.stdout.splitlines()[-2] == first.stdout.splitlines()[-2]
 
 
+def test_a_stored_row_stands_for_an_episode_only_in_its_own_setting(tmp_path):
+    """Resuming matches the whole setting: a row of another policy, of other weights behind
+    the name "house", or of another filter start is not this episode's."""
+    import dataclasses
+    import json
+
+    from knows_drake.benchmark.metrics import EpisodeResult, ResultsFile
+    from knows_drake.policies.loading import LEGACY_HOUSE_WEIGHTS
+    from knows_drake.run import RunOptions, result_setting
+
+    row = {
+        "key": "spatial/0/II/0", "method": "naive", "policy": "expert", "suite": "spatial",
+        "task_index": 0, "level": "II", "episode": 0, "success": True,
+        "collision_displacement": False, "collision_contact": False, "steps": 9,
+        "first_displacement_step": None, "first_contact_step": None,
+        "max_displacement_m": 0.0, "initial_normal": "separating",
+    }  # fmt: skip
+    house = {**row, "policy": "house", "actions_per_chunk": 8}  # written before the weights
+    path = tmp_path / "results.jsonl"
+    for r in (row, {**row, "policy": "idle"}, {**row, "initial_normal": None}, house):
+        path.open("a").write(json.dumps(r) + "\n")
+    finished = ResultsFile(path).finished()
+    expert = RunOptions(policy="expert", methods=("naive",))
+    assert (result_setting("naive", expert), row["key"]) in finished
+    assert len([k for k in finished if k[0].policy == "expert"]) == 2  # separating, centre
+    shipped = result_setting("naive", RunOptions(policy="house"))
+    assert shipped.policy_weights != LEGACY_HOUSE_WEIGHTS  # the model shipped now is another
+    assert (shipped, row["key"]) not in finished
+    old = dataclasses.replace(shipped, policy_weights=LEGACY_HOUSE_WEIGHTS)
+    assert (old, row["key"]) in finished
+    assert EpisodeResult.from_json(json.dumps(house)).setting == old
+
+
 @pytest.mark.slow
 def test_the_default_policy_is_the_shipped_house_vla(tmp_path):
     results = tmp_path / "results.jsonl"
@@ -82,6 +115,7 @@ def test_the_default_policy_is_the_shipped_house_vla(tmp_path):
     line = results.read_text().splitlines()[0]
     assert '"policy": "house"' in line and '"error": ""' in line
     assert '"actions_per_chunk": 8' in line  # recorded: re-planning changes what a VLA does
+    assert '"policy_weights": "3b3d1211b154"' in line  # which model "house" was
 
 
 def test_knows_on_a_checkpoint_without_head_selection_is_refused_up_front(unselected_checkpoint):

@@ -1,19 +1,26 @@
-"""benchmarks/safelibero_sweep.py: rows keep the actions a VLA executed per chunk and where the
-filter started its normals, so that runs at different settings neither resume into each other
-nor share a table row."""
+"""benchmarks/safelibero_sweep.py: rows keep the policy's weights, the actions a VLA executed per
+chunk and where the filter started its normals, so that runs at different settings neither
+resume into each other nor share a table row."""
 
 import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from safelibero_sweep import (  # noqa: E402
-    actions_per_chunk,
-    initial_normal,
-    main,
-    policy_label,
-    table,
-)
+from safelibero_sweep import main, policy_label, table  # noqa: E402
+
+from knows_drake.benchmark.metrics import row_setting
+from knows_drake.policies.loading import LEGACY_HOUSE_WEIGHTS
+
+OLD = LEGACY_HOUSE_WEIGHTS
+
+
+def actions_per_chunk(row):
+    return row_setting(row).actions_per_chunk
+
+
+def initial_normal(row):
+    return row_setting(row).initial_normal
 
 
 def row(policy="house", success=True, **extra):
@@ -30,8 +37,16 @@ def test_rows_without_the_field_ran_the_house_vla_at_four():
     assert actions_per_chunk(row(actions_per_chunk=8)) == 8
     assert actions_per_chunk(row(policy="expert")) is None
     assert actions_per_chunk(row(policy="expert", actions_per_chunk=None)) is None
-    assert policy_label(row(actions_per_chunk=8)) == "house x8"
+    assert policy_label(row(actions_per_chunk=8)) == f"house@{OLD} x8"
     assert policy_label(row(policy="idle")) == "idle"
+
+
+def test_rows_naming_the_shipped_model_without_weights_ran_the_one_shipped_then():
+    old, new = row(actions_per_chunk=8), row(actions_per_chunk=8, policy_weights="3b3d1211b154")
+    assert row_setting(old).policy_weights == OLD != row_setting(new).policy_weights
+    assert policy_label(new) == "house@3b3d1211b154 x8"
+    assert len(table([old, new]).splitlines()[2:]) == 2  # two models, two table rows
+    assert row_setting(row(policy="expert")).policy_weights is None
 
 
 def test_filtered_rows_without_the_field_started_along_the_centre_line():
@@ -40,7 +55,8 @@ def test_filtered_rows_without_the_field_started_along_the_centre_line():
     assert initial_normal(row(method="naive", initial_normal="separating")) == "separating"
     old, new = row(method="naive", actions_per_chunk=8), row(method="naive", actions_per_chunk=8)
     new["initial_normal"] = "separating"
-    assert policy_label(old) == "house x8, centre normals" and policy_label(new) == "house x8"
+    assert policy_label(old) == f"house@{OLD} x8, centre normals"
+    assert policy_label(new) == f"house@{OLD} x8"
     assert len(table([old, new]).splitlines()[2:]) == 2
 
 
@@ -48,7 +64,7 @@ def test_the_table_keeps_settings_apart(tmp_path, capsys):
     rows = [row(), row(success=False, actions_per_chunk=8)]
     lines = table(rows).splitlines()[2:]
     assert len(lines) == 2
-    assert "| house x4 | 1 | 100 |" in lines[0] and "| house x8 | 1 | 0 |" in lines[1]
+    assert f"| house@{OLD} x4 | 1 | 100 |" in lines[0] and f"| house@{OLD} x8 | 1 | 0 |" in lines[1]
     results = tmp_path / "sweep.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert main(["--table-only", "--results", str(results)]) == 0

@@ -69,6 +69,13 @@ class EpisodeResult:
     # Filtered methods: where each new obstacle's virtual normal started
     # (CbfQpConfig.initial_normal); None: no filter.
     initial_normal: str | None = None
+    # House-VLA policies: their weights' sha256 (12 hex digits, loading.policy_weights), so that
+    # rows of two models behind one name stay apart; None: the name identifies the policy.
+    policy_weights: str | None = None
+
+    @property
+    def setting(self) -> "RowSetting":
+        return row_setting(dataclasses.asdict(self))
 
     @property
     def collision(self) -> bool:
@@ -110,6 +117,42 @@ class EpisodeResult:
         return cls(**values)
 
 
+@dataclass(frozen=True)
+class RowSetting:
+    """What a stored row must share with an episode about to run to stand for it when a sweep
+    resumes, and what keeps two rows of one cell apart in a table."""
+
+    method: str
+    policy: str
+    policy_weights: str | None
+    actions_per_chunk: int | None
+    initial_normal: str | None
+
+
+def row_setting(row: Mapping) -> RowSetting:
+    """The setting of result row `row` (a dict as read from JSON). Fields that rows written
+    before them lack (or hold as null) take the value those rows ran with: house-VLA rows
+    executed 4 actions per chunk, filtered rows started their normals along the centre line,
+    and rows naming "house" ran the checkpoint shipped then (loading.LEGACY_HOUSE_WEIGHTS)."""
+    from knows_drake.policies.loading import (
+        LEGACY_ACTIONS_PER_CHUNK,
+        LEGACY_HOUSE_WEIGHTS,
+        vla_kind,
+    )
+
+    policy, method = row["policy"], row["method"]
+    actions = row.get("actions_per_chunk")
+    if actions is None and vla_kind(policy):
+        actions = LEGACY_ACTIONS_PER_CHUNK
+    normal = row.get("initial_normal")
+    if normal is None and method != "no_cbf":
+        normal = "centre"
+    weights = row.get("policy_weights")
+    if weights is None and policy == "house":
+        weights = LEGACY_HOUSE_WEIGHTS
+    return RowSetting(method, policy, weights, actions, normal)
+
+
 def _json_number(value):
     return None if isinstance(value, float) and not math.isfinite(value) else value
 
@@ -132,6 +175,7 @@ def episode_result(
     error="",
     actions_per_chunk=None,
     initial_normal=None,
+    policy_weights=None,
 ) -> EpisodeResult:
     return EpisodeResult(
         key=key,
@@ -154,6 +198,7 @@ def episode_result(
         error=error,
         actions_per_chunk=actions_per_chunk,
         initial_normal=initial_normal,
+        policy_weights=policy_weights,
     )
 
 
@@ -217,7 +262,8 @@ def format_summary(summaries: Sequence[Summary]) -> str:
 
 class ResultsFile:
     """Append-only JSON lines, one per finished episode, flushed to disk as each one ends so
-    that a sweep that dies keeps what it finished; a re-run skips finished (method, key)."""
+    that a sweep that dies keeps what it finished; a re-run skips the episodes it finished in
+    the same setting (RowSetting: method, policy, its weights, actions per chunk, normals)."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
@@ -238,8 +284,9 @@ class ResultsFile:
                 raise ValueError(f"{self.path}:{number}: not a result line ({error})") from None
         return rows
 
-    def finished(self) -> Mapping[tuple[str, str], EpisodeResult]:
-        return {(r.method, r.key): r for r in self.results()}
+    def finished(self) -> Mapping[tuple["RowSetting", str], EpisodeResult]:
+        """(setting, scenario key) -> the row that finished it."""
+        return {(r.setting, r.key): r for r in self.results()}
 
     def append(self, result: EpisodeResult) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -11,6 +11,8 @@ Every backend satisfies knows_drake.policies.interface.Policy.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import re
 from pathlib import Path
@@ -18,10 +20,14 @@ from pathlib import Path
 VLA_KINDS = ("house", "pi05", "remote")
 # Per VLA backend: (actions executed per chunk, rendered image size) unless given. openpi runs
 # pi0.5 with 5 of 10; the house VLA executes its whole chunk of 8, which succeeded at least as
-# often as 2, 4 or 6 on every task measured (benchmarks/RESULTS.md, "actions per chunk").
+# often as 2, 4 or 6 on every task measured (benchmarks/RESULTS.md, "actions per chunk"; the
+# model shipped now: 14 of 24 episodes of its weakest task at 8, 12 at 4).
 VLA_DEFAULTS = {"house": (8, 128), "pi05": (5, 224), "remote": (5, 224)}
 # What result rows written before they recorded the setting ran VLAs at (the default then).
 LEGACY_ACTIONS_PER_CHUNK = 4
+# The weights that rows naming "house" ran before rows recorded them (policy_weights): the
+# checkpoint shipped until 2026-12-20, trained on 219 clean demonstrations.
+LEGACY_HOUSE_WEIGHTS = "ad11b9ec2c7d"
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
@@ -59,6 +65,26 @@ def house_attention_unit(name: str) -> tuple[int, int] | None:
     config = json.loads((folder / CONFIG).read_text()).get("config", {})
     layer, head = config.get("attention_layer"), config.get("attention_head")
     return None if layer is None or head is None else (int(layer), int(head))
+
+
+def policy_weights(name: str) -> str | None:
+    """The first 12 hex digits of the sha256 of house-VLA checkpoint `name`'s weights ('house':
+    the shipped one), recorded in every result row so that rows of two models behind one name
+    (a folder retrained in place, or the shipped model across a release) never pass for each
+    other; None for other policies, whose name is their identity."""
+    if vla_kind(name) != "house":
+        return None
+    from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT, WEIGHTS
+
+    folder = SHIPPED_CHECKPOINT if name == "house" else Path(name)
+    path = folder / WEIGHTS
+    stat = path.stat()  # the key: a file rewritten in place is hashed again
+    return _file_sha256(path, stat.st_mtime_ns, stat.st_size)[:12]
+
+
+@functools.cache
+def _file_sha256(path: Path, _mtime_ns: int, _size: int) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def load_vla(
@@ -111,10 +137,12 @@ def default_actions_per_chunk(name: str) -> int:
 
 __all__ = [
     "LEGACY_ACTIONS_PER_CHUNK",
+    "LEGACY_HOUSE_WEIGHTS",
     "VLA_DEFAULTS",
     "VLA_KINDS",
     "default_actions_per_chunk",
     "house_attention_unit",
     "load_vla",
+    "policy_weights",
     "vla_kind",
 ]
