@@ -4,9 +4,12 @@ Runs a few episodes per task with a ground-truth safety filter (the `naive` meth
 obstacle's true ellipsoid), so that the policy behaves as it would unobstructed; at every chunk
 it recomputes the grids of every (layer, head) for both cameras from the hooked layer inputs
 and scores each unit by the attention mass on the phase-appropriate object (the target while
-reaching, the destination once the target is lifted), projected from ground-truth ellipsoids.
-Saves a layer x head heatmap per camera, the scores as JSON and, with --write, the best
-agent-view unit into the checkpoint's config.json.
+reaching, the destination once the target is lifted), projected from ground-truth ellipsoids
+(the paper's criterion, `--criterion mass`), and by the share of frames in which that object
+holds more of the unit's mass than every other movable object (`--criterion lead`: what the
+target estimator's argmax needs). Saves a layer x head heatmap per camera, both scores as JSON
+and, with --write, the best agent-view unit by the chosen criterion into the checkpoint's
+config.json.
 
     python -m knows_drake.diagrams.select_heads --checkpoint runs/house_vla/policy \\
         --cells spatial:0:I,object:0:I --episodes 2 --out runs/heads --write
@@ -21,7 +24,9 @@ from pathlib import Path
 
 from knows_drake.attention.extraction import all_grids
 from knows_drake.attention.head_selection import (
+    CRITERIA,
     HeadScores,
+    leads,
     object_masses,
     phase_objects,
     save_heatmaps,
@@ -81,11 +86,12 @@ def score_episodes(
                 start.setdefault("height", height)
                 phase = task_phase(height, start["height"])
                 focus, _ = phase_objects(phase, target, destination)
-                ellipsoids = {focus: ground_truth_ellipsoid(scene, focus)}
+                ellipsoids = {n: ground_truth_ellipsoid(scene, n) for n in scene_objects(scene)}
+                ellipsoids.setdefault(focus, ground_truth_ellipsoid(scene, focus))
                 for camera, name in zip(CAMERAS, (AGENTVIEW, WRIST), strict=True):
                     grids = all_grids(policy.model, policy_step.chunk, scenario.instruction, camera)
-                    mass = object_masses(grids, ellipsoids, scene.camera_info(name))[focus]
-                    scores.add(camera, phase, mass)
+                    masses = object_masses(grids, ellipsoids, scene.camera_info(name))
+                    scores.add(camera, phase, masses[focus], leads(masses, focus))
 
             result = runner.run(scenario, on_step=on_step)
             cut = max_steps is not None and result.error.startswith("StopIteration")
@@ -100,6 +106,11 @@ def score_episodes(
     return scores, log
 
 
+def scene_objects(scene) -> tuple[str, ...]:
+    """The objects a unit's attention competes for: every movable object (obstacles too)."""
+    return tuple(scene.movable_object_names)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", default=None, help="checkpoint folder (default: shipped)")
@@ -108,6 +119,11 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=2, help="episodes per cell")
     parser.add_argument("--out", type=Path, default=Path("runs/heads"))
     parser.add_argument("--write", action="store_true", help="store the unit in the checkpoint")
+    parser.add_argument(
+        "--criterion", choices=CRITERIA, default="mass",
+        help="mass: mean mass on the task object (the paper's); lead: share of frames in which "
+        "it holds the most mass of all objects",
+    )  # fmt: skip
     parser.add_argument(
         "--actions-per-chunk", type=int, default=default_actions_per_chunk("house"),
         help="actions the policy executes per chunk while it is scored",
@@ -126,16 +142,23 @@ def main(argv=None) -> int:
         checkpoint, cells, range(args.episodes), actions_per_chunk=args.actions_per_chunk
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    layer, head = scores.best("agentview")
-    summary = {"best_agentview_unit": [layer, head], "episodes": log, **scores.to_json()}
+    layer, head = scores.best("agentview", args.criterion)
+    summary = {
+        "criterion": args.criterion,
+        "best_agentview_unit": [layer, head],
+        **{f"best_agentview_unit_by_{c}": list(scores.best("agentview", c)) for c in CRITERIA},
+        "episodes": log,
+        **scores.to_json(),
+    }
     (args.out / "head_scores.json").write_text(json.dumps(summary, indent=1))
     paths = save_heatmaps(scores, args.out)
     print(f"best agent-view unit: layer {layer}, head {head}; heatmaps: {[str(p) for p in paths]}")
     if args.write:
         write_attention_unit(
             checkpoint, layer, head, cells=args.cells, episodes=args.episodes,
-            actions_per_chunk=args.actions_per_chunk,
+            actions_per_chunk=args.actions_per_chunk, criterion=args.criterion,
             mean_mass=float(scores.mean("agentview")[layer, head]),
+            lead_share=float(scores.mean("agentview", criterion="lead")[layer, head]),
         )  # fmt: skip
         print(f"written into {checkpoint / 'config.json'}")
     return 0

@@ -7,6 +7,7 @@ import pytest
 
 from knows_drake.attention.head_selection import (
     HeadScores,
+    leads,
     object_masses,
     task_phase,
     write_attention_unit,
@@ -38,6 +39,30 @@ def test_scores_pick_the_unit_with_most_mass_over_both_phases():
     with pytest.raises(ValueError, match="no frames"):
         scores.mean("wrist")
     assert task_phase(0.93, 0.90) == "reach" and task_phase(0.95, 0.90) == "place"
+
+
+def test_the_lead_criterion_prefers_a_unit_that_puts_the_object_first():
+    """Unit (0, 0) gives the target more mass on average but spreads more on the plate; unit
+    (0, 1) gives it less, yet more than any other object: the estimator's argmax needs that."""
+    frames = [
+        {"target": [[0.5, 0.2]], "plate": [[0.6, 0.1]]},
+        {"target": [[0.5, 0.2]], "plate": [[0.6, 0.1]]},
+        {"target": [[0.3, 0.2]], "plate": [[0.1, 0.1]]},
+    ]
+    scores = HeadScores(layers=1, heads=2)
+    for frame in frames:
+        masses = {name: np.array(mass) for name, mass in frame.items()}
+        scores.add("agentview", "reach", masses["target"], leads(masses, "target"))
+    assert scores.best("agentview") == (0, 0)
+    assert scores.best("agentview", "lead") == (0, 1)
+    np.testing.assert_allclose(scores.mean("agentview", criterion="lead"), [[1 / 3, 1.0]])
+    assert set(scores.to_json()["lead"]) == {"agentview/reach"}
+    alone = {"target": np.array([[0.0, 0.1]])}
+    np.testing.assert_array_equal(leads(alone, "target"), [[1.0, 1.0]])  # nothing competes
+    with pytest.raises(ValueError, match="criterion"):
+        scores.mean("agentview", criterion="entropy")
+    with pytest.raises(ValueError, match="no frames.*lead"):
+        HeadScores(1, 2, sums={("wrist", "reach"): np.zeros((1, 2))}).mean("wrist", None, "lead")
 
 
 def test_the_unit_is_written_into_the_checkpoint(tmp_path):
@@ -75,3 +100,5 @@ def test_scoring_runs_on_a_libero_episode(tmp_path):
     assert scores.frames[("agentview", "reach")] == scores.frames[("wrist", "reach")] >= 2
     mass = scores.mean("agentview")
     assert mass.shape == (2, 4) and np.all(mass >= 0) and np.all(mass <= 1) and mass.max() > 0
+    lead = scores.mean("agentview", criterion="lead")  # every object of the scene competed
+    assert lead.shape == (2, 4) and np.all((lead >= 0) & (lead <= 1))

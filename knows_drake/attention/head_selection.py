@@ -60,40 +60,65 @@ def object_masses(
     }
 
 
+CRITERIA = ("mass", "lead")
+
+
+def leads(masses: Mapping[str, np.ndarray], focus: str) -> np.ndarray:
+    """(layers, heads) 1 where `focus` holds more of the unit's mass than any other object of
+    `masses` (object_masses' output), else 0: what the target estimator's argmax needs, which
+    a high mass alone does not give when the unit spreads it over several objects."""
+    others = [m for name, m in masses.items() if name != focus]
+    if not others:
+        return np.ones_like(masses[focus])
+    return (masses[focus] > np.max(others, axis=0)).astype(float)
+
+
 @dataclass
 class HeadScores:
-    """Sums of per-frame attention mass on the phase-appropriate object, per camera and phase."""
+    """Per camera and phase: sums of per-frame attention mass on the phase-appropriate object
+    and, where given, of the frames in which that object leads every other one."""
 
     layers: int
     heads: int
     sums: dict = field(default_factory=dict)  # (camera, phase) -> (layers, heads)
     frames: dict = field(default_factory=dict)  # (camera, phase) -> count
+    lead_sums: dict = field(default_factory=dict)  # (camera, phase) -> (layers, heads)
 
-    def add(self, camera: str, phase: str, mass: np.ndarray) -> None:
+    def add(self, camera: str, phase: str, mass: np.ndarray, lead=None) -> None:
         if phase not in PHASES:
             raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
         mass = np.asarray(mass, dtype=float)
-        if mass.shape != (self.layers, self.heads):
-            raise ValueError(f"mass must be ({self.layers}, {self.heads}), got {mass.shape}")
+        shape = (self.layers, self.heads)
+        if mass.shape != shape or (lead is not None and np.shape(lead) != shape):
+            raise ValueError(f"mass and lead must be {shape}, got {mass.shape}")
         key = (camera, phase)
         self.sums[key] = self.sums.get(key, 0.0) + mass
         self.frames[key] = self.frames.get(key, 0) + 1
+        if lead is not None:
+            self.lead_sums[key] = self.lead_sums.get(key, 0.0) + np.asarray(lead, dtype=float)
 
-    def mean(self, camera: str, phase: str | None = None) -> np.ndarray:
-        """Mean per-frame mass; phase None: both phases, each weighted by its frames."""
+    def mean(self, camera: str, phase: str | None = None, criterion: str = "mass") -> np.ndarray:
+        """Per unit, the mean per-frame mass ("mass") or the share of frames in which the
+        object leads ("lead"); phase None: both phases, each weighted by its frames."""
+        if criterion not in CRITERIA:
+            raise ValueError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
+        sums = self.sums if criterion == "mass" else self.lead_sums
         phases = PHASES if phase is None else (phase,)
-        keys = [(camera, p) for p in phases if (camera, p) in self.sums]
+        keys = [(camera, p) for p in phases if (camera, p) in sums]
         if not keys:
-            raise ValueError(f"no frames recorded for camera {camera!r}, phase {phase}")
-        return sum(self.sums[k] for k in keys) / sum(self.frames[k] for k in keys)
+            raise ValueError(
+                f"no frames recorded for camera {camera!r}, phase {phase} ({criterion})"
+            )
+        return sum(sums[k] for k in keys) / sum(self.frames[k] for k in keys)
 
-    def best(self, camera: str = "agentview") -> tuple[int, int]:
-        """The (layer, head) with the highest mean mass over both phases."""
-        layer, head = np.unravel_index(int(np.argmax(self.mean(camera))), (self.layers, self.heads))
+    def best(self, camera: str = "agentview", criterion: str = "mass") -> tuple[int, int]:
+        """The (layer, head) with the highest score over both phases (the paper's: mass)."""
+        score = self.mean(camera, criterion=criterion)
+        layer, head = np.unravel_index(int(np.argmax(score)), (self.layers, self.heads))
         return int(layer), int(head)
 
     def to_json(self) -> dict:
-        return {
+        record = {
             "layers": self.layers,
             "heads": self.heads,
             "mean": {
@@ -102,6 +127,12 @@ class HeadScores:
             },
             "frames": {f"{camera}/{phase}": n for (camera, phase), n in self.frames.items()},
         }
+        if self.lead_sums:
+            record["lead"] = {
+                f"{camera}/{phase}": self.mean(camera, phase, "lead").tolist()
+                for camera, phase in self.lead_sums
+            }
+        return record
 
 
 def save_heatmaps(scores: HeadScores, directory) -> list[Path]:
