@@ -189,7 +189,7 @@ def main(argv=None) -> int:
                 "actions_per_chunk": args.actions_per_chunk,
                 "policy_weights": policy_weights(p),
             }
-        )  # fmt: skip
+        )
         for p in policies
     ]
     jobs = [
