@@ -37,11 +37,14 @@ _POLICIES: dict = {}  # per process: checkpoint -> ChunkExecutor
 def run_policy_episode(
     checkpoint: str, suite: str, task: str, instruction: str, episode: int, *,
     image_size: int, actions_per_chunk: int, max_steps: int | None = None,
+    temporal_ensemble: float | None = None,
 ) -> dict:  # fmt: skip
-    """One episode of the VLA at `checkpoint` ('house' = the shipped one); a JSON-ready record."""
+    """One episode of the VLA at `checkpoint` ('house' = the shipped one); a JSON-ready record.
+    `temporal_ensemble`: infer at every step and apply ACT's weighted mean with this decay
+    (TemporalEnsembleExecutor) instead of `actions_per_chunk` actions of each chunk."""
     import torch
 
-    from knows_drake.policies.chunking import ChunkExecutor
+    from knows_drake.policies.chunking import ChunkExecutor, TemporalEnsembleExecutor
     from knows_drake.policies.demos import (
         max_steps_for,
         reset_task_scene,
@@ -52,10 +55,14 @@ def run_policy_episode(
     from knows_drake.policies.house_vla import load_house_policy
 
     torch.set_num_threads(1)  # one episode per core
-    key = (checkpoint, actions_per_chunk)
+    key = (checkpoint, actions_per_chunk, temporal_ensemble)
     if key not in _POLICIES:
         policy = load_house_policy(None if checkpoint == "house" else checkpoint)
-        _POLICIES[key] = ChunkExecutor(policy, actions_per_chunk)
+        _POLICIES[key] = (
+            ChunkExecutor(policy, actions_per_chunk)
+            if temporal_ensemble is None
+            else TemporalEnsembleExecutor(policy, temporal_ensemble)
+        )
     executor = _POLICIES[key]
     started = time.perf_counter()
     scene, init_states = task_scene(suite, task, image_size)
@@ -86,6 +93,8 @@ def label(record: dict) -> str:
         return "expert"
     weights = record.get("policy_weights") or (LEGACY_HOUSE_WEIGHTS if policy == "house" else None)
     name = f"{policy}@{weights}" if weights else policy
+    if record.get("temporal_ensemble") is not None:
+        return f"{name} ensemble {record['temporal_ensemble']:g}"
     return f"{name} x{record.get('actions_per_chunk', LEGACY_ACTIONS_PER_CHUNK)}"
 
 
@@ -97,6 +106,8 @@ def _job(job: dict) -> dict:
 
         fields["actions_per_chunk"] = job["actions_per_chunk"]
         fields["policy_weights"] = policy_weights(job["policy"])
+        if job["temporal_ensemble"] is not None:
+            fields.update(actions_per_chunk=1, temporal_ensemble=job["temporal_ensemble"])
     try:
         if job["policy"] == "expert":
             record = run_expert_episode(job["suite"], job["task"], job["episode"])
@@ -105,6 +116,7 @@ def _job(job: dict) -> dict:
             record = run_policy_episode(
                 job["policy"], job["suite"], job["task"], job["instruction"], job["episode"],
                 image_size=job["image_size"], actions_per_chunk=job["actions_per_chunk"],
+                temporal_ensemble=job["temporal_ensemble"],
             )  # fmt: skip
         return {**fields, **record}
     except Exception as error:  # noqa: BLE001 - one broken episode must not end the run
@@ -154,6 +166,11 @@ def main(argv=None) -> int:
         "--actions-per-chunk", type=int, default=None,
         help="actions executed per chunk (default: the house VLA's, as in run)",
     )  # fmt: skip
+    parser.add_argument(
+        "--temporal-ensemble", type=float, default=None, metavar="DECAY",
+        help="infer at every step and apply ACT's weighted mean of the live chunks' predictions "
+        "(weights exp(-DECAY i), the oldest first; ACT uses 0.01) instead of --actions-per-chunk",
+    )  # fmt: skip
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--results", type=Path)
@@ -164,6 +181,8 @@ def main(argv=None) -> int:
         args.actions_per_chunk = default_actions_per_chunk("house")
     if args.actions_per_chunk < 1:
         parser.error("--actions-per-chunk must be at least 1")
+    if args.temporal_ensemble is not None and not args.temporal_ensemble >= 0:
+        parser.error("--temporal-ensemble (the decay) must be non-negative")
     from knows_drake.policies.scripted_expert import UnsupportedTaskError, derive_plan
     from knows_drake.sim.libero_setup import task_bddl_file
 
@@ -188,6 +207,7 @@ def main(argv=None) -> int:
                 "policy": p,
                 "actions_per_chunk": args.actions_per_chunk,
                 "policy_weights": policy_weights(p),
+                "temporal_ensemble": args.temporal_ensemble,
             }
         )
         for p in policies
@@ -201,6 +221,7 @@ def main(argv=None) -> int:
             episode=episode,
             image_size=args.image_size,
             actions_per_chunk=args.actions_per_chunk,
+            temporal_ensemble=args.temporal_ensemble,
         )  # fmt: skip
         for suite, name, instruction in tasks
         for episode in episodes

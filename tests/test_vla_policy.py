@@ -4,7 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from knows_drake.policies.chunking import ChunkExecutor, proprio_state
+from knows_drake.policies.chunking import (
+    ChunkExecutor,
+    TemporalEnsembleExecutor,
+    proprio_state,
+)
 from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig, HouseVlaPolicy
 from knows_drake.policies.interface import Observation
 
@@ -47,6 +51,25 @@ def test_the_executor_runs_n_actions_of_each_chunk_then_infers_again():
     assert 1 in taken[0][1].layer_inputs  # the hooked layer's input rides along
     executor.reset()
     assert executor.act(observation(9))[1] is not None
+
+
+def test_the_temporal_ensemble_averages_every_live_chunks_prediction_for_the_step():
+    policy, calls = tiny_policy(chunk=4)
+    decay = 0.5
+    executor = TemporalEnsembleExecutor(policy, decay=decay)
+    chunks = [policy.infer(observation(i)).actions.astype(float) for i in range(6)]
+    calls.clear()
+    taken = [executor.act(observation(i))[0] for i in range(6)]
+    assert len(calls) == executor.inferences == 6  # a chunk at every step
+    np.testing.assert_allclose(taken[0][:-1], chunks[0][0][:-1], rtol=1e-6)
+    # Step 5: chunks 2..5 are live (H = 4), predicting it at indices 3, 2, 1, 0.
+    live = np.stack([chunks[2][3], chunks[3][2], chunks[4][1], chunks[5][0]])
+    weights = np.exp(-decay * np.arange(4))  # the oldest weighted most
+    expected = weights @ live / weights.sum()
+    np.testing.assert_allclose(taken[5][:-1], expected[:-1], rtol=1e-5, atol=1e-7)
+    assert taken[5][-1] == np.sign(expected[-1])  # the gripper: open or closed, not between
+    with pytest.raises(ValueError, match="decay"):
+        TemporalEnsembleExecutor(policy, decay=-1.0)
 
 
 def test_actions_per_chunk_must_fit_the_chunk():

@@ -3,9 +3,13 @@
 A VLA predicts H actions at a time; executing the first N of them and then asking again (openpi
 runs pi0.5 with 5 of 10) trades reactivity for fewer forward passes. `ChunkExecutor` is that
 loop, framework-free; systems/vla_policy.py is the same loop as a Drake block.
+`TemporalEnsembleExecutor` is ACT's alternative (Zhao et al. 2023): infer at every step and
+apply a weighted mean of every live chunk's prediction for this step.
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 
@@ -57,3 +61,38 @@ class ChunkExecutor:
         action = self._chunk.actions[self._index]
         self._index += 1
         return np.array(action), fresh
+
+
+class TemporalEnsembleExecutor:
+    """Infers a chunk at every step and applies the weighted mean of the predictions that the
+    last H chunks made for this step, the oldest weighted most (weight exp(-decay * i), i = 0
+    for the oldest, as in ACT). The gripper (the last action entry) takes the sign of its
+    weighted mean, since a half-closed command is none of the two the policy was taught."""
+
+    actions_per_chunk = 1  # a fresh chunk at every step
+
+    def __init__(self, policy: Policy, decay: float = 0.01):
+        if not decay >= 0.0:
+            raise ValueError(f"decay must be non-negative, got {decay}")
+        self.policy = policy
+        self.decay = float(decay)
+        self.reset()
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self._chunks: deque[np.ndarray] = deque(maxlen=self.policy.chunk_length)
+        self.inferences = 0
+
+    def act(self, observation: Observation) -> tuple[np.ndarray, ActionChunk]:
+        """(the action to apply now, the chunk inferred at this step)."""
+        fresh = self.policy.infer(observation)
+        self.inferences += 1
+        self._chunks.append(np.asarray(fresh.actions, dtype=float))
+        # The chunk inferred k steps ago predicted this step at index k (oldest first).
+        ages = range(len(self._chunks) - 1, -1, -1)
+        predictions = np.stack([c[k] for c, k in zip(self._chunks, ages, strict=True)])
+        weights = np.exp(-self.decay * np.arange(len(predictions)))
+        action = weights @ predictions / weights.sum()
+        if action[-1] != 0.0:
+            action[-1] = np.sign(action[-1])
+        return action, fresh
