@@ -263,7 +263,6 @@ def make_policy_system(
     name: str, scenario, scene, *, actions_per_chunk: int = 4, device=None, hooked_layers="all"
 ):
     """The policy as a LeafSystem whose input ports are named after the scene's outputs."""
-
     if name == "idle":
         from knows_drake.systems.idle_policy import IdlePolicy
 
