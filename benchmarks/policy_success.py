@@ -86,12 +86,12 @@ def label(record: dict) -> str:
     """The policy with its weights and the actions it executes per chunk
     ("house@3b3d1211b154 x8"); records written before those were recorded ran VLAs at 4, the
     default then, and "house" was the checkpoint shipped then (loading.LEGACY_HOUSE_WEIGHTS)."""
-    from knows_drake.policies.loading import LEGACY_ACTIONS_PER_CHUNK, LEGACY_HOUSE_WEIGHTS
+    from knows_drake.policies.loading import LEGACY_ACTIONS_PER_CHUNK, recorded_policy_weights
 
     policy = record["policy"]
     if policy == "expert":
         return "expert"
-    weights = record.get("policy_weights") or (LEGACY_HOUSE_WEIGHTS if policy == "house" else None)
+    weights = recorded_policy_weights(record)
     name = f"{policy}@{weights}" if weights else policy
     if record.get("temporal_ensemble") is not None:
         return f"{name} ensemble {record['temporal_ensemble']:g}"

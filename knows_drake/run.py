@@ -222,7 +222,7 @@ def missing_attention_unit(policy: str, methods) -> str | None:
     """Why `methods` cannot run on house-VLA checkpoint `policy`: one of them reads its
     attention and head selection chose no unit in it; None when they can (or it is no house
     checkpoint: the pi0.5 and policy checks are parse_args')."""
-    from knows_drake.policies.loading import house_attention_unit, vla_kind
+    from knows_drake.policies.loading import house_attention_unit
 
     if not set(methods) & set(ATTENTION_METHODS) or vla_kind(policy) != "house":
         return None

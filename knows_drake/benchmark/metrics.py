@@ -136,7 +136,7 @@ def row_setting(row: Mapping) -> RowSetting:
     and rows naming "house" ran the checkpoint shipped then (loading.LEGACY_HOUSE_WEIGHTS)."""
     from knows_drake.policies.loading import (
         LEGACY_ACTIONS_PER_CHUNK,
-        LEGACY_HOUSE_WEIGHTS,
+        recorded_policy_weights,
         vla_kind,
     )
 
@@ -147,10 +147,7 @@ def row_setting(row: Mapping) -> RowSetting:
     normal = row.get("initial_normal")
     if normal is None and method != "no_cbf":
         normal = "centre"
-    weights = row.get("policy_weights")
-    if weights is None and policy == "house":
-        weights = LEGACY_HOUSE_WEIGHTS
-    return RowSetting(method, policy, weights, actions, normal)
+    return RowSetting(method, policy, recorded_policy_weights(row), actions, normal)
 
 
 def _json_number(value):

@@ -82,6 +82,15 @@ def policy_weights(name: str) -> str | None:
     return _file_sha256(path, stat.st_mtime_ns, stat.st_size)[:12]
 
 
+def recorded_policy_weights(row) -> str | None:
+    """The weights a result row ran: its `policy_weights` field, or for rows written before
+    the field that name "house", the checkpoint shipped then (LEGACY_HOUSE_WEIGHTS)."""
+    weights = row.get("policy_weights")
+    if weights is None and row["policy"] == "house":
+        return LEGACY_HOUSE_WEIGHTS
+    return weights
+
+
 @functools.cache
 def _file_sha256(path: Path, _mtime_ns: int, _size: int) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -144,5 +153,6 @@ __all__ = [
     "house_attention_unit",
     "load_vla",
     "policy_weights",
+    "recorded_policy_weights",
     "vla_kind",
 ]
