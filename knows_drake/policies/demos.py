@@ -162,21 +162,28 @@ def record_episode(
     max_steps,
     layouts: str = "libero",
     action_noise: float = 0.0,
+    invisible_obstacle: bool = False,
 ) -> tuple[bool, list[dict]]:
     """One expert episode of a standard LIBERO task: (success, frames).
 
     With `action_noise` > 0 the arm executes the expert's action plus Gaussian noise of that
     standard deviation on the six arm dimensions (normalised units, seeded by the episode),
     while each frame is labelled with the expert's clean action (DART): the demonstrations then
-    show how the expert recovers from the small deviations a learned policy makes."""
+    show how the expert recovers from the small deviations a learned policy makes.
+    With `invisible_obstacle` the executed action also passes a CBF-QP filter that avoids one
+    obstacle which is not in the scene (knows_drake.policies.deflection, seeded by the
+    episode); labels stay the expert's own actions, so the frames show it carrying on after a
+    safety filter has pushed it off its path."""
     from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
     from knows_drake.sim.libero_setup import task_bddl_file
 
     scene, init_states = task_scene(libero_suite, name, image_size)
     reset_task_scene(scene, init_states, episode, layouts)
-    expert = ScriptedExpert.from_scene(derive_plan(task_bddl_file(libero_suite, name)), scene)
+    plan = derive_plan(task_bddl_file(libero_suite, name))
+    expert = ScriptedExpert.from_scene(plan, scene)
     frames = []
     noise = np.random.default_rng([NOISE_SEED, episode])
+    deflect = invisible_obstacle_filter(scene, plan, episode) if invisible_obstacle else None
 
     def act():
         action = expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
@@ -193,10 +200,65 @@ def record_episode(
         if action_noise > 0.0:
             action = np.array(action, dtype=float)
             action[:6] = np.clip(action[:6] + noise.normal(0.0, action_noise, 6), -1.0, 1.0)
+        if deflect is not None:
+            X_WE = scene.X_WE()
+            action = deflect(action, X_WE.translation, X_WE.rotation)
         return action
 
-    success, _, _ = run_until_success(scene, act, max_steps or max_steps_for(libero_suite))
+    success, steps, _ = run_until_success(scene, act, max_steps or max_steps_for(libero_suite))
+    if deflect is not None:
+        logger.info(
+            "%s episode %d: invisible obstacle %s deflected %d of %d steps (%d stops), %s",
+            name, episode, deflect.obstacle.ellipsoid, deflect.deflected_steps, steps,
+            deflect.emergency_stops, "success" if success else "failure",
+        )  # fmt: skip
     return success, frames
+
+
+def invisible_obstacle_filter(scene, plan, episode: int):
+    """The InvisibleObstacleFilter of `episode` in a freshly reset `scene` (its first
+    pick-and-place step's object and destination), or None if no obstacle keeps clear."""
+    from knows_drake.benchmark.ground_truth import (
+        PANDA_GRIPPER_CENTER_E,
+        PANDA_GRIPPER_SEMI_AXES,
+        ground_truth_ellipsoid,
+    )
+    from knows_drake.cbf import CbfQpConfig
+    from knows_drake.geometry import Ellipsoid
+    from knows_drake.policies.deflection import (
+        DEFLECTION_SEED,
+        InvisibleObstacleFilter,
+        sample_invisible_obstacle,
+    )
+    from knows_drake.policies.scripted_expert import fixed_targets_from_scene
+
+    step = plan.steps[0]
+    target = ground_truth_ellipsoid(scene, step.object_name)
+    if step.destination.kind == "fixture_region":
+        p_W = fixed_targets_from_scene(plan, scene)[step.destination.name].p_W
+        destination = Ellipsoid(np.array(p_W), np.eye(3), np.array([0.05, 0.05, 0.02]))
+    else:
+        destination = ground_truth_ellipsoid(scene, step.destination.anchor)
+    config = CbfQpConfig(
+        ee_semi_axes=list(PANDA_GRIPPER_SEMI_AXES), p_EC=list(PANDA_GRIPPER_CENTER_E)
+    )
+    X_WE = scene.X_WE()
+
+    def start_barrier(obstacle):
+        return InvisibleObstacleFilter(obstacle, config).barrier(X_WE.translation, X_WE.rotation)
+
+    obstacle = sample_invisible_obstacle(
+        np.random.default_rng([DEFLECTION_SEED, episode]),
+        p_WE_start=np.asarray(X_WE.translation),
+        target=target,
+        destination=destination,
+        table_z=float(scene.geometry_points(step.object_name)[:, 2].min()),
+        start_barrier=start_barrier,
+    )
+    if obstacle is None:
+        logger.warning("episode %d: no invisible obstacle keeps clear of the task", episode)
+        return None
+    return InvisibleObstacleFilter(obstacle, config)
 
 
 def record_demonstrations(
@@ -210,6 +272,7 @@ def record_demonstrations(
     keep_failures: bool = False,
     layouts: str = "libero",
     action_noise: float = 0.0,
+    invisible_obstacle: bool = False,
     video: bool = False,
     workers: int = 1,
     episodes_per_shard: int = 5,
@@ -222,8 +285,10 @@ def record_demonstrations(
     rendered *and written* as its own LeRobotDataset by one process (writing costs about as much
     as rendering, so it must run in parallel too), then lerobot's `aggregate_datasets` joins the
     shards in task and episode order: the dataset does not depend on `workers` or on timing.
-    `video` stores the images as AV1 videos (lerobot's encoder) instead of PNGs, 12-13 times
-    smaller at 128 px (lossy): for a dataset that must travel, e.g. to a GPU host.
+    `invisible_obstacle` deflects the expert round one obstacle that only a CBF filter sees
+    (record_episode). `video` stores the images as AV1 videos (lerobot's encoder) instead of
+    PNGs, 12-13 times smaller at 128 px (lossy): for a dataset that must travel, e.g. to a GPU
+    host.
     Finished shards are kept in `<root>.shards` until the end, so a killed run that is started
     again with the same arguments records only the shards it had not finished.
     """
@@ -269,6 +334,7 @@ def record_demonstrations(
                 _ShardJob(
                     shard, repo_id, libero_suite, name, instruction, tuple(episode_range),
                     image_size, max_steps, keep_failures, layouts, action_noise, video,
+                    invisible_obstacle,
                 )
             )  # fmt: skip
     bar = tqdm(total=len(jobs), unit="shard", disable=not progress)
@@ -316,6 +382,7 @@ def record_demonstrations(
                 "image_size": image_size,
                 "layouts": layouts,
                 "action_noise": action_noise,
+                "invisible_obstacle": invisible_obstacle,
                 "video": video,
                 "fingerprint": fingerprint(root),
             }
@@ -338,6 +405,7 @@ class _ShardJob:
     layouts: str = "libero"
     action_noise: float = 0.0
     video: bool = False
+    invisible_obstacle: bool = False
 
 
 _SHARD_DONE = "knows_drake_shard.json"
@@ -356,7 +424,8 @@ def _finished_shard(job: _ShardJob) -> tuple[int, int] | None:
 
 def _job_key(job: _ShardJob) -> list:
     return [job.libero_suite, job.name, list(job.episodes), job.image_size, job.max_steps,
-            job.keep_failures, job.layouts, job.action_noise, job.video]  # fmt: skip
+            job.keep_failures, job.layouts, job.action_noise, job.video,
+            *([True] if job.invisible_obstacle else [])]  # fmt: skip
 
 
 def record_shard(job: _ShardJob) -> tuple[int, int]:
@@ -372,7 +441,7 @@ def record_shard(job: _ShardJob) -> tuple[int, int]:
     for episode in job.episodes:
         success, frames = record_episode(
             job.libero_suite, job.name, job.instruction, episode, job.image_size, job.max_steps,
-            job.layouts, job.action_noise,
+            job.layouts, job.action_noise, job.invisible_obstacle,
         )  # fmt: skip
         if not (success or job.keep_failures):
             continue
@@ -433,6 +502,12 @@ def main(argv=None) -> int:
         help="std of Gaussian noise added to the executed arm actions (labels stay clean)",
     )
     parser.add_argument(
+        "--invisible-obstacle",
+        action="store_true",
+        help="deflect the expert through a CBF filter round one obstacle that is not in the "
+        "scene (labels stay the expert's actions)",
+    )
+    parser.add_argument(
         "--video",
         action="store_true",
         help="store the images as AV1 videos (12-13x smaller, lossy) instead of PNGs",
@@ -454,6 +529,7 @@ def main(argv=None) -> int:
         image_size=args.image_size,
         layouts=args.layouts,
         action_noise=args.action_noise,
+        invisible_obstacle=args.invisible_obstacle,
         video=args.video,
         workers=args.workers,
     )
