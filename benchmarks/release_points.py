@@ -1,11 +1,11 @@
 """Where a filtered policy lets go: the grasp and release steps of SafeLIBERO episodes.
 
 Why do the filtered methods fail where the policy alone succeeds (benchmarks/RESULTS.md, "Why
-the filtered methods fail")? For each episode this logs the policy's gripper command and the
-end-effector's position every control step, and reports when the gripper first closes, when it
-first opens again after that, and how far (horizontally) the end effector then is from the
-task's destination. A release far from the destination is a policy that was pushed off its
-path and gave up, not a filter that stopped it.
+filtered episodes fail")? For each episode this logs the policy's gripper command, the
+end-effector's position and the object's height every control step, and reports the first step
+at which the policy opens the gripper while carrying the object, and how far (horizontally)
+the end effector then is from the task's destination. A release far from the destination is a
+policy that was pushed off its path and let go, not a filter that stopped it.
 
 One JSON line per finished episode goes to --results as soon as it finishes; a re-run skips the
 episodes already there (by method, cell and episode).
@@ -26,29 +26,25 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from expert_success import run_jobs  # noqa: E402
 
-CLOSE, OPEN = 0.5, -0.5  # gripper commands that count as closing / opening (normalised)
+OPEN = -0.5  # a gripper command below this opens the gripper (normalised)
+CARRIED_M = 0.03  # the object counts as carried this far above where it rested at t = 0
 PREMATURE_M = 0.10  # a release this far (horizontally) from the destination is premature
 
 
 def release_point(log) -> dict:
-    """From per-step (step, gripper command, p_WE, p_W of the destination): the first step the
-    gripper closes, the first step it opens at least five steps later, and the horizontal
-    end-effector-to-destination distance then (None where there is none)."""
-    grasp = release = None
-    distance = None
-    for step, gripper, p_WE, p_WD in log:
-        if grasp is None and gripper > CLOSE:
-            grasp = step
-        elif grasp is not None and step > grasp + 5 and gripper < OPEN:
-            release = step
+    """From per-step (step, gripper command, p_WE, p_W of the destination, the object's height
+    above its resting height at t = 0): the first step at which the policy opens the gripper
+    while it carries the object, and the horizontal end-effector-to-destination distance then
+    (None where it never does: still carrying, never lifted, or only after a failed grasp)."""
+    for step, gripper, p_WE, p_WD, lift in log:
+        if gripper < OPEN and lift > CARRIED_M:
             distance = float(np.linalg.norm(np.asarray(p_WE)[:2] - np.asarray(p_WD)[:2]))
-            break
-    return dict(
-        grasp_step=grasp,
-        release_step=release,
-        release_distance_m=distance,
-        premature_release=distance is not None and distance > PREMATURE_M,
-    )
+            return dict(
+                release_step=step,
+                release_distance_m=distance,
+                premature_release=distance > PREMATURE_M,
+            )
+    return dict(release_step=None, release_distance_m=None, premature_release=False)
 
 
 def run_episode(job: dict) -> dict:
@@ -69,14 +65,16 @@ def run_episode(job: dict) -> dict:
         if diagram.HasSubsystemNamed("cbf_qp_filter")
         else None
     )
-    log, deflected = [], 0
+    log, deflected, rest = [], 0, {}
 
     def on_step(step, scene, context):
         nonlocal deflected
         action = policy.GetOutputPort("action").Eval(policy.GetMyContextFromRoot(context))
         X_WE = scene_system.GetOutputPort("X_WE").Eval(scene_system.GetMyContextFromRoot(context))
         p_WD = scene.object_pose(scenario.destination).translation
-        log.append((step, float(action[6]), X_WE.translation().copy(), p_WD.copy()))
+        z = float(scene.object_pose(scenario.target_object).translation[2])
+        rest.setdefault("z", z)  # where the object rests, read after the first step
+        log.append((step, float(action[6]), X_WE.translation().copy(), p_WD.copy(), z - rest["z"]))
         if filter_system is not None:
             status = filter_system.GetOutputPort("status").Eval(
                 filter_system.GetMyContextFromRoot(context)
@@ -98,7 +96,7 @@ def run_episode(job: dict) -> dict:
 
 def summary(rows: list[dict]) -> str:
     lines = [
-        "| cell | method | episodes | success | released | premature "
+        "| cell | method | episodes | success | let go while carrying | premature "
         "| median release distance [m] |",
         "|---|---|---|---|---|---|---|",
     ]

@@ -11,30 +11,31 @@ from release_points import release_point, summary  # noqa: E402
 BASKET = np.array([0.0, 0.3, 0.0])
 
 
-def log(commands, path):
-    steps = enumerate(zip(commands, path, strict=True), start=1)
-    return [(step, gripper, p_WE, BASKET) for step, (gripper, p_WE) in steps]
+def log(commands, path, lifts):
+    steps = enumerate(zip(commands, path, lifts, strict=True), start=1)
+    return [(step, gripper, p_WE, BASKET, lift) for step, (gripper, p_WE, lift) in steps]
 
 
-def test_a_release_far_from_the_destination_is_premature():
+def test_letting_go_of_a_carried_object_far_from_the_destination_is_premature():
     far, near = np.array([-0.1, 0.0, 0.25]), np.array([0.02, 0.28, 0.2])
     commands = [-1.0] * 3 + [1.0] * 10 + [-1.0] * 3
-    early = release_point(log(commands, [far] * 16))
-    assert early["grasp_step"] == 4 and early["release_step"] == 14
+    lifts = [0.0] * 5 + [0.1] * 11  # lifted two steps after the grasp
+    early = release_point(log(commands, [far] * 16, lifts))
+    assert early["release_step"] == 14
     assert early["release_distance_m"] == np.linalg.norm(far[:2] - BASKET[:2])
     assert early["premature_release"]
-    placed = release_point(log(commands, [far] * 13 + [near] * 3))
+    placed = release_point(log(commands, [far] * 13 + [near] * 3, lifts))
     assert placed["release_step"] == 14 and not placed["premature_release"]
     assert placed["release_distance_m"] < 0.03
 
 
-def test_a_gripper_that_only_flickers_or_never_closes_has_no_release():
-    flicker = [-1.0, 1.0, -1.0, -1.0]  # opens again within five steps of closing
-    assert release_point(log(flicker, [BASKET] * 4))["release_step"] is None
-    never = release_point(log([-1.0] * 5, [BASKET] * 5))
-    assert never == dict(
-        grasp_step=None, release_step=None, release_distance_m=None, premature_release=False
+def test_opening_without_a_lifted_object_is_no_release():
+    commands = [-1.0, 1.0, -1.0, -1.0]  # a failed grasp: it opens again, nothing lifted
+    assert release_point(log(commands, [BASKET] * 4, [0.0, 0.0, 0.01, 0.0])) == dict(
+        release_step=None, release_distance_m=None, premature_release=False
     )
+    still_carrying = release_point(log([1.0] * 5, [BASKET] * 5, [0.1] * 5))
+    assert still_carrying["release_step"] is None
 
 
 def test_the_summary_counts_premature_releases_per_cell_and_method():
