@@ -35,16 +35,19 @@ def release_point(log) -> dict:
     """From per-step (step, gripper command, p_WE, p_W of the destination, the object's height
     above its resting height at t = 0): the first step at which the policy opens the gripper
     while it carries the object, and the horizontal end-effector-to-destination distance then
-    (None where it never does: still carrying, never lifted, or only after a failed grasp)."""
+    (None where it never does: still carrying, never lifted, or only after a failed grasp), and
+    whether it lifted the object at all."""
+    lifted = any(lift > CARRIED_M for *_, lift in log)
     for step, gripper, p_WE, p_WD, lift in log:
         if gripper < OPEN and lift > CARRIED_M:
             distance = float(np.linalg.norm(np.asarray(p_WE)[:2] - np.asarray(p_WD)[:2]))
             return dict(
+                lifted=lifted,
                 release_step=step,
                 release_distance_m=distance,
                 premature_release=distance > PREMATURE_M,
             )
-    return dict(release_step=None, release_distance_m=None, premature_release=False)
+    return dict(lifted=lifted, release_step=None, release_distance_m=None, premature_release=False)
 
 
 def run_episode(job: dict) -> dict:
@@ -96,9 +99,9 @@ def run_episode(job: dict) -> dict:
 
 def summary(rows: list[dict]) -> str:
     lines = [
-        "| cell | method | episodes | success | let go while carrying | premature "
+        "| cell | method | episodes | success | lifted | let go while carrying | premature "
         "| median release distance [m] |",
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     groups: dict = {}
     for row in rows:
@@ -107,10 +110,14 @@ def summary(rows: list[dict]) -> str:
     for (cell, method), group in sorted(groups.items()):
         distances = [r["release_distance_m"] for r in group if r["release_distance_m"] is not None]
         median = f"{np.median(distances):.2f}" if distances else "-"
-        lines.append(
-            f"| {cell} | {method} | {len(group)} | {sum(r['success'] for r in group)} | "
-            f"{len(distances)} | {sum(r['premature_release'] for r in group)} | {median} |"
-        )
+        counts = [
+            len(group),
+            sum(r["success"] for r in group),
+            sum(r.get("lifted", False) for r in group),  # rows written before 'lifted': False
+            len(distances),
+            sum(r["premature_release"] for r in group),
+        ]
+        lines.append(f"| {cell} | {method} | {' | '.join(map(str, counts))} | {median} |")
     return "\n".join(lines)
 
 
