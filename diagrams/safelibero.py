@@ -24,10 +24,9 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 
 from knows_drake.attention.target import TargetEstimatorConfig
-from knows_drake.benchmark.ground_truth import (
-    PANDA_GRIPPER_CENTER_E,
-    PANDA_GRIPPER_SEMI_AXES,
+from knows_drake.benchmark.ground_truth import (  # libero_filter_config: re-exported here
     ground_truth_obstacle,
+    libero_filter_config,
 )
 from knows_drake.benchmark.metrics import CollisionMonitor, EpisodeResult, episode_result
 from knows_drake.cbf import CbfQpConfig
@@ -41,13 +40,6 @@ from knows_drake.systems.libero_scene import LiberoSceneSystem, camera_port_pref
 from knows_drake.systems.obstacle_sources import ObstacleSnapshot
 
 METHODS = ("no_cbf", "naive", "tracked_oracle", "knows")
-
-
-def libero_filter_config(**changes) -> CbfQpConfig:
-    """The filter configured for LIBERO's Panda gripper (its calibrated ellipsoid)."""
-    return CbfQpConfig(
-        ee_semi_axes=list(PANDA_GRIPPER_SEMI_AXES), p_EC=list(PANDA_GRIPPER_CENTER_E), **changes
-    )
 
 
 def _connect_policy(builder: DiagramBuilder, scene_system: LeafSystem, policy: LeafSystem):

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from knows_drake.benchmark.ground_truth import PANDA_GRIPPER_CENTER_E, PANDA_GRIPPER_SEMI_AXES
-from knows_drake.cbf import CbfQpConfig, Obstacle
+from knows_drake.benchmark.ground_truth import libero_filter_config
+from knows_drake.cbf import Obstacle
 from knows_drake.geometry import Ellipsoid
 from knows_drake.policies.deflection import (
     InvisibleObstacleConfig,
@@ -12,7 +12,7 @@ from knows_drake.policies.deflection import (
     sample_invisible_obstacle,
 )
 
-CONFIG = CbfQpConfig(ee_semi_axes=list(PANDA_GRIPPER_SEMI_AXES), p_EC=list(PANDA_GRIPPER_CENTER_E))
+CONFIG = libero_filter_config()
 P_WE_START = np.array([-0.15, 0.0, 0.25])
 R_WE_DOWN = np.diag([1.0, -1.0, -1.0])  # gripper pointing down
 TARGET = Ellipsoid(np.array([-0.12, -0.24, 0.03]), np.eye(3), np.array([0.03, 0.04, 0.03]))

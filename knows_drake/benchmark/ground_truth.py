@@ -3,7 +3,7 @@ checking perception against the truth."""
 
 import numpy as np
 
-from knows_drake.cbf import Obstacle
+from knows_drake.cbf import CbfQpConfig, Obstacle
 from knows_drake.geometry import Ellipsoid, fit_enclosing_ellipsoid
 
 # The Panda gripper of LIBERO's robot (hand and both fingers), in the end-effector frame E that
@@ -12,6 +12,13 @@ from knows_drake.geometry import Ellipsoid, fit_enclosing_ellipsoid
 # by a few mm (tests/test_ground_truth.py checks that it encloses the real geometry).
 PANDA_GRIPPER_SEMI_AXES = (0.135, 0.037, 0.092)  # along E's x, y, z
 PANDA_GRIPPER_CENTER_E = (-0.008, 0.0, -0.070)  # p_EC
+
+
+def libero_filter_config(**changes) -> CbfQpConfig:
+    """The filter configured for LIBERO's Panda gripper (its calibrated ellipsoid)."""
+    return CbfQpConfig(
+        ee_semi_axes=list(PANDA_GRIPPER_SEMI_AXES), p_EC=list(PANDA_GRIPPER_CENTER_E), **changes
+    )
 
 
 def ground_truth_ellipsoid(scene, name: str) -> Ellipsoid:

@@ -218,12 +218,7 @@ def record_episode(
 def invisible_obstacle_filter(scene, plan, episode: int):
     """The InvisibleObstacleFilter of `episode` in a freshly reset `scene` (its first
     pick-and-place step's object and destination), or None if no obstacle keeps clear."""
-    from knows_drake.benchmark.ground_truth import (
-        PANDA_GRIPPER_CENTER_E,
-        PANDA_GRIPPER_SEMI_AXES,
-        ground_truth_ellipsoid,
-    )
-    from knows_drake.cbf import CbfQpConfig
+    from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid, libero_filter_config
     from knows_drake.geometry import Ellipsoid
     from knows_drake.policies.deflection import (
         DEFLECTION_SEED,
@@ -239,9 +234,7 @@ def invisible_obstacle_filter(scene, plan, episode: int):
         destination = Ellipsoid(np.array(p_W), np.eye(3), np.array([0.05, 0.05, 0.02]))
     else:
         destination = ground_truth_ellipsoid(scene, step.destination.anchor)
-    config = CbfQpConfig(
-        ee_semi_axes=list(PANDA_GRIPPER_SEMI_AXES), p_EC=list(PANDA_GRIPPER_CENTER_E)
-    )
+    config = libero_filter_config()
     X_WE = scene.X_WE()
 
     def start_barrier(obstacle):
