@@ -122,7 +122,7 @@ def summary(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    from knows_drake.run import _episode_list
+    from knows_drake.run import episode_list
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cells", default="object:1:I", help="suite:task:level,...")
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     for cell in args.cells.split(","):
         suite, task, level = cell.split(":")
         for method in args.methods.split(","):
-            for episode in _episode_list(args.episodes):
+            for episode in episode_list(args.episodes):
                 job = dict(
                     method=method, suite=suite, task=int(task), level=level, episode=episode,
                     policy=args.policy, actions_per_chunk=args.actions_per_chunk,

@@ -76,7 +76,7 @@ class RunOptions:
         return Path("results") / f"{source}{self.suite}_{self.task}_{self.level}.jsonl"
 
 
-def _episode_list(text: str) -> tuple[int, ...]:
+def episode_list(text: str) -> tuple[int, ...]:
     """'5' -> episodes 0..4; '10-19' -> 10..19; '3,7,9' -> those."""
     try:
         if "-" in text:
@@ -102,7 +102,7 @@ def parse_args(argv=None) -> RunOptions:
     )
     parser.add_argument(
         "--episodes",
-        type=_episode_list,
+        type=episode_list,
         default=tuple(range(5)),
         help="a count (5), a range (10-19) or a list (3,7,9); 50 per task",
     )
