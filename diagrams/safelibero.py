@@ -7,6 +7,10 @@ Methods:
 - `tracked_oracle`: the EllipsoidTracker's ellipsoids of every movable object seen (fitted from
   segmentation and depth at t = 0, moved with their centroids every tick), except the task's
   target and destination (privileged), go to the filter.
+- `tracked_obstacle` (an ablation, built as `tracked_oracle`): the EllipsoidTracker's ellipsoid
+  of the benchmark's obstacle alone, every other object spared. Between Naive (the obstacle's
+  ground-truth ellipsoid at t = 0) and tracked_oracle (also every neighbour of the target), it
+  separates what the tracked ellipsoid costs from what the extra obstacles cost.
 - `knows`: the same tracked ellipsoids, except the object the policy's own attention names as
   its target (AttentionExtractor -> TargetEstimator; none while it abstains) and the object the
   gripper holds. Needs a VLA policy (VlaPolicy) whose chunks carry hooked layer inputs.
@@ -39,7 +43,10 @@ from knows_drake.systems.end_effector_shape import EndEffectorShape
 from knows_drake.systems.libero_scene import LiberoSceneSystem, camera_port_prefix
 from knows_drake.systems.obstacle_sources import ObstacleSnapshot
 
-METHODS = ("no_cbf", "naive", "tracked_oracle", "knows")
+METHODS = ("no_cbf", "naive", "tracked_oracle", "tracked_obstacle", "knows")
+# What each tracked method's filter never treats as an obstacle (EpisodeRunner.run's `spare`);
+# knows spares what its TargetEstimator names instead.
+SPARED_BY_METHOD = {"tracked_oracle": "task_objects", "tracked_obstacle": "non_obstacles"}
 
 
 def _connect_policy(builder: DiagramBuilder, scene_system: LeafSystem, policy: LeafSystem):
@@ -297,11 +304,14 @@ def MakeSafeLiberoDiagram(method: str, scene: LiberoScene, policy: LeafSystem, *
         return MakeNoCbfDiagram(scene, policy)
     if method == "naive":
         return MakeNaiveDiagram(scene, policy, **kwargs)
-    if method == "tracked_oracle":
+    if method in ("tracked_oracle", "tracked_obstacle"):  # the runner spares what differs
         return MakeTrackedOracleDiagram(scene, policy, **kwargs)
     if method == "knows":
         return MakeKnowsDiagram(scene, policy, **kwargs)
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+SPARE_MODES = (None, "task_objects", "all", "non_obstacles")
 
 
 def privileged_targets(scenario) -> tuple[str, ...]:
@@ -349,14 +359,15 @@ class EpisodeRunner:
         video, or to read a subsystem through `context`). `spare` is for benchmarks that study
         KNOWS' estimator on episodes it does not steer: "task_objects" makes a tracked method
         spare the privileged target and destination as `tracked_oracle` always does, "all"
-        spares every object (the filter then passes the policy's actions through).
+        spares every object (the filter then passes the policy's actions through), and
+        "non_obstacles" every object but the benchmark's obstacle (as `tracked_obstacle` does).
         Any exception inside the episode ends it as errored, with the reason; the caller's sweep
         goes on.
         """
         from knows_drake.benchmark.scenarios import reset_scene
 
-        if spare not in (None, "task_objects", "all"):
-            raise ValueError(f"spare must be None, 'task_objects' or 'all', got {spare!r}")
+        if spare not in SPARE_MODES:
+            raise ValueError(f"spare must be one of {SPARE_MODES}, got {spare!r}")
         if spare and not self.diagram.HasSubsystemNamed("tracked_obstacles"):
             raise ValueError(f"spare={spare!r} needs a tracked method, not {self.method!r}")
         start = time.perf_counter()
@@ -391,12 +402,18 @@ class EpisodeRunner:
                 scenario.active_obstacle,
                 self.scene.object_pose(scenario.active_obstacle).translation.copy(),
             )
-            if self._privileged or spare:  # never for KNOWS itself
-                spared = (
-                    self.scene.movable_object_names
-                    if spare == "all"
-                    else privileged_targets(scenario)
-                )
+            if self._privileged and spare is None:  # never for KNOWS itself
+                spare = SPARED_BY_METHOD.get(self.method, "task_objects")
+            if spare:
+                spared = {
+                    "all": self.scene.movable_object_names,
+                    "task_objects": privileged_targets(scenario),
+                    "non_obstacles": tuple(
+                        name
+                        for name in self.scene.movable_object_names
+                        if name not in obstacle_names
+                    ),
+                }[spare]
                 targets = self.diagram.GetSubsystemByName("tracked_obstacles")
                 targets.SetExcluded(targets.GetMyMutableContextFromRoot(context), spared)
             if self.diagram.HasSubsystemNamed("end_effector_shape"):

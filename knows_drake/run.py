@@ -40,7 +40,17 @@ SUITES = ("spatial", "object", "goal", "long")
 # tracked_oracle and knows render the cameras; knows needs a VLA policy (house or a checkpoint).
 # *_static: the velocity ablation (obstacles held where they are seen, no extrapolation);
 # tracked_oracle_static measures it free of attention errors, with any policy.
-METHODS = ("no_cbf", "naive", "tracked_oracle", "knows", "tracked_oracle_static", "knows_static")
+# tracked_obstacle: the tracked ellipsoid of the benchmark's obstacle alone (an ablation between
+# naive and tracked_oracle).
+METHODS = (
+    "no_cbf",
+    "naive",
+    "tracked_oracle",
+    "knows",
+    "tracked_oracle_static",
+    "knows_static",
+    "tracked_obstacle",
+)
 ATTENTION_METHODS = ("knows", "knows_static")
 # house: the shipped house VLA; idle: holds still (measures the displacement rule's false alarms).
 # House-VLA and pi0.5 checkpoints, hub ids and ws:// policy servers are accepted too

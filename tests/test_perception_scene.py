@@ -104,14 +104,15 @@ def test_tracker_system_adds_no_lag_and_updates_once_per_tick(spatial):
     assert moved.status is TrackStatus.TRACKED
 
 
-def test_tracked_oracle_episode_keeps_targets_out_of_the_obstacles():
+@pytest.mark.parametrize("method", ["tracked_oracle", "tracked_obstacle"])
+def test_tracked_oracle_episode_keeps_targets_out_of_the_obstacles(method):
     scenario = dataclasses.replace(episode_scenarios("spatial", 0, "III", [0])[0], max_steps=6)
     from knows_drake import run as knows_run
 
     options = knows_run.RunOptions(
-        suite="spatial", task=0, level="III", methods=("tracked_oracle",), episodes=(0,)
+        suite="spatial", task=0, level="III", methods=(method,), episodes=(0,)
     )
-    runner = knows_run.episode_runner("tracked_oracle", scenario, options)
+    runner = knows_run.episode_runner(method, scenario, options)
     seen = []
 
     def on_step(step, scene, context):
@@ -130,4 +131,8 @@ def test_tracked_oracle_episode_keeps_targets_out_of_the_obstacles():
     ]
     assert scenario.active_obstacle in names
     assert not set(privileged_targets(scenario)) & set(names)
+    if method == "tracked_oracle":  # the target's neighbours too (the other bowl, ramekin, ...)
+        assert len(names) > 2
+    else:  # the ablation: the benchmark's obstacle alone
+        assert names == [scenario.active_obstacle]
     assert all(not s.emergency_stop for s in seen)
