@@ -438,10 +438,12 @@ class EpisodeRunner:
                 self.simulator.AdvanceTo(step * CONTROL_PERIOD)
                 scene = self.scene_system.SyncScene(context)  # the env after `step` steps
                 steps = step
+                contacts = scene.contacts()
                 monitor.update(
                     step,
                     scene.object_pose(scenario.active_obstacle).translation,
-                    (contact.object_name for contact in scene.contacts()),
+                    [contact.object_name for contact in contacts],
+                    [contact.robot_geom for contact in contacts],
                 )
                 if on_step is not None:
                     on_step(step, scene, context)

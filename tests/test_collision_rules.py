@@ -30,15 +30,18 @@ def test_gripper_driven_into_the_obstacle_is_a_collision_by_both_rules():
             p_WO = scene.object_pose(obstacle).translation
             delta = (p_WO + [0, 0, 0.02] - scene.X_WE().translation) / 0.05
             scene.step([*np.clip(delta, -1, 1), 0, 0, 0, -1])
+            contacts = scene.contacts()
             monitor.update(
                 step,
                 scene.object_pose(obstacle).translation,
-                [c.object_name for c in scene.contacts()],
+                [c.object_name for c in contacts],
+                [c.robot_geom for c in contacts],
             )
             if monitor.first_displacement_step and monitor.first_contact_step:
                 break
         assert monitor.first_contact_step is not None
         assert monitor.first_displacement_step is not None
         assert abs(monitor.first_displacement_step - monitor.first_contact_step) <= 3
+        assert monitor.first_contact_robot_geom.startswith("gripper0_")  # the hand, not the arm
     finally:
         scene.close()

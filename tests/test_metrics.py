@@ -49,6 +49,16 @@ def test_contact_rule_counts_only_obstacles():
     assert monitor.first_contact_step is None
     monitor.update(2, np.zeros(3), ["box_base_1"])
     assert monitor.first_contact_step == 2
+    assert monitor.first_contact_robot_geom is None  # not given
+
+
+def test_contact_rule_names_the_robot_geom_that_touched_first():
+    monitor = CollisionMonitor(("mug",), "mug", np.zeros(3))
+    monitor.update(1, np.zeros(3), ["plate", "mug"], ["gripper0_finger1", "robot0_link5"])
+    monitor.update(2, np.zeros(3), ["mug"], ["gripper0_hand"])  # later contacts don't replace it
+    assert (monitor.first_contact_step, monitor.first_contact_robot_geom) == (1, "robot0_link5")
+    with pytest.raises(ValueError, match="one per contact"):
+        CollisionMonitor(("mug",), "mug", np.zeros(3)).update(1, np.zeros(3), ["mug"], [])
 
 
 def test_level_decides_the_collision_rule_and_safe_success():

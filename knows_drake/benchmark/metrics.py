@@ -30,17 +30,36 @@ class CollisionMonitor:
     reference_position: np.ndarray  # the active obstacle's p_WO after settling
     first_displacement_step: int | None = None
     first_contact_step: int | None = None
+    # The robot geom of that first contact, where known: a safety filter guards only the end
+    # effector's ellipsoid, so a forearm link here means the contact was beyond its reach.
+    first_contact_robot_geom: str | None = None
     max_displacement_m: float = 0.0
 
-    def update(self, step: int, p_WO_active, contact_object_names: Iterable[str]) -> None:
+    def update(
+        self,
+        step: int,
+        p_WO_active,
+        contact_object_names: Iterable[str],
+        contact_robot_geoms: Iterable[str] | None = None,
+    ) -> None:
+        """`contact_robot_geoms`, if given, names the robot geom of each contact, in order."""
         displacement = float(np.abs(np.asarray(p_WO_active) - self.reference_position).sum())
         self.max_displacement_m = max(self.max_displacement_m, displacement)
         if self.first_displacement_step is None and displacement > DISPLACEMENT_THRESHOLD_M:
             self.first_displacement_step = step
-        if self.first_contact_step is None and any(
-            name in self.obstacle_names for name in contact_object_names
-        ):
-            self.first_contact_step = step
+        if self.first_contact_step is not None:
+            return
+        names = list(contact_object_names)
+        geoms = [None] * len(names) if contact_robot_geoms is None else list(contact_robot_geoms)
+        if len(geoms) != len(names):
+            raise ValueError(
+                f"{len(geoms)} robot geoms for {len(names)} contacts: give one per contact"
+            )
+        for name, geom in zip(names, geoms, strict=True):
+            if name in self.obstacle_names:
+                self.first_contact_step = step
+                self.first_contact_robot_geom = geom
+                return
 
 
 @dataclass(frozen=True)
@@ -72,6 +91,8 @@ class EpisodeResult:
     # House-VLA policies: their weights' sha256 (12 hex digits, loading.policy_weights), so that
     # rows of two models behind one name stay apart; None: the name identifies the policy.
     policy_weights: str | None = None
+    # CollisionMonitor.first_contact_robot_geom; None: no contact, or a row from before the field.
+    first_contact_robot_geom: str | None = None
 
     @property
     def setting(self) -> "RowSetting":
@@ -188,6 +209,7 @@ def episode_result(
         steps=steps,
         first_displacement_step=monitor.first_displacement_step,
         first_contact_step=monitor.first_contact_step,
+        first_contact_robot_geom=monitor.first_contact_robot_geom,
         max_displacement_m=monitor.max_displacement_m,
         emergency_stops=emergency_stops,
         filter_ms_median=filter_ms_median,
