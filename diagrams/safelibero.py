@@ -47,6 +47,7 @@ METHODS = ("no_cbf", "naive", "tracked_oracle", "tracked_obstacle", "knows")
 # What each tracked method's filter never treats as an obstacle (EpisodeRunner.run's `spare`);
 # knows spares what its TargetEstimator names instead.
 SPARED_BY_METHOD = {"tracked_oracle": "task_objects", "tracked_obstacle": "non_obstacles"}
+SPARE_MODES = (None, "task_objects", "all", "non_obstacles")  # EpisodeRunner.run's `spare`
 
 
 def _connect_policy(builder: DiagramBuilder, scene_system: LeafSystem, policy: LeafSystem):
@@ -309,9 +310,6 @@ def MakeSafeLiberoDiagram(method: str, scene: LiberoScene, policy: LeafSystem, *
     if method == "knows":
         return MakeKnowsDiagram(scene, policy, **kwargs)
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-
-
-SPARE_MODES = (None, "task_objects", "all", "non_obstacles")
 
 
 def privileged_targets(scenario) -> tuple[str, ...]:
