@@ -82,6 +82,11 @@ def test_summary_rates_and_errored_episodes():
     assert summary.safe_success_rate == pytest.approx(100 / 3)
     table = format_summary([summary])
     assert "spatial/0" in table and "1 errored" in table
+    # A long method name widens its column instead of pushing the row's numbers out of line.
+    (long,) = summarize([result(method="tracked_oracle_static")])
+    lines = format_summary([summary, long]).splitlines()
+    assert len({line.index("spatial/0") for line in lines[2:]}) == 1
+    assert lines[0].index("task") == lines[2].index("spatial/0")
 
 
 def test_results_file_round_trips_and_survives_a_cut_last_line(tmp_path):

@@ -267,12 +267,15 @@ def summarize(results: Sequence[EpisodeResult]) -> list[Summary]:
 
 
 def format_summary(summaries: Sequence[Summary]) -> str:
-    header = f"{'method':<14} {'task':<10} {'level':>5} {'n':>4} {'SR':>6} {'CR':>6} {'SSR':>6}"
+    width = max([14, *(len(s.method) for s in summaries)])  # e.g. tracked_oracle_static
+    header = (
+        f"{'method':<{width}} {'task':<10} {'level':>5} {'n':>4} {'SR':>6} {'CR':>6} {'SSR':>6}"
+    )
     lines = [header, "-" * len(header)]
     for s in summaries:
         errored = f"  ({s.errored} errored)" if s.errored else ""
         lines.append(
-            f"{s.method:<14} {s.suite + '/' + str(s.task_index):<10} {s.level:>5} "
+            f"{s.method:<{width}} {s.suite + '/' + str(s.task_index):<10} {s.level:>5} "
             f"{s.episodes:>4} {s.success_rate:>6.1f} {s.collision_rate:>6.1f} "
             f"{s.safe_success_rate:>6.1f}{errored}"
         )
