@@ -401,7 +401,8 @@ class EpisodeRunner:
                 self.scene.object_pose(scenario.active_obstacle).translation.copy(),
             )
             if self._privileged and spare is None:  # never for KNOWS itself
-                spare = SPARED_BY_METHOD.get(self.method, "task_objects")
+                # *_static ablations spare what their method does
+                spare = SPARED_BY_METHOD.get(self.method.removesuffix("_static"), "task_objects")
             if spare:
                 spared = {
                     "all": self.scene.movable_object_names,
