@@ -236,13 +236,15 @@ def test_the_shipped_checkpoint_is_the_retrain_and_knows_can_read_it():
         policy_weights,
     )
 
-    assert policy_weights("house") == "3b3d1211b154"
+    assert policy_weights("house") == "876d0750b632"
+    table1 = Path(__file__).parents[1] / "benchmarks/results/house_vla/dart05_h200/policy"
+    assert policy_weights(str(table1)) == "3b3d1211b154"  # the model of Table 1 (RESULTS.md)
     previous = Path(__file__).parents[1] / "benchmarks/results/house_vla/clean219"
     assert policy_weights(str(previous)) == LEGACY_HOUSE_WEIGHTS
     assert load_vla(str(previous)).model.config.state_encoding == "axis_angle"
     policy = load_vla("house", hooked_layers=(1,))
     assert policy.model.config.state_encoding == "rotation_6d"
-    assert house_attention_unit("house") == (1, 0)
+    assert house_attention_unit("house") == (1, 2)
     assert policy.metadata["dataset_episodes"] == 176
     rng = np.random.default_rng(0)
     image = rng.integers(0, 256, (128, 128, 3), dtype=np.uint8)

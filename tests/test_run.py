@@ -115,7 +115,7 @@ def test_the_default_policy_is_the_shipped_house_vla(tmp_path):
     line = results.read_text().splitlines()[0]
     assert '"policy": "house"' in line and '"error": ""' in line
     assert '"actions_per_chunk": 8' in line  # recorded: re-planning changes what a VLA does
-    assert '"policy_weights": "3b3d1211b154"' in line  # which model "house" was
+    assert '"policy_weights": "876d0750b632"' in line  # which model "house" was
 
 
 def test_knows_on_a_checkpoint_without_head_selection_is_refused_up_front(unselected_checkpoint):
