@@ -224,9 +224,10 @@ def test_a_warm_start_copies_the_weights_and_drops_only_the_axis_angle_columns(t
         warm_start(HouseVla(tiny_config()), tmp_path / "six")
 
 
-def test_the_shipped_checkpoint_is_the_retrain_and_knows_can_read_it():
-    """The H200 retrain (RESULTS.md, "The GPU retrain"), shipped since 2026-12-20; the model
-    shipped before it stays loadable from benchmarks/results for its recorded rows."""
+def test_the_shipped_checkpoint_is_the_six_task_retrain_and_knows_can_read_it():
+    """The six-task H100 retrain (RESULTS.md, "The six-task retrain"), shipped since
+    2026-12-21; the models shipped before it stay loadable from benchmarks/results for their
+    recorded rows."""
     from pathlib import Path
 
     from knows_drake.policies.loading import (
@@ -245,7 +246,7 @@ def test_the_shipped_checkpoint_is_the_retrain_and_knows_can_read_it():
     policy = load_vla("house", hooked_layers=(1,))
     assert policy.model.config.state_encoding == "rotation_6d"
     assert house_attention_unit("house") == (1, 2)
-    assert policy.metadata["dataset_episodes"] == 176
+    assert policy.metadata["dataset_episodes"] == 266  # the four tasks' 176 + two more tasks' 90
     rng = np.random.default_rng(0)
     image = rng.integers(0, 256, (128, 128, 3), dtype=np.uint8)
     state = np.array([-0.2, 0.0, 1.1, 3.1, 0.1, 0.0, 0.04, -0.04])
