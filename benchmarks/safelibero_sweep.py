@@ -5,13 +5,14 @@ runs a whole table in minutes). Episodes go in chunks of one (cell, method) to a
 keeps its scenes, so scenes are built once per worker and cell. Results are appended to one
 JSON-lines file as chunks finish; a re-run skips the episodes already there. The table printed
 at the end (and by --table-only) is markdown: SR / CR / SSR per cell and method, with the two
-collision rules apart.
+collision rules apart; --by-level pools the cells of each level instead (the paper's Table 1).
 
     python benchmarks/safelibero_sweep.py --cells spatial:0:I,spatial:0:II,spatial:0:III \\
         --methods no_cbf,naive,tracked_oracle --episodes 20 --workers 16 --results sweep.jsonl
     python benchmarks/safelibero_sweep.py --policy idle --cells all:I,all:II --methods no_cbf \\
         --episodes 10 --results idle.jsonl        # the displacement rule's false positives
     python benchmarks/safelibero_sweep.py --table-only --results sweep.jsonl
+    python benchmarks/safelibero_sweep.py --table-only --by-level --results sweep.jsonl
 """
 
 from __future__ import annotations
@@ -87,6 +88,34 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def level_table(rows: list[dict]) -> str:
+    """SR / CR / SSR per level and method, pooled over the cells that ran (counts beside)."""
+    groups = defaultdict(list)
+    for row in rows:
+        groups[(row["level"], row["method"], policy_label(row))].append(row)
+    lines = [
+        "| level | method | policy | cells | episodes | SR | CR | SSR | successes | collisions | "
+        "errored |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (level, method, policy), group in sorted(groups.items()):
+        ran = [r for r in group if not r["error"]]
+        cells = len({(r["suite"], r["task_index"]) for r in group})
+
+        def count(key, ran=ran):
+            return sum(bool(r[key]) for r in ran)
+
+        def rate(key, ran=ran):
+            return f"{100.0 * count(key) / len(ran):.0f}" if ran else "-"
+
+        lines.append(
+            f"| {level} | {method} | {policy} | {cells} | {len(ran)} | {rate('success')} | "
+            f"{rate('collision')} | {rate('safe_success')} | {count('success')} | "
+            f"{count('collision')} | {len(group) - len(ran)} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cells", default="spatial:0:I,spatial:0:II,spatial:0:III")
@@ -111,6 +140,9 @@ def main(argv=None) -> int:
         "name; recorded in each row, and resuming skips only rows of the same setting)",
     )  # fmt: skip
     parser.add_argument("--table-only", action="store_true")
+    parser.add_argument(
+        "--by-level", action="store_true", help="print the table pooled over each level's cells"
+    )
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from knows_drake.benchmark.metrics import row_setting
@@ -169,7 +201,7 @@ def main(argv=None) -> int:
                         file=sys.stderr,
                         flush=True,
                     )
-    print(table(rows))
+    print(level_table(rows) if args.by_level else table(rows))
     return 0
 
 

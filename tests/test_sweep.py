@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from safelibero_sweep import main, policy_label, table  # noqa: E402
+from safelibero_sweep import level_table, main, policy_label, table  # noqa: E402
 
 from knows_drake.benchmark.metrics import row_setting
 from knows_drake.policies.loading import LEGACY_HOUSE_WEIGHTS
@@ -69,6 +69,26 @@ def test_the_table_keeps_settings_apart(tmp_path, capsys):
     results.write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert main(["--table-only", "--results", str(results)]) == 0
     assert capsys.readouterr().out.strip() == table(rows)
+
+
+def test_the_level_table_pools_cells_and_counts(tmp_path, capsys):
+    other_cell = {"suite": "object", "task_index": 1, "key": "object/1/I/30"}
+    rows = [
+        row(actions_per_chunk=8),
+        row(actions_per_chunk=8, success=False, collision=True, **other_cell),
+        row(actions_per_chunk=8, level="II", error="boom"),  # errored: counted apart
+        row(actions_per_chunk=8, method="naive", initial_normal="separating"),
+    ]
+    lines = level_table(rows).splitlines()[2:]
+    assert lines == [
+        f"| I | naive | house@{OLD} x8 | 1 | 1 | 100 | 0 | 100 | 1 | 0 | 0 |",
+        f"| I | no_cbf | house@{OLD} x8 | 2 | 2 | 50 | 50 | 50 | 1 | 1 | 0 |",
+        f"| II | no_cbf | house@{OLD} x8 | 1 | 0 | - | - | - | 0 | 0 | 1 |",
+    ]
+    results = tmp_path / "sweep.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert main(["--table-only", "--by-level", "--results", str(results)]) == 0
+    assert capsys.readouterr().out.strip() == level_table(rows)
 
 
 def test_a_bad_setting_is_refused(tmp_path):
