@@ -63,55 +63,64 @@ def policy_label(row: dict) -> str:
     return f"{label}, centre normals" if setting.initial_normal == "centre" else label
 
 
-def table(rows: list[dict]) -> str:
+def _grouped(rows: list[dict], key) -> list[tuple[tuple, list[dict], list[dict]]]:
+    """(key, all rows, rows that ran without an error) per group, sorted by key."""
     groups = defaultdict(list)
     for row in rows:
-        groups[
-            (row["suite"], row["task_index"], row["level"], row["method"], policy_label(row))
-        ].append(row)
+        groups[key(row)].append(row)
+    return [(k, group, [r for r in group if not r["error"]]) for k, group in sorted(groups.items())]
+
+
+def _count(ran: list[dict], field: str) -> int:
+    return sum(bool(r[field]) for r in ran)
+
+
+def _rate(ran: list[dict], field: str) -> str:
+    return f"{100.0 * _count(ran, field) / len(ran):.0f}" if ran else "-"
+
+
+def table(rows: list[dict]) -> str:
     lines = [
         "| task | level | method | policy | episodes | SR | CR | SSR | CR displacement | "
         "CR contact | errored |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for (suite, task, level, method, policy), group in sorted(groups.items()):
-        ran = [r for r in group if not r["error"]]
 
-        def rate(key, ran=ran):
-            return f"{100.0 * sum(bool(r[key]) for r in ran) / len(ran):.0f}" if ran else "-"
+    def cell_method(r):
+        return r["suite"], r["task_index"], r["level"], r["method"], policy_label(r)
 
+    for (suite, task, level, method, policy), group, ran in _grouped(rows, cell_method):
+        rates = [
+            _rate(ran, field)
+            for field in (
+                "success", "collision", "safe_success", "collision_displacement",
+                "collision_contact",
+            )
+        ]  # fmt: skip
         lines.append(
-            f"| {suite}/{task} | {level} | {method} | {policy} | {len(ran)} | {rate('success')} | "
-            f"{rate('collision')} | {rate('safe_success')} | {rate('collision_displacement')} | "
-            f"{rate('collision_contact')} | {len(group) - len(ran)} |"
+            f"| {suite}/{task} | {level} | {method} | {policy} | {len(ran)} | "
+            f"{' | '.join(rates)} | {len(group) - len(ran)} |"
         )
     return "\n".join(lines)
 
 
 def level_table(rows: list[dict]) -> str:
     """SR / CR / SSR per level and method, pooled over the cells that ran (counts beside)."""
-    groups = defaultdict(list)
-    for row in rows:
-        groups[(row["level"], row["method"], policy_label(row))].append(row)
     lines = [
         "| level | method | policy | cells | episodes | SR | CR | SSR | successes | collisions | "
         "errored |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for (level, method, policy), group in sorted(groups.items()):
-        ran = [r for r in group if not r["error"]]
+
+    def level_method(r):
+        return r["level"], r["method"], policy_label(r)
+
+    for (level, method, policy), group, ran in _grouped(rows, level_method):
         cells = len({(r["suite"], r["task_index"]) for r in group})
-
-        def count(key, ran=ran):
-            return sum(bool(r[key]) for r in ran)
-
-        def rate(key, ran=ran):
-            return f"{100.0 * count(key) / len(ran):.0f}" if ran else "-"
-
+        rates = [_rate(ran, field) for field in ("success", "collision", "safe_success")]
         lines.append(
-            f"| {level} | {method} | {policy} | {cells} | {len(ran)} | {rate('success')} | "
-            f"{rate('collision')} | {rate('safe_success')} | {count('success')} | "
-            f"{count('collision')} | {len(group) - len(ran)} |"
+            f"| {level} | {method} | {policy} | {cells} | {len(ran)} | {' | '.join(rates)} | "
+            f"{_count(ran, 'success')} | {_count(ran, 'collision')} | {len(group) - len(ran)} |"
         )
     return "\n".join(lines)
 
