@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from knows_drake.policies.loading import (
+    PI05_ATTENTION_KERNELS,
     VLA_DEFAULTS,
     default_actions_per_chunk,
     policy_weights,
@@ -69,6 +70,9 @@ class RunOptions:
     actions_per_chunk: int | None = None  # of a VLA's chunk; None: VLA_DEFAULTS for its backend
     attention_unit: tuple[int, int] | None = None  # (layer, head) KNOWS reads; None: the config's
     device: str | None = None  # of the VLA; None: cuda for pi0.5 when present, else cpu
+    # pi0.5's attention kernels: "sdpa" (fused) or lerobot's "eager"; the same actions within
+    # bf16 rounding, and eager was the faster on an H100 (benchmarks/RESULTS.md, pi0.5 latency).
+    attention_kernels: str = "sdpa"
     workers: int = 1
     results: Path | None = None
     safelibero_root: Path | None = None
@@ -135,6 +139,11 @@ def parse_args(argv=None) -> RunOptions:
         "required for pi0.5)",
     )
     parser.add_argument("--device", help="the VLA's device (default: cuda for pi0.5 if present)")
+    parser.add_argument(
+        "--attention-kernels", choices=PI05_ATTENTION_KERNELS, default="sdpa",
+        help="pi0.5: fused SDPA attention or lerobot's eager attention (same actions within "
+        "bf16 rounding; extraction works under both)",
+    )  # fmt: skip
     parser.add_argument("--workers", type=int, default=1, help="parallel episode processes")
     parser.add_argument("--results", type=Path, help="JSON-lines results file")
     parser.add_argument(
@@ -185,6 +194,8 @@ def parse_args(argv=None) -> RunOptions:
         if layer < 0 or head < 0:
             fail("--attention-unit: layer and head must be >= 0")
         attention_unit = (layer, head)
+    if args.attention_kernels != "sdpa" and kind != "pi05":
+        fail(f"--attention-kernels applies to pi0.5 only, not --policy {args.policy}")
     if reads_attention and kind == "pi05" and attention_unit is None:
         fail("method knows with pi0.5 needs --attention-unit LAYER,HEAD")
     if attention_unit is None and (problem := missing_attention_unit(args.policy, methods)):
@@ -219,6 +230,7 @@ def parse_args(argv=None) -> RunOptions:
         actions_per_chunk=actions_per_chunk,
         attention_unit=attention_unit,
         device=args.device,
+        attention_kernels=args.attention_kernels,
         workers=args.workers,
         results=args.results,
         safelibero_root=args.safelibero_root,
@@ -266,13 +278,21 @@ _SCENES: dict = {}
 _RUNNERS: dict = {}
 
 
-_VLAS: dict = {}  # per process: (name, device, hooked layers) -> loaded VLA (runners share it)
+_VLAS: dict = {}  # per process: (name, device, hooked layers, kernels) -> loaded VLA (shared)
 
 
 def make_policy_system(
-    name: str, scenario, scene, *, actions_per_chunk: int = 4, device=None, hooked_layers="all"
+    name: str,
+    scenario,
+    scene,
+    *,
+    actions_per_chunk: int = 4,
+    device=None,
+    hooked_layers="all",
+    attention_kernels: str = "sdpa",
 ):
-    """The policy as a LeafSystem whose input ports are named after the scene's outputs."""
+    """The policy as a LeafSystem whose input ports are named after the scene's outputs
+    (`attention_kernels`: pi0.5's, see RunOptions)."""
     if name == "idle":
         from knows_drake.systems.idle_policy import IdlePolicy
 
@@ -281,7 +301,7 @@ def make_policy_system(
         from knows_drake.policies.loading import load_vla
         from knows_drake.systems.vla_policy import VlaPolicy
 
-        key = (name, device, hooked_layers)
+        key = (name, device, hooked_layers, attention_kernels)
         if key not in _VLAS:
             import multiprocessing
 
@@ -289,7 +309,9 @@ def make_policy_system(
 
             if multiprocessing.parent_process() is not None:
                 torch.set_num_threads(1)  # a pool worker: one episode per core, no oversubscription
-            _VLAS[key] = load_vla(name, device=device, hooked_layers=hooked_layers)
+            _VLAS[key] = load_vla(
+                name, device=device, hooked_layers=hooked_layers, attention=attention_kernels
+            )
         return VlaPolicy(_VLAS[key], scenario.instruction, actions_per_chunk=actions_per_chunk)
     if name != "expert":
         raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
@@ -343,6 +365,7 @@ def episode_runner(method: str, scenario, options: RunOptions):
         policy = make_policy_system(
             options.policy, scenario, scene, actions_per_chunk=actions_per_chunk,
             device=options.device, hooked_layers=hooked,
+            attention_kernels=options.attention_kernels,
         )  # fmt: skip
         kwargs = {}
         if method != "no_cbf":

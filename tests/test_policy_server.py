@@ -33,6 +33,7 @@ from knows_drake.policies.server import (
     read_remote_grid,
     unpackb,
 )
+from knows_drake.policies.server import main as server_main
 
 INSTRUCTION = "pick up the black bowl and place it on the plate"
 LAYER, HEAD = 1, 3
@@ -392,3 +393,10 @@ def test_the_cli_serves_a_checkpoint_and_a_killed_server_errors_the_episode(poli
     finally:
         process.kill()
         process.wait(5)
+
+
+def test_the_cli_refuses_attention_kernels_for_the_house_vla(capsys):
+    with pytest.raises(SystemExit) as stopped:
+        server_main(["--policy", "house", "--attention-kernels", "eager", "--port", "0"])
+    assert stopped.value.code == 2
+    assert "--attention-kernels applies to pi0.5 only" in capsys.readouterr().err

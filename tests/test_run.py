@@ -29,6 +29,9 @@ def test_defaults_are_sensible():
     assert parse_args(["--episodes", "3,7"]).episodes == (3, 7)
     assert options.initial_normal == "separating"
     assert parse_args(["--initial-normal", "centre"]).initial_normal == "centre"
+    assert options.attention_kernels == "sdpa"
+    pi05 = ["--policy", "lerobot/pi05_libero_finetuned"]  # a hub id: parsed, not loaded
+    assert parse_args([*pi05, "--attention-kernels", "eager"]).attention_kernels == "eager"
 
 
 @pytest.mark.parametrize(
@@ -45,6 +48,8 @@ def test_defaults_are_sensible():
         (["--safelibero-root", "/nonexistent"], "is not a directory"),
         (["--solver", "quadprog"], "unknown solver 'quadprog'"),
         (["--initial-normal", "center"], "invalid choice: 'center'"),
+        (["--attention-kernels", "eager"], "--attention-kernels applies to pi0.5 only"),
+        (["--attention-kernels", "flash"], "invalid choice: 'flash'"),
     ],
 )
 def test_bad_arguments_get_one_line_errors(args, message):

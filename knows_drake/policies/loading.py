@@ -28,6 +28,8 @@ LEGACY_ACTIONS_PER_CHUNK = 4
 # The weights that rows naming "house" ran before rows recorded them (policy_weights): the
 # checkpoint shipped until 2026-12-20, trained on 219 clean demonstrations.
 LEGACY_HOUSE_WEIGHTS = "ad11b9ec2c7d"
+# pi0.5's attention kernels (Pi05Policy.attention): fused SDPA, the default, or lerobot's eager.
+PI05_ATTENTION_KERNELS = ("sdpa", "eager")
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 

@@ -59,6 +59,7 @@ from knows_drake.policies.interface import (
     Observation,
     TokenLayout,
 )
+from knows_drake.policies.loading import PI05_ATTENTION_KERNELS
 
 AGENTVIEW_KEY = "observation.images.image"
 WRIST_KEY = "observation.images.image2"
@@ -67,7 +68,7 @@ TASK_KEY = "task"
 CAMERA_KEYS = {"agentview": AGENTVIEW_KEY, "wrist": WRIST_KEY}
 IMAGE_SIZE = 224
 WEIGHTS_FILE = "model.safetensors"
-ATTENTION_IMPLEMENTATIONS = ("sdpa", "eager")
+ATTENTION_IMPLEMENTATIONS = PI05_ATTENTION_KERNELS
 
 
 class Pi05WeightsError(RuntimeError):

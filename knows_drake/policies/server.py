@@ -69,6 +69,7 @@ import msgpack
 import numpy as np
 
 from knows_drake.policies.interface import ACTION_SIZE, STATE_SIZE, ActionChunk, Observation
+from knows_drake.policies.loading import PI05_ATTENTION_KERNELS
 
 logger = logging.getLogger(__name__)
 
@@ -649,6 +650,10 @@ def main(argv=None) -> None:
         "--attention-head", type=int, help="default: the house checkpoint's selection"
     )
     parser.add_argument("--no-attention", action="store_true", help="send no attention grid")
+    parser.add_argument(
+        "--attention-kernels", choices=PI05_ATTENTION_KERNELS, default="sdpa",
+        help="pi0.5: fused SDPA attention or lerobot's eager attention",
+    )  # fmt: skip
     arguments = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
 
@@ -658,6 +663,8 @@ def main(argv=None) -> None:
     kind = vla_kind(arguments.policy)
     if kind not in ("house", "pi05"):
         parser.error(f"--policy {arguments.policy!r}: not a house-VLA or pi0.5 checkpoint")
+    if arguments.attention_kernels != "sdpa" and kind != "pi05":
+        parser.error("--attention-kernels applies to pi0.5 only")
     layer, head = arguments.attention_layer, arguments.attention_head
     if kind == "house":
         checkpoint = SHIPPED_CHECKPOINT if arguments.policy == "house" else arguments.policy
@@ -680,7 +687,12 @@ def main(argv=None) -> None:
         from knows_drake.policies.pi05 import Pi05WeightsError
 
         try:
-            policy = load_vla(checkpoint, device=arguments.device, hooked_layers=hooked)
+            policy = load_vla(
+                checkpoint,
+                device=arguments.device,
+                hooked_layers=hooked,
+                attention=arguments.attention_kernels,
+            )
         except (Pi05WeightsError, OSError, ValueError) as error:
             parser.error(f"--policy {checkpoint}: {error}")
         attention = pi05_attention(policy, layer, head) if reads_attention else None
