@@ -26,8 +26,8 @@ import torch
 
 from knows_drake.attention.extraction import pi05_grid
 from knows_drake.policies.interface import Observation
+from knows_drake.policies.loading import PI05_ATTENTION_KERNELS
 from knows_drake.policies.pi05 import (
-    ATTENTION_IMPLEMENTATIONS,
     Pi05Policy,
     WordTokenizer,
     libero_pi05_config,
@@ -135,7 +135,7 @@ def measure(policy: Pi05Policy, *, device: str, repeats: int, warmup: int, layer
     observation = random_observation()
     noise = policy.next_noise()
     rows, actions = {}, {}
-    for attention in ATTENTION_IMPLEMENTATIONS[::-1]:  # eager first: the reference
+    for attention in PI05_ATTENTION_KERNELS[::-1]:  # eager first: the reference
         policy.attention = attention
         if device.startswith("cuda"):
             torch.cuda.empty_cache()
@@ -168,14 +168,14 @@ def measure(policy: Pi05Policy, *, device: str, repeats: int, warmup: int, layer
 def print_table(rows: dict, *, weights: str, device_name: str, parameters: int) -> None:
     print(f"pi0.5 ({parameters / 1e9:.2f} B parameters, {weights}) on {device_name}")
     print(f"{'':28s}{'median ms':>11s}{'p95 ms':>9s}{'peak GiB':>10s}{'max |da|':>10s}")
-    for attention in ATTENTION_IMPLEMENTATIONS[::-1]:
+    for attention in PI05_ATTENTION_KERNELS[::-1]:
         row = rows[attention]
         gib = f"{row['peak_gpu_gib']:.1f}" if row["peak_gpu_gib"] is not None else "-"
         print(
             f"{'chunk, ' + attention:28s}{row['median_ms']:11.1f}{row['p95_ms']:9.1f}"
             f"{gib:>10s}{row['max_action_diff_vs_eager']:10.1e}"
         )
-    for attention in ATTENTION_IMPLEMENTATIONS[::-1]:
+    for attention in PI05_ATTENTION_KERNELS[::-1]:
         row = rows[attention]
         kernels = f"{row['gpu_kernel_ms']:.1f}" if row["gpu_kernel_ms"] is not None else "-"
         print(

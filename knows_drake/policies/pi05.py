@@ -68,7 +68,6 @@ TASK_KEY = "task"
 CAMERA_KEYS = {"agentview": AGENTVIEW_KEY, "wrist": WRIST_KEY}
 IMAGE_SIZE = 224
 WEIGHTS_FILE = "model.safetensors"
-ATTENTION_IMPLEMENTATIONS = PI05_ATTENTION_KERNELS
 
 
 class Pi05WeightsError(RuntimeError):
@@ -547,9 +546,9 @@ class Pi05Policy:
     # -------------------------------------------------------------- Policy
 
     def _check_attention(self):
-        if self.attention not in ATTENTION_IMPLEMENTATIONS:
+        if self.attention not in PI05_ATTENTION_KERNELS:
             raise ValueError(
-                f"attention must be one of {ATTENTION_IMPLEMENTATIONS}, got {self.attention!r}"
+                f"attention must be one of {PI05_ATTENTION_KERNELS}, got {self.attention!r}"
             )
 
     def reset(self, seed: int | None = None) -> None:
