@@ -239,7 +239,8 @@ def run(
 
 def run_jobs(function, jobs, workers: int, finished) -> None:
     """`finished(function(job))` for every job, in this process or in `workers` spawned ones
-    (forked workers inherit MuJoCo/EGL state, NOTES.md), at most 2 x workers queued at once."""
+    (forked workers inherit MuJoCo/EGL state and fail to render), at most 2 x workers queued
+    at once."""
     if workers <= 1:
         for job in jobs:
             finished(function(job))

@@ -1,4 +1,4 @@
-"""Perception accuracy against simulator ground truth (issue: perception).
+"""Perception accuracy against simulator ground truth.
 
 For each scene the EllipsoidTracker (simulator segmentation, agent-view + wrist depth) is
 compared with the truth:

@@ -5,7 +5,7 @@ a rotation of about pi, where v and its antipode -v (2 pi - |v|) / |v| are the s
 and either may be written. This benchmark runs No CBF episodes twice, once with the state as
 recorded and once with every orientation replaced by its antipode, and prints both success
 rates: a policy that reads the rotation (e.g. `state_encoding="rotation_6d"`) scores the same
-twice; one that reads the vector's sign does not (benchmarks/RESULTS.md, Table 1 section).
+twice; one that reads the vector's sign does not (benchmarks/RESULTS.md, "One-off studies").
 
     python benchmarks/state_representation.py --cell object:3:I --episodes 30,31,32
 """

@@ -1,5 +1,5 @@
 """Per-step accuracy of the attention target estimator against the privileged target, and the
-choice of its window K, area exponent beta and margin delta (issue 6).
+choice of its window K, area exponent beta and margin delta.
 
 Runs KNOWS episodes (the policy's own attention names the target; the filter acts on it) and
 logs, for every fresh attention frame, each tracked object's attention mass m_i and unoccluded
