@@ -40,7 +40,7 @@ if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install --quiet -e '.[dev]'
   # openpi's published client (for the policy server's interop test) pins numpy < 2, which
   # lerobot cannot share: installed without its dependencies (its websocket client works with
-  # numpy 2; NOTES.md). dm-tree is what its action-chunk broker imports.
+  # numpy 2). dm-tree is what its action-chunk broker imports.
   .venv/bin/python -m pip install --quiet dm-tree
   .venv/bin/python -m pip install --quiet --no-deps openpi-client==0.1.2
   rm -f .venv/.knows-drake-installed-*

@@ -10,7 +10,7 @@ if [ ! -f /tmp/hostpack/.obstacles ] && [ -f .device/obstacle_assets.tgz ]; then
   tar xzf .device/obstacle_assets.tgz -C $A && touch /tmp/hostpack/.obstacles
 fi
 export KNOWS_DRAKE_LIBERO_ASSETS=$A
-# lerobot's dataset stack (issue 5), if its parts travelled (scripts/gpu_host/pack_lerobot.sh)
+# lerobot's dataset stack, if its parts travelled (scripts/gpu_host/pack_lerobot.sh)
 [ -f .lerobot/stack.sha256 ] && bash scripts/gpu_host/unpack_lerobot.sh
 # No pip install there: make knows_drake.systems / knows_drake.diagrams importable by links.
 ln -sfn ../systems knows_drake/systems; ln -sfn ../diagrams knows_drake/diagrams

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Packs lerobot's dataset stack (what the GPU host lacks for recording and training the house
-# VLA, issue 5) into .lerobot/part-NN (at most 60 MB each, to travel one per run) and .lerobot/stack.sha256;
+# VLA) into .lerobot/part-NN (at most 60 MB each, to travel one per run) and .lerobot/stack.sha256;
 # on the host, scripts/gpu_host/unpack_lerobot.sh gathers the parts and extracts them into /tmp/extra.
 # pyarrow is slimmed (no Flight, no S3, no headers or tests): LeRobotDataset reads and writes
 # local parquet only. torchvision is the venv's build for the same torch as the host's; the
