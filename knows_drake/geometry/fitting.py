@@ -2,7 +2,7 @@
 
 The exact solver (Drake's `Hyperellipsoid.MinimumVolumeCircumscribedEllipsoid`, an SDP) runs on
 the convex-hull vertices only: it fails above about 2000 raw points, and on the hull vertices of
-5000 points it is exact and takes milliseconds (NOTES.md section 5). Flat or tiny sets (a plane
+5000 points it is exact and takes milliseconds. Flat or tiny sets (a plane
 of points, a single point) have no full-dimensional hull; they get Drake's lower-dimensional
 `AffineBall` fit, padded to a minimum thickness, so the result is never a zero-size ellipsoid.
 """
