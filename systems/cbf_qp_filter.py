@@ -32,13 +32,8 @@ class CbfQpFilter(LeafSystem):
     period, in a discrete state vector of `max_remembered_obstacles` slots [name id, n_x, n_y,
     n_z] (obstacles beyond that start each step afresh, as `CbfQpConfig.initial_normal` says).
 
-    Timing: safe_action is a direct-feedthrough function of the inputs and of the normals in the
-    Context, so a consumer that samples it at t_k gets the action for the observation at t_k: the
-    filter adds no tick of lag to a 20 Hz chain. The periodic update at t_k stores the normals of
-    that same solve (one cached solve serves both the output and the update). The normals are
-    discrete rather than abstract state on purpose: Drake applies unrestricted updates before it
-    computes discrete ones at the same instant, so a normals update of the unrestricted kind
-    would change the action that a discrete-update consumer (a sampled plant) reads at t_k.
+    Timing as in knows_drake.systems: safe_action adds no tick of lag, and the update at t_k
+    stores the normals of that same solve (one cached solve serves both).
     """
 
     def __init__(

@@ -34,9 +34,8 @@ class EllipsoidTracker(LeafSystem):
     (mapping camera name -> CameraInfo).
     Output port: tracked_objects (tuple of knows_drake.perception.TrackedObject).
 
-    Timing: tracked_objects at t_k is computed from the images at t_k and the tracks of t_{k-1}
-    (direct feedthrough: no tick of lag); the periodic update at t_k stores that same result,
-    and evaluating the output again at t_k (after the update) returns it unchanged.
+    Timing as in knows_drake.systems: tracked_objects at t_k comes from the images at t_k and the
+    tracks of t_{k-1}.
     State: the tracker's immutable TrackerState (None until the first tick: the t = 0 fit).
     `noise` corrupts what the tracker reads, reproducibly: step k uses the generator seeded by
     (noise_seed, k).
