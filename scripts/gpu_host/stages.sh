@@ -3,7 +3,7 @@
 # from the repository root after the hostpack and lerobot parts (README.md beside this file):
 #   bash scripts/gpu_host/stages.sh record EPISODES SECONDS [demos args]   # -> /tmp/demos
 #     (DEMOS=/tmp/dart05: another recording folder, e.g. noisy demonstrations beside clean
-#     ones; train on both with `... train ... --data /tmp/dart05`; not yet run on the host)
+#     ones; train on both with `... train ... --data /tmp/dart05`)
 #   bash scripts/gpu_host/stages.sh demos    # a carried recording, .demos/demos.tar -> /tmp/demos
 #   bash scripts/gpu_host/stages.sh train STEPS SECONDS [train args]       # -> /tmp/run/policy
 #     (needs only the lerobot stack when the demos were carried: no hostpack, README.md)
