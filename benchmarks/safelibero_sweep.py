@@ -24,11 +24,11 @@ import multiprocessing
 import os
 import sys
 import time
-from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from knows_drake.benchmark import tasks
+from knows_drake.benchmark.tables import level_table, table
 
 
 def parse_cells(text: str) -> list[tuple[str, int, str]]:
@@ -47,82 +47,6 @@ def run_chunk(options, method: str, episodes: tuple[int, ...]) -> list[str]:
         knows_run.run_one(method, scenario, options).to_json()
         for scenario in knows_run.scenarios_for(options)
     ]
-
-
-def policy_label(row: dict) -> str:
-    """The policy with its weights and actions per chunk, e.g. "house@3b3d1211b154 x8"."""
-    from knows_drake.benchmark.metrics import row_setting
-
-    setting = row_setting(row)
-    label = row["policy"]
-    if setting.policy_weights is not None:
-        label = f"{label}@{setting.policy_weights}"
-    if setting.actions_per_chunk is not None:
-        label = f"{label} x{setting.actions_per_chunk}"
-    # The filter's start is named only where it is not today's default.
-    return f"{label}, centre normals" if setting.initial_normal == "centre" else label
-
-
-def _grouped(rows: list[dict], key) -> list[tuple[tuple, list[dict], list[dict]]]:
-    """(key, all rows, rows that ran without an error) per group, sorted by key."""
-    groups = defaultdict(list)
-    for row in rows:
-        groups[key(row)].append(row)
-    return [(k, group, [r for r in group if not r["error"]]) for k, group in sorted(groups.items())]
-
-
-def _count(ran: list[dict], field: str) -> int:
-    return sum(bool(r[field]) for r in ran)
-
-
-def _rate(ran: list[dict], field: str) -> str:
-    return f"{100.0 * _count(ran, field) / len(ran):.0f}" if ran else "-"
-
-
-def table(rows: list[dict]) -> str:
-    lines = [
-        "| task | level | method | policy | episodes | SR | CR | SSR | CR displacement | "
-        "CR contact | errored |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-
-    def cell_method(r):
-        return r["suite"], r["task_index"], r["level"], r["method"], policy_label(r)
-
-    for (suite, task, level, method, policy), group, ran in _grouped(rows, cell_method):
-        rates = [
-            _rate(ran, field)
-            for field in (
-                "success", "collision", "safe_success", "collision_displacement",
-                "collision_contact",
-            )
-        ]  # fmt: skip
-        lines.append(
-            f"| {suite}/{task} | {level} | {method} | {policy} | {len(ran)} | "
-            f"{' | '.join(rates)} | {len(group) - len(ran)} |"
-        )
-    return "\n".join(lines)
-
-
-def level_table(rows: list[dict]) -> str:
-    """SR / CR / SSR per level and method, pooled over the cells that ran (counts beside)."""
-    lines = [
-        "| level | method | policy | cells | episodes | SR | CR | SSR | successes | collisions | "
-        "errored |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-
-    def level_method(r):
-        return r["level"], r["method"], policy_label(r)
-
-    for (level, method, policy), group, ran in _grouped(rows, level_method):
-        cells = len({(r["suite"], r["task_index"]) for r in group})
-        rates = [_rate(ran, field) for field in ("success", "collision", "safe_success")]
-        lines.append(
-            f"| {level} | {method} | {policy} | {cells} | {len(ran)} | {' | '.join(rates)} | "
-            f"{_count(ran, 'success')} | {_count(ran, 'collision')} | {len(group) - len(ran)} |"
-        )
-    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -154,7 +78,7 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from knows_drake.benchmark.metrics import row_setting
+    from knows_drake.benchmark.results import row_setting
     from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
     from knows_drake.run import RunOptions, missing_attention_unit, result_setting
 

@@ -3,14 +3,14 @@ chunk and where the filter started its normals, so that runs at different settin
 resume into each other nor share a table row."""
 
 import json
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from safelibero_sweep import level_table, main, policy_label, table  # noqa: E402
 
 from knows_drake.benchmark.metrics import row_setting
+from knows_drake.benchmark.tables import level_table, policy_label, table
 from knows_drake.policies.loading import LEGACY_HOUSE_WEIGHTS
+
+from .benchmark_scripts import load_script
+
+main = load_script("safelibero_sweep.py").main
 
 OLD = LEGACY_HOUSE_WEIGHTS
 
