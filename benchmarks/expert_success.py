@@ -15,15 +15,15 @@ run keeps what it finished; --resume skips episodes already there.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import multiprocessing
 import os
 import sys
 import time
 from collections import defaultdict
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
+
+from knows_drake.benchmark.expert import run_episode
+from knows_drake.benchmark.jobs import read_results, run_jobs
 
 # The SafeLIBERO task list (4 per suite), by standard LIBERO suite and BDDL name.
 SAFELIBERO_TASKS: tuple[tuple[str, str], ...] = (
@@ -65,80 +65,6 @@ SAFELIBERO_TASKS: tuple[tuple[str, str], ...] = (
 )
 
 
-def max_steps_for_suite(suite: str) -> int:
-    return 550 if suite == "libero_10" else 300
-
-
-# One scene per worker process, rebuilt only when the task changes (building takes seconds).
-_SCENE_CACHE: dict = {}
-
-
-def _scene_for(suite: str, task: str):
-    from knows_drake.sim.libero_scene import LiberoScene
-    from knows_drake.sim.libero_setup import task_bddl_file
-
-    key = (suite, task)
-    if _SCENE_CACHE.get("key") != key:
-        if "scene" in _SCENE_CACHE:
-            _SCENE_CACHE.pop("scene").close()
-        _SCENE_CACHE["scene"] = LiberoScene(task_bddl_file(suite, task), cameras=())
-        _SCENE_CACHE["key"] = key
-    return _SCENE_CACHE["scene"]
-
-
-def run_episode(
-    suite: str,
-    task: str,
-    episode: int,
-    *,
-    max_steps: int | None = None,
-    seed: int = 7,
-    settle_steps: int = 20,
-    trace: bool = False,
-) -> dict:
-    """One expert episode on one standard LIBERO task; a JSON-ready record."""
-    from knows_drake.benchmark.init_states import load_init_states
-    from knows_drake.policies.demos import run_until_success
-    from knows_drake.policies.scripted_expert import Phase, ScriptedExpert, derive_plan
-    from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
-
-    max_steps = max_steps or max_steps_for_suite(suite)
-    started = time.perf_counter()
-    scene = _scene_for(suite, task)
-    init_states = load_init_states(task_init_states_file(suite, task))
-    scene.reset(init_states[episode], seed=seed, settle_steps=settle_steps)
-    plan = derive_plan(task_bddl_file(suite, task))
-    expert = ScriptedExpert.from_scene(plan, scene)
-    phases, last_phase, scene_steps = [], [None], [0]
-
-    def act():
-        state = expert.state
-        phase = (expert.step_index(state), expert.phase(state).name)
-        if phase != last_phase[0]:  # a new plan step or phase starts at this control step
-            phases.append([scene_steps[0], *phase])
-            last_phase[0] = phase
-            if trace:
-                print(f"  step {scene_steps[0]:3d}: plan step {phase[0]} {phase[1]}", flush=True)
-        scene_steps[0] += 1
-        return expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
-
-    success, steps, policy_seconds = run_until_success(scene, act, max_steps)
-    final = expert.state
-    return {
-        "suite": suite,
-        "task": task,
-        "episode": episode,
-        "success": success,
-        "steps": steps,
-        "final_plan_step": expert.step_index(final),
-        "final_phase": Phase(expert.phase(final)).name,
-        "failed_grasps": expert.attempts(final),
-        "phases": phases,
-        "policy_ms_per_step": 1e3 * policy_seconds / max(steps, 1),
-        "wall_s": time.perf_counter() - started,
-    }
-
-
 def _run_episode_job(job: tuple[str, str, int, int | None]) -> dict:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     suite, task, episode, max_steps = job
@@ -152,17 +78,6 @@ def _run_episode_job(job: tuple[str, str, int, int | None]) -> dict:
             "success": False,
             "error": f"{type(error).__name__}: {error}",
         }
-
-
-def _read_results(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    records = []
-    for line in path.read_text().splitlines():
-        if line.strip():
-            with contextlib.suppress(json.JSONDecodeError):  # a line cut short by a kill
-                records.append(json.loads(line))
-    return records
 
 
 def success_table(records: list[dict]) -> str:
@@ -202,7 +117,7 @@ def run(
 ) -> list[dict]:
     """Runs the expert on `tasks` x episodes; returns the records (resumed ones included)."""
     results_path = Path(results_path) if results_path else None
-    previous = _read_results(results_path) if (results_path and resume) else []
+    previous = read_results(results_path) if (results_path and resume) else []
     done = {(r["suite"], r["task"], r["episode"]) for r in previous}
     jobs = [
         (suite, task, episode, max_steps)
@@ -235,25 +150,6 @@ def run(
         if out is not None:
             out.close()
     return records
-
-
-def run_jobs(function, jobs, workers: int, finished) -> None:
-    """`finished(function(job))` for every job, in this process or in `workers` spawned ones
-    (forked workers inherit MuJoCo/EGL state and fail to render), at most 2 x workers queued
-    at once."""
-    if workers <= 1:
-        for job in jobs:
-            finished(function(job))
-        return
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        pending, queue = set(), list(jobs)
-        while queue or pending:
-            while queue and len(pending) < 2 * workers:
-                pending.add(pool.submit(function, queue.pop(0)))
-            completed, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in completed:
-                finished(future.result())
 
 
 def _resolve_tasks(suite: str | None, task_args: list[str] | None, safelibero: bool):

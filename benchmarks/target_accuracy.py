@@ -29,32 +29,15 @@ the way to reach the place phase with a policy that any filtering derails. Recor
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import os
-import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from expert_success import _read_results, run_jobs  # noqa: E402
-
-from knows_drake.attention.head_selection import phase_objects  # noqa: E402
-from knows_drake.attention.target import (  # noqa: E402
-    FrameRecord,
-    TargetEstimatorConfig,
-    densities,
-    select_target,
-    window_totals,
-)
-from knows_drake.benchmark.tasks import parse_cells  # noqa: E402
-
-OUTCOMES = ("correct", "task_object", "obstacle", "abstain")
-WINDOWS = (1, 3, 5, 10)
-BETAS = (-1.0, -0.5, 0.0)
-DELTAS = (0.0, 0.1, 0.2, 0.3, 0.5)
+from knows_drake.attention.target import TargetEstimatorConfig
+from knows_drake.benchmark.jobs import read_results, run_jobs
+from knows_drake.benchmark.target_scoring import Setting, best_settings, table
+from knows_drake.benchmark.tasks import parse_cells
 
 
 def record_episode(job: dict) -> dict:
@@ -108,90 +91,6 @@ def record_episode(job: dict) -> dict:
     }
 
 
-def outcome(decision: str | None, focus: str, other: str | None) -> str:
-    if decision is None:
-        return "abstain"
-    if decision == focus:
-        return "correct"
-    return "task_object" if decision == other else "obstacle"
-
-
-@dataclass(frozen=True)
-class Setting:
-    window: int
-    beta: float
-    delta: float
-
-    def config(self) -> TargetEstimatorConfig:
-        return TargetEstimatorConfig(window=self.window, beta=self.beta, delta=self.delta)
-
-
-def replay(episode: dict, config: TargetEstimatorConfig) -> list[tuple[str, str]]:
-    """(phase, outcome) of each frame of `episode` under `config` (the estimator's own window,
-    density and selection functions, on the logged per-frame masses and areas)."""
-    window, decisions = [], []
-    target, destination = episode["target_object"], episode["destination"]
-    for frame in episode["frames"]:
-        window = [*window, FrameRecord(frame["mass"], frame["area"])][-config.window :]
-        mass, area = window_totals(window)
-        density = densities(mass, area, config.beta, config.min_area, len(window))
-        decision = None
-        if len(window) >= config.frames_needed:
-            decision, _, _ = select_target(density, config)
-        focus, other = phase_objects(frame["phase"], target, destination)
-        decisions.append((frame["phase"], outcome(decision, focus, other)))
-    return decisions
-
-
-def rates(episodes: list[dict], config: TargetEstimatorConfig) -> dict:
-    """Per phase ('reach', 'place', 'all'): frames and the fraction of each outcome."""
-    counts = {phase: dict.fromkeys(OUTCOMES, 0) for phase in ("reach", "place", "all")}
-    for episode in episodes:
-        for phase, result in replay(episode, config):
-            counts[phase][result] += 1
-            counts["all"][result] += 1
-    table = {}
-    for phase, count in counts.items():
-        total = sum(count.values())
-        table[phase] = {"frames": total} | {
-            k: (v / total if total else float("nan")) for k, v in count.items()
-        }
-    return table
-
-
-def _cell(rates_: dict, phase: str) -> str:
-    r = rates_[phase]
-    return f"{100 * r['correct']:.0f} / {100 * r['obstacle']:.0f} / {100 * r['abstain']:.0f}"
-
-
-def table(episodes: list[dict], settings) -> str:
-    lines = [
-        "| K | beta | delta | reach: correct / obstacle / abstain (%) | place: correct / "
-        "obstacle / abstain (%) | all: correct | all: obstacle | frames |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for setting in settings:
-        r = rates(episodes, setting.config())
-        lines.append(
-            f"| {setting.window} | {setting.beta:g} | {setting.delta:g} | {_cell(r, 'reach')} | "
-            f"{_cell(r, 'place')} | {100 * r['all']['correct']:.0f} | "
-            f"{100 * r['all']['obstacle']:.0f} | {r['all']['frames']} |"
-        )
-    return "\n".join(lines)
-
-
-def best_settings(episodes: list[dict], count: int = 5) -> list[Setting]:
-    """The grid's settings ranked by correct minus twice the obstacle rate (naming an obstacle
-    as the target removes it from the filter)."""
-    grid = [Setting(*values) for values in itertools.product(WINDOWS, BETAS, DELTAS)]
-
-    def score(setting):
-        r = rates(episodes, setting.config())["all"]
-        return r["correct"] - 2 * r["obstacle"]
-
-    return sorted(grid, key=score, reverse=True)[:count]
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cells", default="spatial:0:I,spatial:1:I,object:1:I,object:3:I")
@@ -217,7 +116,7 @@ def main(argv=None) -> int:
     args.results.parent.mkdir(parents=True, exist_ok=True)
     if not args.table_only:
         done = {
-            (record["key"], record.get("drive", "knows")) for record in _read_results(args.results)
+            (record["key"], record.get("drive", "knows")) for record in read_results(args.results)
         }
         jobs = [
             {"suite": suite, "task": task, "level": level, "episode": episode,
@@ -233,7 +132,7 @@ def main(argv=None) -> int:
             print(f"{record['key']}: {len(record['frames'])} frames, success {record['success']}")
 
         run_jobs(record_episode, jobs, args.workers, finished)
-    episodes = [record for record in _read_results(args.results) if not record["error"]]
+    episodes = [record for record in read_results(args.results) if not record["error"]]
     frames = sum(len(record["frames"]) for record in episodes)
     print(f"{len(episodes)} episodes, {frames} frames (errored episodes left out)\n")
     default = TargetEstimatorConfig()

@@ -1,17 +1,12 @@
-"""The offline re-scoring of logged attention frames (benchmarks/target_accuracy.py) agrees
-with the estimator itself and classifies its decisions by what they do to the filter."""
-
-import sys
-from pathlib import Path
+"""The offline re-scoring of logged attention frames (knows_drake.benchmark.target_scoring,
+which benchmarks/target_accuracy.py runs) agrees with the estimator itself and classifies its
+decisions by what they do to the filter."""
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-from target_accuracy import Setting, outcome, rates, replay  # noqa: E402
-
-from knows_drake.attention.target import FrameRecord, TargetEstimatorConfig  # noqa: E402
+from knows_drake.attention.target import FrameRecord, TargetEstimatorConfig
+from knows_drake.benchmark.target_scoring import Setting, outcome, rates, replay
 
 
 def frame(phase, bowl, plate, mug, areas=(0.02, 0.08, 0.02)):
