@@ -1,12 +1,8 @@
-"""benchmarks/release_points.py: where a policy first lets go after grasping."""
-
-import sys
-from pathlib import Path
+"""benchmarks/studies/release_points.py: where a policy first lets go after grasping."""
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from release_points import release_point, summary  # noqa: E402
+from knows_drake.benchmark.studies import release_point, summary
 
 BASKET = np.array([0.0, 0.3, 0.0])
 

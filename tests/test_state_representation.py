@@ -1,14 +1,10 @@
-"""The antipodal axis-angle used by benchmarks/state_representation.py is the same rotation."""
-
-import sys
-from pathlib import Path
+"""The antipodal axis-angle used by benchmarks/studies/state_representation.py is the same
+rotation."""
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-from state_representation import AntipodalState, antipode  # noqa: E402
+from knows_drake.benchmark.studies import AntipodalState, antipode
 
 
 def test_the_antipode_is_the_same_rotation_written_the_other_way():

@@ -10,9 +10,9 @@ hence the default episodes 25..44.
 One JSON line per finished episode goes to --results as soon as it finishes; a re-run skips the
 episodes already there.
 
-    python benchmarks/policy_success.py --tasks all --episodes 20 --workers 16 \\
+    python benchmarks/studies/policy_success.py --tasks all --episodes 20 --workers 16 \\
         --results results/policy_success.jsonl
-    python benchmarks/policy_success.py --tasks 0,4 --episodes 2 --policies house
+    python benchmarks/studies/policy_success.py --tasks 0,4 --episodes 2 --policies house
 """
 
 from __future__ import annotations
@@ -25,9 +25,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from expert_success import _read_results, run_jobs  # noqa: E402
-from expert_success import run_episode as run_expert_episode  # noqa: E402
+from knows_drake.benchmark.expert import run_episode as run_expert_episode
+from knows_drake.benchmark.jobs import read_results, run_jobs
 
 FIRST_HELD_OUT_EPISODE = 25
 
@@ -197,7 +196,7 @@ def main(argv=None) -> int:
         tasks = [tasks[int(i)] for i in args.tasks.split(",")]
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     episodes = range(args.start_episode, args.start_episode + args.episodes)
-    previous = _read_results(args.results) if args.results else []
+    previous = read_results(args.results) if args.results else []
     done = {(label(r), r["task"], r["episode"]) for r in previous}
     from knows_drake.policies.loading import policy_weights
 

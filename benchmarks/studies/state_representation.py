@@ -7,45 +7,15 @@ recorded and once with every orientation replaced by its antipode, and prints bo
 rates: a policy that reads the rotation (e.g. `state_encoding="rotation_6d"`) scores the same
 twice; one that reads the vector's sign does not (benchmarks/RESULTS.md, "One-off studies").
 
-    python benchmarks/state_representation.py --cell object:3:I --episodes 30,31,32
+    python benchmarks/studies/state_representation.py --cell object:3:I --episodes 30,31,32
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import sys
-from pathlib import Path
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from knows_drake.benchmark.tasks import parse_cells  # noqa: E402
-
-
-def antipode(rotvec: np.ndarray) -> np.ndarray:
-    """The other axis-angle vector of the same rotation (for angles in (0, 2 pi))."""
-    rotvec = np.asarray(rotvec, dtype=float)
-    angle = np.linalg.norm(rotvec)
-    if angle < 1e-9:
-        return rotvec.copy()
-    return -rotvec / angle * (2.0 * np.pi - angle)
-
-
-class AntipodalState:
-    """Wraps a Policy: every observation's orientation is replaced by its antipode."""
-
-    def __init__(self, policy):
-        self._policy = policy
-
-    def __getattr__(self, name):
-        return getattr(self._policy, name)
-
-    def infer(self, observation):
-        state = np.array(observation.state, dtype=float)
-        state[3:6] = antipode(state[3:6])
-        return self._policy.infer(dataclasses.replace(observation, state=state))
+from knows_drake.benchmark.studies import AntipodalState
+from knows_drake.benchmark.tasks import parse_cells
 
 
 def run(*, cell: str, episodes, policy: str = "house") -> dict[str, list[bool]]:

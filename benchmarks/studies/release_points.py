@@ -10,7 +10,7 @@ policy that was pushed off its path and let go, not a filter that stopped it.
 One JSON line per finished episode goes to --results as soon as it finishes; a re-run skips the
 episodes already there (by method, cell and episode).
 
-    python benchmarks/release_points.py --cells object:1:I --methods no_cbf,naive \\
+    python benchmarks/studies/release_points.py --cells object:1:I --methods no_cbf,naive \\
         --episodes 30-32 --results results/release_points.jsonl
 """
 
@@ -18,36 +18,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from expert_success import run_jobs  # noqa: E402
-
-OPEN = -0.5  # a gripper command below this opens the gripper (normalised)
-CARRIED_M = 0.03  # the object counts as carried this far above where it rested at t = 0
-PREMATURE_M = 0.10  # a release this far (horizontally) from the destination is premature
-
-
-def release_point(log) -> dict:
-    """From per-step (step, gripper command, p_WE, p_W of the destination, the object's height
-    above its resting height at t = 0): the first step at which the policy opens the gripper
-    while it carries the object, and the horizontal end-effector-to-destination distance then
-    (None where it never does: still carrying, never lifted, or only after a failed grasp), and
-    whether it lifted the object at all."""
-    lifted = any(lift > CARRIED_M for *_, lift in log)
-    for step, gripper, p_WE, p_WD, lift in log:
-        if gripper < OPEN and lift > CARRIED_M:
-            distance = float(np.linalg.norm(np.asarray(p_WE)[:2] - np.asarray(p_WD)[:2]))
-            return dict(
-                lifted=lifted,
-                release_step=step,
-                release_distance_m=distance,
-                premature_release=distance > PREMATURE_M,
-            )
-    return dict(lifted=lifted, release_step=None, release_distance_m=None, premature_release=False)
+from knows_drake.benchmark.jobs import run_jobs
+from knows_drake.benchmark.studies import release_point, summary
 
 
 def run_episode(job: dict) -> dict:
@@ -95,30 +69,6 @@ def run_episode(job: dict) -> dict:
         error=result.error,
         **release_point(log),
     )
-
-
-def summary(rows: list[dict]) -> str:
-    lines = [
-        "| cell | method | episodes | success | lifted | let go while carrying | premature "
-        "| median release distance [m] |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    groups: dict = {}
-    for row in rows:
-        cell = f"{row['suite']}/{row['task']}/{row['level']}"
-        groups.setdefault((cell, row["method"]), []).append(row)
-    for (cell, method), group in sorted(groups.items()):
-        distances = [r["release_distance_m"] for r in group if r["release_distance_m"] is not None]
-        median = f"{np.median(distances):.2f}" if distances else "-"
-        counts = [
-            len(group),
-            sum(r["success"] for r in group),
-            sum(r.get("lifted", False) for r in group),  # rows written before 'lifted': False
-            len(distances),
-            sum(r["premature_release"] for r in group),
-        ]
-        lines.append(f"| {cell} | {method} | {' | '.join(map(str, counts))} | {median} |")
-    return "\n".join(lines)
 
 
 def main(argv=None) -> int:

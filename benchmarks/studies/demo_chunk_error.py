@@ -6,7 +6,7 @@ generalises; on noisy (DART, `demos --action-noise`) recordings, how far the sta
 visits lie from what it learned. Each dataset gets a table of the mean absolute error at the
 chunk's first step and over the whole chunk, beside the labels' own mean size.
 
-    python benchmarks/demo_chunk_error.py --data /work/data/clean --data /work/data/dart45v \\
+    python benchmarks/studies/demo_chunk_error.py --data data/clean --data data/dart45v \\
         --episodes 0,1,2,3,4,5
 """
 

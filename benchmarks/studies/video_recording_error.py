@@ -7,7 +7,7 @@ move between the two versions of each frame, beside the actions' own size. A pol
 decoded video sees the first kind of image while it is evaluated on raw renders; a small
 action difference says that shift is harmless to it.
 
-    python benchmarks/video_recording_error.py --episodes 1
+    python benchmarks/studies/video_recording_error.py --episodes 1
 """
 
 from __future__ import annotations
