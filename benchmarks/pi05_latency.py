@@ -26,9 +26,9 @@ import torch
 
 from knows_drake.attention.extraction import pi05_grid
 from knows_drake.policies.interface import Observation
-from knows_drake.policies.loading import PI05_ATTENTION_KERNELS
-from knows_drake.policies.pi05 import (
-    Pi05Policy,
+from knows_drake.policies.pi05 import Pi05Policy
+from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
+from knows_drake.policies.pi05_testing import (
     WordTokenizer,
     libero_pi05_config,
     make_pi05_processors,

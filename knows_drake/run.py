@@ -29,12 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from knows_drake.policies.loading import (
-    PI05_ATTENTION_KERNELS,
     VLA_DEFAULTS,
     default_actions_per_chunk,
     policy_weights,
     vla_kind,
 )
+from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
 
 LEVELS = ("I", "II", "III")
 SUITES = ("spatial", "object", "goal", "long")

@@ -1,6 +1,6 @@
-"""pi0.5 backend (issue 7): observation mapping, verified loading, determinism, SDPA vs eager,
-and the exactness of the hooked attention recomputation, on a small random PI05Policy built from
-lerobot's own classes (knows_drake.policies.pi05.tiny_pi05_policy)."""
+"""pi0.5 backend: observation mapping, verified loading, determinism, SDPA vs eager, and the
+exactness of the hooked attention recomputation, on a small random PI05Policy built from
+lerobot's own classes (knows_drake.policies.pi05_testing.tiny_pi05_policy)."""
 
 import dataclasses
 
@@ -20,18 +20,22 @@ from knows_drake.policies.pi05 import (
     WRIST_KEY,
     Pi05Policy,
     Pi05WeightsError,
-    WordTokenizer,
     check_normalisation,
     grid_to_upright,
-    libero_pi05_config,
     load_pi05_weights,
-    make_pi05_processors,
     observation_to_batch,
     sdpa_mask,
-    tiny_pi05_patches,
-    tiny_pi05_policy,
     to_checkpoint_image,
 )
+from knows_drake.policies.pi05_testing import (
+    WordTokenizer,
+    libero_pi05_config,
+    make_pi05_processors,
+    tiny_pi05_patches,
+    tiny_pi05_policy,
+)
+from knows_drake.policies.remote import RemotePolicy
+from knows_drake.policies.server import PolicyServer
 
 INSTRUCTION = "put the black bowl on the plate"
 TOKENS = 40  # language tokens (the real checkpoints pad to 200)
@@ -320,16 +324,32 @@ def test_weights_that_do_not_load_are_refused(checkpoint, tmp_path, monkeypatch)
             load_pi05_weights(broken)
 
 
-def test_pi05_behind_the_policy_server_sends_its_upright_grid(policy):
-    from knows_drake.policies.server import PolicyServer, RemotePolicy, pi05_attention
+def test_the_attention_reader_needs_a_hooked_unit_and_reads_upright(policy, config):
+    obs = observation(seed=4)
+    chunk = policy.infer(obs)
+    expected = grid_to_upright(pi05_grid(policy.model, chunk, 1, 2))
+    np.testing.assert_array_equal(policy.attention_reader(1, 2)(chunk, INSTRUCTION), expected)
+    for layer, head in ((None, 2), (1, None), (None, None)):
+        with pytest.raises(ValueError, match="--attention-unit LAYER,HEAD"):
+            policy.attention_reader(layer, head)
+    with pytest.raises(ValueError, match="no head 8"):
+        policy.attention_reader(1, 8)
+    preprocessor, postprocessor = make_pi05_processors(config, STATS, WordTokenizer())
+    layer_zero = Pi05Policy(
+        tiny_pi05_policy(config, seed=5), preprocessor, postprocessor, hooked_layers=(0,)
+    )
+    with pytest.raises(ValueError, match=r"layer 1 is not hooked; the policy hooks \(0,\)"):
+        layer_zero.attention_reader(1, 2)
+    layer_zero.close()
 
+
+def test_pi05_behind_the_policy_server_sends_its_upright_grid(policy):
     obs = observation(seed=4)
     policy.reset(seed=11)
     local = policy.infer(obs)
     expected = grid_to_upright(pi05_grid(policy.model, local, 1, 2))
-    np.testing.assert_array_equal(pi05_attention(policy, 1, 2)(local, INSTRUCTION), expected)
     with (
-        PolicyServer(policy, attention=pi05_attention(policy, 1, 2)) as server,
+        PolicyServer(policy, attention_unit=(1, 2)) as server,
         RemotePolicy(server.uri) as remote,
     ):
         policy.reset(seed=11)  # the server's policy draws the same noise as the local call

@@ -21,19 +21,15 @@ from knows_drake.attention.extraction import extract_grid
 from knows_drake.policies.chunking import ChunkExecutor
 from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig, HouseVlaPolicy
 from knows_drake.policies.interface import Observation
-from knows_drake.policies.server import (
-    CodecError,
+from knows_drake.policies.remote import (
     PolicyRejectedError,
-    PolicyServer,
     PolicyServerError,
     RemoteActionChunk,
     RemotePolicy,
-    house_attention,
-    packb,
-    read_remote_grid,
-    unpackb,
 )
+from knows_drake.policies.server import PolicyServer
 from knows_drake.policies.server import main as server_main
+from knows_drake.policies.wire import CodecError, packb, unpackb
 
 INSTRUCTION = "pick up the black bowl and place it on the plate"
 LAYER, HEAD = 1, 3
@@ -85,10 +81,13 @@ class Recording:
         self.gate.wait(10)
         return self.policy.infer(obs)
 
+    def attention_reader(self, layer=None, head=None, camera="agentview"):
+        return self.policy.attention_reader(layer, head, camera)
+
 
 @contextlib.contextmanager
 def serving(policy, **options):
-    server = PolicyServer(policy, attention=house_attention(policy, LAYER, HEAD), **options)
+    server = PolicyServer(policy, attention_unit=(LAYER, HEAD), **options)
     server.start()
     try:
         yield server
@@ -231,7 +230,7 @@ def test_remote_policy_gives_the_local_chunks(policy):
             np.testing.assert_array_equal(chunk.actions, actions)
             np.testing.assert_allclose(chunk.attention_grid, grid, rtol=0, atol=1e-12)
             assert remote.last_attention_grid is chunk.attention_grid
-            assert read_remote_grid(chunk) is chunk.attention_grid
+            assert remote.attention_reader()(chunk, obs.instruction) is chunk.attention_grid
             assert chunk.layer_inputs == {} and chunk.layout is None
         # receding horizon over the wire: one inference per 3 steps, the local actions
         executor = ChunkExecutor(remote, actions_per_chunk=3)
@@ -245,7 +244,7 @@ def test_a_server_without_attention_sends_actions_only(policy):
         chunk = remote.infer(observation(0))
         assert chunk.attention_grid is None and remote.last_attention_grid is None
         with pytest.raises(ValueError, match="no attention grid"):
-            read_remote_grid(chunk)
+            remote.attention_reader()
 
 
 # ------------------------------------------------------------------ (c) malformed requests

@@ -18,12 +18,21 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 from torch.nn import functional
+
+from knows_drake.attention.extraction import extract_grid
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from knows_drake.policies.interface import ActionChunk
 
 PAD, UNK = 0, 1
 
@@ -423,6 +432,37 @@ class HouseVlaPolicy:
             layer_inputs=dict(self._captured),
             layout=self.layout,
         )
+
+    def attention_reader(
+        self, layer: int | None = None, head: int | None = None, camera: str = "agentview"
+    ) -> Callable[[ActionChunk, str], np.ndarray]:
+        """`(chunk, instruction) -> grid` of query head `head` of `layer` (defaults: the unit
+        head selection wrote into the checkpoint's config), recomputed from the chunk's hooked
+        input of that layer (extract_grid); the grid is in the upright image's orientation."""
+        config = self.model.config
+        layer = config.attention_layer if layer is None else layer
+        head = config.attention_head if head is None else head
+        if layer is None or head is None:
+            raise ValueError(
+                "no attention unit: give layer and head, or run head selection on the checkpoint"
+            )
+        if layer not in self.hooked_layers:
+            raise ValueError(
+                f"layer {layer} is not hooked; the policy hooks {self.hooked_layers} "
+                f"(build it with hooked_layers=({layer},))"
+            )
+        if not 0 <= head < config.heads:
+            raise ValueError(f"no head {head}; the model's layers have {config.heads}")
+        if camera not in self.layout.vision:
+            raise ValueError(
+                f"unknown camera {camera!r}; the model sees {sorted(self.layout.vision)}"
+            )
+        model = self.model
+
+        def read_grid(chunk, instruction: str):
+            return extract_grid(model, chunk, instruction, layer, head, camera=camera)
+
+        return read_grid
 
 
 # ------------------------------------------------------------------ the shipped checkpoint

@@ -8,7 +8,7 @@ where the vision tokens and action queries sit in the sequence.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -66,10 +66,25 @@ class ActionChunk:
 @runtime_checkable
 class Policy(Protocol):
     """reset() at each episode start; infer() one chunk of `chunk_length` actions from an
-    observation."""
+    observation.
+
+    attention_reader() is the backend's own way to read its attention, so that callers need no
+    switch over backends. It is optional in what it can do: a backend that cannot read the
+    unit asked for (none selected, a layer not hooked, no attention at all) raises ValueError
+    saying why."""
 
     chunk_length: int
 
     def reset(self) -> None: ...
 
     def infer(self, observation: Observation) -> ActionChunk: ...
+
+    def attention_reader(
+        self, layer: int | None = None, head: int | None = None, camera: str = "agentview"
+    ) -> Callable[[ActionChunk, str], np.ndarray]:
+        """`(chunk, instruction) -> (rows, cols) grid` of `camera`'s patches (upright image
+        orientation): the attention of query head `head` of `layer` from the action queries,
+        for a chunk this policy inferred for `instruction`. None: the backend's default unit,
+        if it has one."""
+        ...
+

@@ -6,7 +6,8 @@
     lerobot/pi05_libero_finetuned      a hub id (lerobot's cache, or a download where allowed)
     ws://localhost:8000                a policy server speaking openpi's protocol
 
-Every backend satisfies knows_drake.policies.interface.Policy.
+Every backend satisfies knows_drake.policies.interface.Policy. The loader sits above the
+backends: none of them imports it.
 """
 
 from __future__ import annotations
@@ -17,19 +18,19 @@ import json
 import re
 from pathlib import Path
 
+from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
+from knows_drake.policies.remote import RemotePolicy
+
 VLA_KINDS = ("house", "pi05", "remote")
 # Per VLA backend: (actions executed per chunk, rendered image size) unless given. openpi runs
 # pi0.5 with 5 of 10; the house VLA executes its whole chunk of 8, which succeeded at least as
-# often as 2, 4 or 6 on every task measured (benchmarks/RESULTS.md, "actions per chunk"; the
-# model shipped now: 14 of 24 episodes of its weakest task at 8, 12 at 4).
+# often as 2, 4 or 6 (benchmarks/RESULTS.md, "actions per chunk").
 VLA_DEFAULTS = {"house": (8, 128), "pi05": (5, 224), "remote": (5, 224)}
 # What result rows written before they recorded the setting ran VLAs at (the default then).
 LEGACY_ACTIONS_PER_CHUNK = 4
-# The weights that rows naming "house" ran before rows recorded them (policy_weights): the
-# checkpoint shipped until 2026-12-20, trained on 219 clean demonstrations.
+# The weights that result rows naming "house" ran before rows recorded them (policy_weights):
+# the house checkpoint shipped before the current one.
 LEGACY_HOUSE_WEIGHTS = "ad11b9ec2c7d"
-# pi0.5's attention kernels (Pi05Policy.attention): fused SDPA, the default, or lerobot's eager.
-PI05_ATTENTION_KERNELS = ("sdpa", "eager")
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
@@ -61,7 +62,7 @@ def vla_kind(name: str) -> str | None:
 def house_attention_unit(name: str) -> tuple[int, int] | None:
     """The (layer, head) that head selection wrote into house-VLA checkpoint `name` ('house':
     the shipped one), or None when it has none (read from config.json, no model built)."""
-    from knows_drake.policies.house_vla import CONFIG, SHIPPED_CHECKPOINT
+    from knows_drake.policies.house_vla import CONFIG, SHIPPED_CHECKPOINT  # lazy: torch
 
     folder = SHIPPED_CHECKPOINT if name == "house" else Path(name)
     config = json.loads((folder / CONFIG).read_text()).get("config", {})
@@ -76,7 +77,7 @@ def policy_weights(name: str) -> str | None:
     other; None for other policies, whose name is their identity."""
     if vla_kind(name) != "house":
         return None
-    from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT, WEIGHTS
+    from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT, WEIGHTS  # lazy: torch
 
     folder = SHIPPED_CHECKPOINT if name == "house" else Path(name)
     path = folder / WEIGHTS
@@ -109,9 +110,11 @@ def load_vla(
     """The Policy that `name` names (see the module docstring); ValueError for a name that is
     none of them. `hooked_layers`: the layers whose inputs each chunk carries (for attention
     extraction); `attention`: pi0.5's attention implementation ("sdpa" fused, or "eager")."""
+    if attention not in PI05_ATTENTION_KERNELS:
+        raise ValueError(f"attention must be one of {PI05_ATTENTION_KERNELS}, got {attention!r}")
     kind = vla_kind(name)
     if kind == "house":
-        from knows_drake.policies.house_vla import load_house_policy
+        from knows_drake.policies.house_vla import load_house_policy  # lazy: torch
 
         return load_house_policy(
             None if name == "house" else name,
@@ -121,7 +124,7 @@ def load_vla(
     if kind == "pi05":
         import torch
 
-        from knows_drake.policies.pi05 import Pi05Policy
+        from knows_drake.policies.pi05 import Pi05Policy  # lazy: lerobot and transformers
 
         device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         return Pi05Policy.from_pretrained(
@@ -132,8 +135,6 @@ def load_vla(
             attention=attention,
         )
     if kind == "remote":
-        from knows_drake.policies.server import RemotePolicy
-
         return RemotePolicy(name)
     raise ValueError(
         f"{name!r} names no VLA: give 'house', a house-VLA or pi0.5 checkpoint folder, a hub id "

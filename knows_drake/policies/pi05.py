@@ -1,4 +1,4 @@
-"""pi0.5 (lerobot 0.6.1's PI05Policy) behind the Policy interface (issue 7).
+"""pi0.5 (lerobot 0.6.1's PI05Policy) behind the Policy interface.
 
 `Pi05Policy` wraps a lerobot `PI05Policy` with its pre/post-processor pipelines:
 
@@ -42,16 +42,15 @@ from __future__ import annotations
 
 import contextlib
 import io
-import re
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from knows_drake.attention.extraction import Pi05LayerInputs
+from knows_drake.attention.extraction import Pi05LayerInputs, pi05_grid
 from knows_drake.policies.interface import (
     ACTION_SIZE,
     STATE_SIZE,
@@ -59,15 +58,16 @@ from knows_drake.policies.interface import (
     Observation,
     TokenLayout,
 )
-from knows_drake.policies.loading import PI05_ATTENTION_KERNELS
-
-AGENTVIEW_KEY = "observation.images.image"
-WRIST_KEY = "observation.images.image2"
-STATE_KEY = "observation.state"
-TASK_KEY = "task"
-CAMERA_KEYS = {"agentview": AGENTVIEW_KEY, "wrist": WRIST_KEY}
-IMAGE_SIZE = 224
-WEIGHTS_FILE = "model.safetensors"
+from knows_drake.policies.pi05_config import (
+    AGENTVIEW_KEY,
+    CAMERA_KEYS,
+    IMAGE_SIZE,
+    PI05_ATTENTION_KERNELS,
+    STATE_KEY,
+    TASK_KEY,
+    WEIGHTS_FILE,
+    WRIST_KEY,
+)
 
 
 class Pi05WeightsError(RuntimeError):
@@ -295,47 +295,6 @@ def check_normalisation(preprocessor, postprocessor, config) -> None:
                 f"no {mode.value} statistics for {key!r} in the {kind.__name__}: the checkpoint's "
                 "processor files did not load"
             )
-
-
-def make_pi05_processors(config, dataset_stats, tokenizer):
-    """Fresh pi0.5 pipelines as lerobot's make_pi05_pre_post_processors builds them
-    (processor_pi05.py:91-155), but with a given tokenizer object instead of fetching
-    google/paligemma-3b-pt-224: for tests with small random models."""
-    from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
-    from lerobot.processor import (
-        AbsoluteActionsProcessorStep,
-        RelativeActionsProcessorStep,
-        TokenizerProcessorStep,
-        make_default_policy_processor_steps,
-        make_policy_processor_pipelines,
-    )
-
-    relative = RelativeActionsProcessorStep(
-        enabled=config.use_relative_actions,
-        exclude_joints=getattr(config, "relative_exclude_joints", []),
-        action_names=getattr(config, "action_feature_names", None),
-    )
-    steps = make_default_policy_processor_steps(config, dataset_stats)
-    inputs = [
-        steps.rename_observations,
-        steps.add_batch_dim,
-        relative,
-        steps.normalize,
-        Pi05PrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim),
-        TokenizerProcessorStep(
-            tokenizer=tokenizer,
-            max_length=config.tokenizer_max_length,
-            padding_side="right",
-            padding="max_length",
-        ),
-        steps.to_device,
-    ]
-    outputs = [
-        steps.unnormalize,
-        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative),
-        steps.to_cpu,
-    ]
-    return make_policy_processor_pipelines(input_steps=inputs, output_steps=outputs)
 
 
 # ------------------------------------------------------------------ the policy interface
@@ -608,6 +567,30 @@ class Pi05Policy:
         orientation (see `to_checkpoint_image`)."""
         return grid_to_upright(grid)
 
+    def attention_reader(
+        self, layer: int | None = None, head: int | None = None, camera: str = "agentview"
+    ) -> Callable[[ActionChunk, str], np.ndarray]:
+        """`(chunk, instruction) -> grid` of the expert's (layer, head), upright, recomputed
+        from the chunk's hooked layer inputs (pi05_grid). Both are required: no unit has been
+        selected for pi0.5 weights; `layer` must be one of `hooked_layers`."""
+        if layer is None or head is None:
+            raise ValueError(
+                "pi0.5 needs an attention unit: give its expert layer and head "
+                "(python -m knows_drake.run --attention-unit LAYER,HEAD)"
+            )
+        if layer not in self.hooked_layers:
+            raise ValueError(f"layer {layer} is not hooked; the policy hooks {self.hooked_layers}")
+        heads = self.model.gemma_expert.model.layers[layer].self_attn.config.num_attention_heads
+        if not 0 <= head < heads:
+            raise ValueError(f"no head {head}; the expert's layers have {heads}")
+        if camera not in CAMERA_KEYS:
+            raise ValueError(f"unknown camera {camera!r}; pi0.5 sees {sorted(CAMERA_KEYS)}")
+
+        def read_grid(chunk: ActionChunk, instruction: str) -> np.ndarray:
+            return grid_to_upright(pi05_grid(self.model, chunk, layer, head, camera=camera))
+
+        return read_grid
+
 
 def time_inference(policy, observation: Observation, repeats: int = 10, warmup: int = 1) -> dict:
     """Wall-clock time of `policy.infer(observation)` (seconds): mean, median, min over
@@ -634,167 +617,23 @@ def time_inference(policy, observation: Observation, repeats: int = 10, warmup: 
     }
 
 
-# ------------------------------------------------------------------ small random models
-
-
-class WordTokenizer:
-    """A stand-in for the PaliGemma tokenizer (google/paligemma-3b-pt-224, which these machines
-    cannot download), for small random models and random-weight benchmarks only: one id per
-    word, right-padded to max_length with 0. Real checkpoints load their own tokenizer."""
-
-    def __call__(self, text, max_length, truncation, padding, padding_side, return_tensors):
-        ids = torch.zeros(len(text), max_length, dtype=torch.long)
-        mask = torch.zeros_like(ids)
-        for row, line in enumerate(text):
-            words = re.findall(r"\S+", line)[:max_length]
-            codes = [2 + sum(map(ord, word)) % 5000 for word in words]
-            ids[row, : len(codes)] = torch.tensor(codes)
-            mask[row, : len(codes)] = 1
-        return {"input_ids": ids, "attention_mask": mask}
-
-
-@contextlib.contextmanager
-def tiny_pi05_patches(
-    *,
-    vlm_width: int = 64,
-    expert_width: int = 32,
-    depth: int = 2,
-    heads: int = 8,
-    head_dim: int = 16,
-    vision_width: int = 32,
-    vision_layers: int = 1,
-    patch_size: int = 14,
-):
-    """While active, lerobot's PI05Policy(config) builds a small random pi0.5 of the same
-    structure: Gemma configs of `depth` layers, `heads` query heads and one KV head of
-    `head_dim` (lerobot knows only gemma_300m / gemma_2b: get_gemma_config is replaced), a
-    SigLIP of `vision_layers` layers (the PaliGemma default config is replaced) and the
-    vision projector resized to the language width (lerobot hard-codes 2048,
-    modeling_pi05.py:219). The vocabulary stays lerobot's hard-coded 257152 (its embedding
-    tables dominate the size). With the default 224 px images and 14 px patches each camera
-    gives 16 x 16 tokens, as the real model."""
-    from unittest import mock
-
-    from lerobot.policies.pi05 import modeling_pi05
-    from torch import nn
-    from transformers import PaliGemmaConfig
-    from transformers.models.auto import CONFIG_MAPPING
-
-    if heads != 8:
-        raise ValueError("lerobot's joint attention path hard-codes 8 query heads")
-
-    def gemma_config(variant):
-        width = vlm_width if variant == "gemma_2b" else expert_width
-        return modeling_pi05.GemmaConfig(
-            width=width,
-            depth=depth,
-            mlp_dim=2 * width,
-            num_heads=heads,
-            num_kv_heads=1,
-            head_dim=head_dim,
-        )
-
-    def paligemma_config():
-        vision = dict(
-            hidden_size=vision_width,
-            num_hidden_layers=vision_layers,
-            num_attention_heads=2,
-            patch_size=patch_size,
-            intermediate_size=2 * vision_width,
-        )
-        return PaliGemmaConfig(vision_config=vision)
-
-    class TinyPaliGemmaWithExpert(modeling_pi05.PaliGemmaWithExpertModel):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            config = self.paligemma.config
-            width = config.text_config.hidden_size
-            config.vision_config.projection_dim = width
-            projector = self.paligemma.model.multi_modal_projector
-            projector.linear = nn.Linear(config.vision_config.hidden_size, width)
-
-    configs = {"paligemma": paligemma_config, "gemma": CONFIG_MAPPING["gemma"]}
-    with (
-        mock.patch.object(modeling_pi05, "get_gemma_config", gemma_config),
-        mock.patch.object(modeling_pi05, "CONFIG_MAPPING", configs),
-        mock.patch.object(modeling_pi05, "PaliGemmaWithExpertModel", TinyPaliGemmaWithExpert),
-    ):
-        yield
-
-
-def libero_pi05_config(**fields):
-    """A PI05Config with the LIBERO checkpoints' features (two 224 px cameras, 8-D state, 7-D
-    action), on the CPU in float32 unless `fields` say otherwise."""
-    from lerobot.configs import FeatureType, PolicyFeature
-    from lerobot.policies.pi05.modeling_pi05 import PI05Config
-
-    image = PolicyFeature(type=FeatureType.VISUAL, shape=(3, IMAGE_SIZE, IMAGE_SIZE))
-    defaults = dict(
-        device="cpu",
-        dtype="float32",
-        input_features={
-            AGENTVIEW_KEY: image,
-            WRIST_KEY: image,
-            STATE_KEY: PolicyFeature(type=FeatureType.STATE, shape=(STATE_SIZE,)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_SIZE,))},
-    )
-    return PI05Config(**{**defaults, **fields})
-
-
-def tiny_pi05_policy(config=None, *, seed: int = 0, attention_gain: float = 1.5, **sizes):
-    """A small random lerobot PI05Policy (eval mode) of `tiny_pi05_patches(**sizes)` for
-    `config` (default: libero_pi05_config()); weights drawn under torch.manual_seed(seed).
-
-    Two departures from lerobot's initialisation, so that tests can tell right from wrong: the
-    q/k projections of both Gemma stacks are redrawn with std attention_gain / sqrt(width)
-    (at transformers' 0.02 every head attends almost uniformly, and a wrong position or key set
-    would change the probabilities by little), and the AdaRMS modulation (zero at init) is
-    randomised, so that the time conditioning changes what the expert attention receives."""
-    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
-
-    config = config if config is not None else libero_pi05_config()
-    with tiny_pi05_patches(**sizes), _seeded(seed):
-        policy = PI05Policy(config)
-    with torch.no_grad(), _seeded(seed + 1):
-        for name, parameter in policy.named_parameters():
-            if ".dense." in name and "layernorm" in name:
-                parameter.normal_(0.0, 0.05)
-            elif ("language_model" in name or "gemma_expert" in name) and name.endswith(
-                ("q_proj.weight", "k_proj.weight")
-            ):
-                parameter.normal_(0.0, attention_gain / parameter.shape[1] ** 0.5)
-    return policy.eval()
-
-
-@contextlib.contextmanager
-def _seeded(seed: int):
-    state = torch.random.get_rng_state()
-    torch.manual_seed(seed)
-    try:
-        yield
-    finally:
-        torch.random.set_rng_state(state)
-
-
 __all__ = [
     "AGENTVIEW_KEY",
+    "CAMERA_KEYS",
+    "IMAGE_SIZE",
+    "STATE_KEY",
+    "TASK_KEY",
     "WRIST_KEY",
     "Pi05Policy",
     "Pi05WeightsError",
-    "WordTokenizer",
     "check_normalisation",
     "grid_to_upright",
-    "libero_pi05_config",
     "load_pi05_weights",
     "load_processors",
-    "make_pi05_processors",
     "observation_to_batch",
     "resolve_weights_file",
     "sdpa_mask",
     "time_inference",
-    "tiny_pi05_patches",
-    "tiny_pi05_policy",
     "to_checkpoint_image",
     "verify_weights",
 ]
