@@ -15,23 +15,19 @@ from __future__ import annotations
 
 import argparse
 import copy
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from knows_drake.attention.extraction import all_grids, extract_grid
+from knows_drake.benchmark.latency import INSTRUCTION, random_observation
 from knows_drake.policies.house_vla import (
     HouseVla,
     HouseVlaConfig,
     HouseVlaPolicy,
     build_vocabulary,
 )
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from policy_latency import INSTRUCTION, random_observation  # noqa: E402
 
 
 def timings(function, device: str, warmup: int, repeats: int) -> np.ndarray:

@@ -2,11 +2,12 @@
 back-projection + centroids), target estimator update and CBF-QP solve, for 5 and 10 objects at
 128 and 224 px, beside the paper's 30 ms (depth + target + QP) and 9.4 ms (target alone).
 
-Scenes are analytic renderings (benchmarks/perception_latency.py's): objects on a table seen by
-an agent-view and a wrist camera, one object drifting; masks are computed before timing (the
-segmenter is excluded, as in the paper's figure). The attention grid is fixed on one object's
-patches. The filter guards the Panda gripper ellipsoid against every object but the target,
-with the gripper 15 cm above the table centre and a nominal action towards the table.
+Scenes are analytic renderings (knows_drake.benchmark.latency's, as in perception_latency.py):
+objects on a table seen by an agent-view and a wrist camera, one object drifting; masks are
+computed before timing (the segmenter is excluded, as in the paper's figure). The attention grid
+is fixed on one object's patches. The filter guards the Panda gripper ellipsoid against every
+object but the target, with the gripper 15 cm above the table centre and a nominal action
+towards the table.
 
     python benchmarks/knows_overhead.py --steps 200
 """
@@ -15,16 +16,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from perception_latency import percentiles, recorded_steps  # noqa: E402
-
 from knows_drake.attention.target import AttentionTargetEstimator, TargetEstimatorConfig
+from knows_drake.benchmark.latency import percentiles, recorded_steps
 from knows_drake.cbf import CbfQp, Obstacle
 from knows_drake.diagrams.safelibero import libero_filter_config
 from knows_drake.perception import ObjectEllipsoidTracker

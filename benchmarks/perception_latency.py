@@ -17,48 +17,11 @@ import time
 
 import numpy as np
 
-from knows_drake.geometry import Ellipsoid
-from knows_drake.perception import ObjectEllipsoidTracker, SimulatorSegmenter
+from knows_drake.benchmark.latency import percentiles, recorded_steps
+from knows_drake.perception import ObjectEllipsoidTracker
 from knows_drake.perception.depth import gated_label_sums
-from knows_drake.perception.synthetic import look_at, pinhole, render
 
 PAPER_DEPTH_CENTROID_MS = 9.1
-
-
-def scene_objects(count: int, rng) -> list:
-    objects = []
-    for i in range(count):
-        angle = 2 * np.pi * i / count
-        centre = np.array([0.25 * np.cos(angle), 0.25 * np.sin(angle), 0.05])
-        axes = rng.uniform(0.02, 0.06, 3)
-        objects.append((f"object_{i}", Ellipsoid(centre, np.eye(3), axes), (40 + 20 * i, 90, 160)))
-    return objects
-
-
-def recorded_steps(count: int, size: int, steps: int, rng):
-    """Per step: frames and the simulator-style instance images (id i + 1 for object i)."""
-    base = scene_objects(count, rng)
-    recorded = []
-    for k in range(steps):
-        drift = np.array([0.002 * k, 0.0, 0.0])  # one object moves, like a Level III obstacle
-        objects = [(n, e.translated(drift) if i == 0 else e, c) for i, (n, e, c) in enumerate(base)]
-        wrist = np.array([0.3 - 0.001 * k, 0.0, 0.55])
-        frames, ids = [], {}
-        for name, p_WC, target in (
-            ("agentview", np.array([1.0, 0.0, 0.8]), [0.0, 0.0, 0.05]),
-            ("wrist", wrist, [0.1, 0.0, 0.0]),
-        ):
-            frame, masks = render(name, pinhole(size), look_at(p_WC, target), p_WC, size, objects)
-            frames.append(frame)
-            ids[name] = masks.label_image + 1  # instance ids: 0 is the table
-        recorded.append((frames, ids))
-    names = ("table", *(n for n, *_ in base))
-    return recorded, SimulatorSegmenter(names, names[1:])
-
-
-def percentiles(samples_s) -> tuple[float, float]:
-    ms = np.asarray(samples_s) * 1e3
-    return float(np.median(ms)), float(np.percentile(ms, 95))
 
 
 def measure(count: int, size: int, steps: int) -> dict:

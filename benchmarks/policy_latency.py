@@ -18,22 +18,9 @@ import time
 import numpy as np
 import torch
 
+from knows_drake.benchmark.latency import INSTRUCTION, random_observation
 from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig, HouseVlaPolicy
-from knows_drake.policies.interface import Observation
 from knows_drake.policies.loading import default_actions_per_chunk
-
-INSTRUCTION = "pick up the black bowl between the plate and the ramekin and place it on the plate"
-
-
-def random_observation(size: int, instruction: str = INSTRUCTION) -> Observation:
-    """Seeded noise images and a zero state (latency does not depend on the content)."""
-    rng = np.random.default_rng(0)
-    return Observation(
-        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-        np.zeros(8),
-        instruction,
-    )
 
 
 def measure(model: HouseVla, device: str, repeats: int, hooked: bool) -> tuple[float, float]:
