@@ -37,6 +37,8 @@ from knows_drake.policies.pi05_testing import (
 from knows_drake.policies.remote import RemotePolicy
 from knows_drake.policies.server import PolicyServer
 
+from .benchmark_scripts import load_script
+
 INSTRUCTION = "put the black bowl on the plate"
 TOKENS = 40  # language tokens (the real checkpoints pad to 200)
 
@@ -361,11 +363,8 @@ def test_pi05_behind_the_policy_server_sends_its_upright_grid(policy):
 
 def test_the_latency_benchmark_runs_on_a_tiny_model(tmp_path):
     import json
-    import sys
-    from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from pi05_latency import main
+    main = load_script("pi05_latency.py").main
 
     results = tmp_path / "pi05_latency.json"
     args = ["--size", "tiny", "--device", "cpu", "--dtype", "float32", "--repeats", "1"]
