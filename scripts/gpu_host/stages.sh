@@ -52,7 +52,7 @@ case $stage in
       --time-limit "$seconds" --workers "${WORKERS:-12}" "$@" 2>&1 | quiet | tail -25
     mkdir -p "$back/policy" && cp "$run"/policy/* "$back/policy/" && cp "$run"/loss.* "$back/" ;;
   success)  # CHECKPOINTS (comma-separated, or expert) SECONDS TASKS FIRST_EPISODE
-    timeout "$2" python3 benchmarks/policy_success.py --policies "$1" --tasks "$3" \
+    timeout "$2" python3 benchmarks/studies/policy_success.py --policies "$1" --tasks "$3" \
       --start-episode "$4" --episodes 20 --workers 16 --results /tmp/policy_success.jsonl \
       2>&1 | quiet | tail -12
     cp /tmp/policy_success.jsonl "$OUT/" ;;
