@@ -1,0 +1,245 @@
+"""Episode videos: agent view and wrist side by side, with what the filter saw drawn on them.
+
+Each frame (one per control step) shows, on both cameras, the silhouette of every object
+ellipsoid (coloured by role: knows_drake.visualization.roles) projected with the camera's
+intrinsics and pose, on the agent view the policy's attention heat map (KNOWS) and the named
+target, and below a strip of each obstacle's barrier value h over the last steps (the red line
+is h = 0: the plane no longer certifies the clearance). Written with PyAV (FFmpeg's libx264, the
+writer lerobot's video datasets use).
+"""
+
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from knows_drake.attention.target import Visibility, project_ellipsoids, rasterise_scene
+from knows_drake.sim.libero_scene import AGENTVIEW, WRIST
+from knows_drake.visualization.probe import DiagramProbe
+from knows_drake.visualization.roles import ROLE_RGBA, object_roles
+
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_WHITE = (255, 255, 255)
+
+
+def _rgb255(rgba) -> tuple[int, int, int]:
+    return tuple(int(round(255 * c)) for c in rgba[:3])
+
+
+def _label_color(label: str) -> tuple[int, int, int]:
+    """A stable, saturated colour per obstacle name (the strip's lines)."""
+    hue = zlib.crc32(label.encode()) % 180
+    hsv = np.array([[[hue, 200, 255]]], np.uint8)
+    return tuple(int(c) for c in cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])
+
+
+def silhouette_labels(ellipsoids: dict, camera, grid_size: int = 16) -> np.ndarray:
+    """(H, W) index into `ellipsoids` of the front-most ellipsoid each pixel sees (-1: none),
+    from the exact projected outlines (knows_drake.attention.target)."""
+    height, width = int(camera.height), int(camera.width)
+    if not ellipsoids:
+        return np.full((height, width), -1, np.int64)
+    values = list(ellipsoids.values())
+    silhouettes = project_ellipsoids(
+        np.array([e.center for e in values]),
+        np.array([e.rotation for e in values]),
+        np.array([e.semi_axes for e in values]),
+        camera,
+    )
+    labels = rasterise_scene(silhouettes, height, width, grid_size).labels
+    # Ellipsoids around the camera cover every pixel's ray: leave them out of the picture.
+    inside = [i for i, s in enumerate(silhouettes.status) if s is Visibility.CAMERA_INSIDE]
+    if inside:
+        labels = np.where(np.isin(labels, inside), -1, labels)
+    return labels
+
+
+def outline(labels: np.ndarray) -> np.ndarray:
+    """Pixels on the border of each label region (bool, same shape)."""
+    edge = np.zeros(labels.shape, bool)
+    edge[1:, :] |= labels[1:, :] != labels[:-1, :]
+    edge[:-1, :] |= labels[:-1, :] != labels[1:, :]
+    edge[:, 1:] |= labels[:, 1:] != labels[:, :-1]
+    edge[:, :-1] |= labels[:, :-1] != labels[:, 1:]
+    return edge & (labels >= 0)
+
+
+class EpisodeVideo:
+    """Writes one episode's MP4 from the runner's on_step: `on_step(step, scene, context)`,
+    then `close()`.
+
+    Args:
+        path: the .mp4 to write.
+        diagram: the episode's SafeLIBERO diagram (read through DiagramProbe).
+        target, destination: the task's objects (roles where the method names no target).
+        cameras: the two views, left to right.
+        view_size: each view's side in the video (the renders are scaled up to it).
+        strip_height: the barrier strip's height in pixels; strip_steps: the steps it spans.
+        h_range: the barrier values (m) the strip spans, bottom to top.
+        crf, preset: libx264's quality and speed.
+    """
+
+    def __init__(
+        self,
+        path: Path | str,
+        diagram,
+        *,
+        target: str | None = None,
+        destination: str | None = None,
+        cameras: tuple[str, str] = (AGENTVIEW, WRIST),
+        view_size: int = 256,
+        strip_height: int = 80,
+        strip_steps: int = 200,
+        h_range: tuple[float, float] = (-0.02, 0.2),
+        fps: float = 20.0,
+        crf: int = 23,
+        preset: str = "veryfast",
+    ):
+        import av
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._probe = DiagramProbe(diagram)
+        self._task = (target, destination)
+        self._cameras = cameras
+        self._view = int(view_size) // 2 * 2
+        self._strip_height = int(strip_height) // 2 * 2
+        self._strip_steps = int(strip_steps)
+        self._h_range = h_range
+        self._history: dict[str, list[tuple[int, float]]] = {}
+        self._stops: list[int] = []
+        self._grid = None  # the latest attention grid (held between inferences)
+        self.frames = 0
+        self.width = self._view * len(cameras)
+        self.height = self._view + self._strip_height
+        self._container = av.open(str(self.path), mode="w")
+        self._stream = self._container.add_stream(
+            "libx264", rate=int(round(fps)), options={"crf": str(crf), "preset": preset}
+        )
+        self._stream.width, self._stream.height = self.width, self.height
+        self._stream.pix_fmt = "yuv420p"
+        self._av = av
+
+    # ------------------------------------------------------------------ drawing
+
+    def _draw_view(self, scene, camera, ellipsoids, roles, named_target, attention) -> np.ndarray:
+        info = scene.camera_info(camera)
+        size = self._view
+        image = cv2.resize(np.asarray(scene.rgb(camera)), (size, size), cv2.INTER_LINEAR)
+        if attention is not None:
+            grid = np.asarray(attention, dtype=float)
+            weight = cv2.resize(grid / max(grid.max(), 1e-12), (size, size), cv2.INTER_LINEAR)
+            heat = cv2.applyColorMap((255 * weight).astype(np.uint8), cv2.COLORMAP_JET)[..., ::-1]
+            alpha = 0.6 * weight[..., None]
+            image = (image * (1 - alpha) + heat * alpha).astype(np.uint8)
+        labels = silhouette_labels(ellipsoids, info)
+        labels = cv2.resize(labels.astype(np.int32), (size, size), interpolation=cv2.INTER_NEAREST)
+        edge = outline(labels)
+        names = list(ellipsoids)
+        palette = np.array([_rgb255(ROLE_RGBA[roles[n]]) for n in names] + [(0, 0, 0)], np.uint8)
+        image[edge] = palette[labels[edge]]
+        if named_target in ellipsoids:  # the target's name at its silhouette's top
+            rows, cols = np.nonzero(labels == names.index(named_target))
+            if len(rows):
+                origin = (int(cols.min()), max(int(rows.min()) - 3, 10))
+                cv2.putText(image, named_target, origin, _FONT, 0.35, _WHITE, 1, cv2.LINE_AA)
+        cv2.putText(image, camera, (4, size - 6), _FONT, 0.35, _WHITE, 1, cv2.LINE_AA)
+        return image
+
+    def _draw_strip(self, step: int) -> np.ndarray:
+        """Each obstacle's h over the last `strip_steps` steps (right), its name and latest
+        value (left); magenta ticks mark emergency stops."""
+        width, height = self.width, self._strip_height
+        strip = np.full((height, width, 3), 24, np.uint8)
+        legend = min(200, width // 2)
+        plot = width - legend
+        lo, hi = self._h_range
+        first = max(0, step - self._strip_steps)
+
+        def xy(k, h):
+            x = legend + (k - first) / max(self._strip_steps, 1) * (plot - 1)
+            y = (hi - np.clip(h, lo, hi)) / (hi - lo) * (height - 1)
+            return int(round(x)), int(round(y))
+
+        zero = xy(first, 0.0)[1]
+        cv2.line(strip, (legend, zero), (width - 1, zero), (200, 40, 40), 1)
+        for k in self._stops:
+            if k >= first:
+                x = xy(k, 0.0)[0]
+                cv2.line(strip, (x, 0), (x, height - 1), (255, 0, 160), 1)
+        # The obstacles nearest their limit first, as many as the legend holds.
+        latest = sorted(self._history.items(), key=lambda item: item[1][-1][1])
+        for row, (label, points) in enumerate(latest):
+            shown = [xy(k, h) for k, h in points if k >= first]
+            if not shown:
+                continue
+            color = _label_color(label)
+            cv2.polylines(strip, [np.array(shown, np.int32)], False, color, 1, cv2.LINE_AA)
+            if 11 * (row + 1) < height:
+                text = f"{label[:20]} {100 * points[-1][1]:5.1f} cm"
+                cv2.putText(strip, text, (4, 11 * (row + 1)), _FONT, 0.3, color, 1, cv2.LINE_AA)
+        cv2.putText(strip, "h", (legend + 2, 10), _FONT, 0.3, _WHITE, 1, cv2.LINE_AA)
+        return strip
+
+    # ------------------------------------------------------------------ the hook
+
+    def on_step(self, step: int, scene, context) -> None:
+        view = self._probe.read(context)
+        status = view.filter_status
+        for label, h in zip(status.obstacle_names, status.barrier_values, strict=False):
+            self._history.setdefault(label, []).append((step, float(h)))
+        if status.emergency_stop:
+            self._stops.append(step)
+        if view.attention is not None and view.attention.grid is not None:
+            self._grid = view.attention.grid
+        estimate = view.target_estimate
+        named_target = estimate.target if estimate is not None else self._task[0]
+        ellipsoids = view.ellipsoids()
+        roles = object_roles(
+            ellipsoids, (o.name for o in view.obstacles), named_target, self._task[1]
+        )
+        views = [
+            self._draw_view(
+                scene,
+                camera,
+                ellipsoids,
+                roles,
+                named_target,
+                self._grid if camera == AGENTVIEW else None,
+            )
+            for camera in self._cameras
+        ]
+        frame = np.concatenate([np.concatenate(views, axis=1), self._draw_strip(step)], axis=0)
+        caption = f"step {step}"
+        if estimate is not None:
+            caption += f"  target: {estimate.target or 'none (abstains)'}"
+        if status.emergency_stop:
+            caption += "  EMERGENCY STOP"
+        cv2.putText(frame, caption, (4, 12), _FONT, 0.38, _WHITE, 1, cv2.LINE_AA)
+        self.write(frame)
+
+    def write(self, frame: np.ndarray) -> None:
+        """Appends one (height, width, 3) uint8 RGB frame."""
+        video_frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+        for packet in self._stream.encode(video_frame):
+            self._container.mux(packet)
+        self.frames += 1
+
+    def close(self) -> Path:
+        for packet in self._stream.encode(None):
+            self._container.mux(packet)
+        self._container.close()
+        return self.path
+
+
+def read_video(path: Path | str) -> tuple[int, int, int]:
+    """(frames, width, height) of a video file, decoded with PyAV."""
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        frames = sum(1 for _ in container.decode(stream))
+        return frames, stream.codec_context.width, stream.codec_context.height

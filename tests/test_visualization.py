@@ -1,0 +1,227 @@
+"""Seeing what the filter does: the Meshcat drawing of a short LIBERO episode (in the diagram and
+beside a built one), its HTML recording, episode videos read back, and the pieces they share."""
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+
+from knows_drake.geometry import Ellipsoid
+
+
+def _runner_class():
+    try:
+        from knows_drake.evaluation import EpisodeRunner
+    except ImportError:  # before the evaluation module
+        from knows_drake.diagrams.safelibero import EpisodeRunner
+    return EpisodeRunner
+
+
+def _unpack(packed: bytes) -> dict:
+    return msgpack.unpackb(packed, raw=False)
+
+
+def _translation(meshcat, path) -> np.ndarray:
+    matrix = np.array(_unpack(meshcat._GetPackedTransform(path))["matrix"]).reshape(4, 4).T
+    return matrix[:3, 3]
+
+
+def _visible(meshcat, path) -> bool:
+    return _unpack(meshcat._GetPackedProperty(path, "visible"))["value"]
+
+
+@pytest.fixture(scope="module")
+def spatial_level_one():
+    """Spatial task 0, level I, episode 0 cut to a few steps, its scene and the scripted
+    expert (it needs no images: a naive episode renders nothing)."""
+    from knows_drake.benchmark.scenarios import episode_scenarios, make_scene, reset_scene
+    from knows_drake.policies.scripted_expert import (
+        ScriptedExpert,
+        derive_plan,
+        fixed_targets_from_scene,
+    )
+    from knows_drake.systems.scripted_expert import ScriptedExpertPolicy
+
+    (scenario,) = episode_scenarios("spatial", 0, "I", episodes=(0,))
+    scenario = dataclasses.replace(scenario, max_steps=6)
+    scene = make_scene(scenario, image_size=128)
+    plan = derive_plan(scenario.bddl_file)
+    reset_scene(scene, scenario)
+
+    def expert():
+        return ScriptedExpertPolicy(
+            ScriptedExpert(plan, fixed_targets=fixed_targets_from_scene(plan, scene))
+        )
+
+    yield scenario, scene, expert
+    scene.close()
+
+
+@pytest.mark.slow
+def test_meshcat_visualizer_in_a_naive_diagram_draws_each_tick(spatial_level_one):
+    from pydrake.geometry import Meshcat
+    from pydrake.systems.framework import DiagramBuilder
+
+    from knows_drake.benchmark.ground_truth import ground_truth_obstacle, libero_filter_config
+    from knows_drake.sim.libero_scene import CONTROL_PERIOD
+    from knows_drake.systems.cbf_qp_filter import CbfQpFilter
+    from knows_drake.systems.libero_scene import LiberoSceneSystem
+    from knows_drake.systems.meshcat_visualizer import AddMeshcatVisualizer
+    from knows_drake.systems.obstacle_sources import ObstacleSnapshot
+    from knows_drake.visualization.meshcat_episode import MeshcatEpisodeRecorder
+
+    scenario, scene, expert = spatial_level_one
+    # The naive diagram, assembled in a builder so the visualizer joins it.
+    builder = DiagramBuilder()
+    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
+    policy = builder.AddNamedSystem("policy", expert())
+    for i in range(policy.num_input_ports()):
+        port = policy.get_input_port(i)
+        builder.Connect(scene_system.GetOutputPort(port.get_name()), port)
+    snapshot = builder.AddNamedSystem("obstacles", ObstacleSnapshot())
+    cbf_filter = builder.AddNamedSystem(
+        "cbf_qp_filter", CbfQpFilter(libero_filter_config(), control_period=CONTROL_PERIOD)
+    )
+    builder.Connect(policy.GetOutputPort("action"), cbf_filter.GetInputPort("nominal_action"))
+    builder.Connect(scene_system.GetOutputPort("X_WE"), cbf_filter.GetInputPort("X_WE"))
+    builder.Connect(snapshot.GetOutputPort("obstacles"), cbf_filter.GetInputPort("obstacles"))
+    builder.Connect(cbf_filter.GetOutputPort("safe_action"), scene_system.GetInputPort("action"))
+    builder.ExportOutput(cbf_filter.GetOutputPort("status"), "filter_status")
+    meshcat = Meshcat()
+    visualizer = AddMeshcatVisualizer(builder, meshcat)
+    diagram = builder.Build()
+    runner = _runner_class()("naive", diagram, scene, "expert")
+    recorder = MeshcatEpisodeRecorder(meshcat, diagram)
+    assert recorder.visualizer is visualizer  # publishes by itself
+    recorder.begin(scenario)
+    result = runner.run(scenario, on_step=recorder.on_step)
+    assert result.error == "" and result.steps == scenario.max_steps
+
+    prefix = visualizer.prefix
+    obstacle = scenario.active_obstacle
+    for path in (
+        "end_effector/shape/free",
+        f"objects/{obstacle}/shape/obstacle",
+        "actions/nominal/shaft/body",
+        "actions/filtered/head/cone",
+        f"planes/{obstacle}/active",
+    ):
+        assert meshcat.HasPath(f"{prefix}/{path}"), path
+    # The obstacle is drawn where the naive snapshot put it, in its role's colour only.
+    expected = ground_truth_obstacle(scene, obstacle).ellipsoid  # the obstacle has not moved
+    np.testing.assert_allclose(
+        _translation(meshcat, f"{prefix}/objects/{obstacle}"), expected.center, atol=2e-3
+    )
+    assert _visible(meshcat, f"{prefix}/objects/{obstacle}/shape/obstacle")
+    assert not _visible(meshcat, f"{prefix}/objects/{obstacle}/shape/spared")
+    scale = _unpack(meshcat._GetPackedProperty(f"{prefix}/objects/{obstacle}/shape", "scale"))
+    np.testing.assert_allclose(sorted(scale["value"]), sorted(expected.semi_axes), atol=1e-4)
+    drawn = _unpack(meshcat._GetPackedObject(f"{prefix}/end_effector/shape/free"))
+    assert drawn["object"]["geometries"][0]["type"] == "SphereGeometry"
+    # The end-effector ellipsoid is the filter's, where the gripper is after the last step.
+    X_WE = scene.X_WE()
+    robot = cbf_filter.qp.end_effector_ellipsoid(X_WE.translation, X_WE.rotation)
+    np.testing.assert_allclose(
+        _translation(meshcat, f"{prefix}/end_effector"), robot.center, atol=1e-9
+    )
+
+    # The recording: one animation frame per control step, inlined into a page with no server.
+    path = recorder.finish()
+    assert path is None
+    html = meshcat.StaticHtml()
+    assert "three" in html.lower() and 'src="http' not in html  # nothing to fetch
+    animation = meshcat.get_mutable_recording()
+    assert animation.frames_per_second() == pytest.approx(1 / CONTROL_PERIOD)
+    assert animation.frame(scenario.max_steps * CONTROL_PERIOD) == scenario.max_steps
+
+
+@pytest.mark.slow
+def test_episode_visualization_beside_a_built_diagram_records_html_and_video(
+    spatial_level_one, tmp_path
+):
+    from pydrake.geometry import Meshcat
+
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.visualization import EpisodeVisualization
+    from knows_drake.visualization.video import read_video
+
+    scenario, scene, expert = spatial_level_one
+    diagram = MakeSafeLiberoDiagram("tracked_oracle", scene, expert())
+    runner = _runner_class()("tracked_oracle", diagram, scene, "expert")
+    meshcat = Meshcat()
+    viz = EpisodeVisualization(
+        meshcat=meshcat, html_path=tmp_path / "{stem}.html", video_dir=tmp_path / "videos"
+    )
+    result = viz.run(runner, scenario)
+    assert result.error == "" and viz.errors == []
+
+    html, video = viz.written
+    assert html.name == "tracked_oracle_spatial_0_I_0.html" and html.stat().st_size > 100_000
+    assert "<script" in html.read_text()[:200_000]
+    # Tracked objects, the task's target and destination in their roles, every obstacle.
+    prefix = "/knows"
+    assert _visible(meshcat, f"{prefix}/objects/{scenario.target_object}/shape/target")
+    assert _visible(meshcat, f"{prefix}/objects/{scenario.destination}/shape/destination")
+    assert _visible(meshcat, f"{prefix}/objects/{scenario.active_obstacle}/shape/obstacle")
+    assert meshcat.HasPath(f"{prefix}/scene/table")
+
+    frames, width, height = read_video(video)
+    assert frames == result.steps == scenario.max_steps
+    assert (width, height) == (512, 256 + 80)
+
+
+def test_video_writer_round_trip(tmp_path):
+    """Frames written through EpisodeVideo.write come back with their count and size."""
+    from knows_drake.visualization.video import EpisodeVideo, read_video
+
+    class NoDiagram:  # a diagram with none of SafeLIBERO's parts
+        def HasSubsystemNamed(self, name):
+            return False
+
+    video = EpisodeVideo(tmp_path / "v.mp4", NoDiagram(), view_size=64, strip_height=32)
+    rng = np.random.default_rng(0)
+    for _ in range(7):
+        video.write(rng.integers(0, 255, (video.height, video.width, 3), dtype=np.uint8))
+    path = video.close()
+    assert read_video(path) == (7, 128, 96)
+
+
+def test_roles_first_match_wins():
+    from knows_drake.visualization.roles import object_roles
+
+    roles = object_roles(
+        ["bowl", "plate", "mug", "box"], obstacle_names=["mug", "bowl"], target="bowl",
+        destination="plate",
+    )  # fmt: skip
+    assert roles == {"bowl": "obstacle", "plate": "destination", "mug": "obstacle",
+                     "box": "spared"}  # fmt: skip
+
+
+def test_silhouette_outline_of_a_sphere_in_front_of_a_camera():
+    from knows_drake.sim.libero_scene import CameraInfo, Pose
+    from knows_drake.visualization.video import outline, silhouette_labels
+
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
+    camera = CameraInfo("c", 64, 64, 65.0, K, Pose(np.zeros(3), np.eye(3)),
+                        Pose(np.zeros(3), np.eye(3)), 0.01, 10.0)  # fmt: skip
+    sphere = Ellipsoid.sphere([0.0, 0.0, 1.0], 0.2)  # radius 10 px at the image centre
+    labels = silhouette_labels({"ball": sphere}, camera)
+    inside = labels == 0
+    assert inside[32, 32] and not inside[0, 0]
+    assert abs(inside.sum() - np.pi * (50 * 0.2 / np.sqrt(1 - 0.2**2)) ** 2) < 40
+    edge = outline(labels)
+    assert edge.sum() > 0 and not edge[32, 32]
+
+
+def test_separating_point_lies_between_the_ellipsoids():
+    from knows_drake.cbf.barrier import barrier_value, separating_normal
+    from knows_drake.systems.meshcat_visualizer import separating_point
+
+    robot = Ellipsoid.sphere([0.3, 0.0, 0.0], 0.05)
+    obstacle = Ellipsoid(np.zeros(3), np.eye(3), np.array([0.1, 0.05, 0.05]))
+    n = separating_normal(robot, obstacle)
+    p = separating_point(robot, obstacle, n)
+    np.testing.assert_allclose(n, [1, 0, 0], atol=1e-4)
+    np.testing.assert_allclose(p, [0.175, 0, 0], atol=1e-4)  # halfway between 0.1 and 0.25
+    assert barrier_value(robot, obstacle, n) == pytest.approx(0.15, abs=1e-4)
