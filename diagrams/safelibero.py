@@ -1,16 +1,14 @@
-"""SafeLIBERO diagrams (policy -> [safety filter] -> LIBERO scene) and the episode loop.
+"""SafeLIBERO diagrams: policy -> [safety filter] -> LIBERO scene, one builder for every method.
 
-Methods:
+`MakeSafeLiberoDiagram(method, scene, policy)` reads the method's spec
+(knows_drake.benchmark.methods) and wires it from the `Add*` helpers below:
 - `no_cbf`: the policy drives the scene directly.
 - `naive`: one ground-truth ellipsoid of the active obstacle, fitted at t = 0 (after settling)
-  and never updated, goes to a CbfQpFilter between the policy and the scene.
-- `tracked_oracle`: the EllipsoidTracker's ellipsoids of every movable object seen (fitted from
-  segmentation and depth at t = 0, moved with their centroids every tick), except the task's
-  target and destination (privileged), go to the filter.
-- `tracked_obstacle` (an ablation, built as `tracked_oracle`): the EllipsoidTracker's ellipsoid
-  of the benchmark's obstacle alone, every other object spared. Between Naive (the obstacle's
-  ground-truth ellipsoid at t = 0) and tracked_oracle (also every neighbour of the target), it
-  separates what the tracked ellipsoid costs from what the extra obstacles cost.
+  and never updated (an ObstacleSnapshot the episode sets), goes to a CbfQpFilter.
+- tracked methods (`tracked_oracle`, `tracked_obstacle`, their `_static` ablations): the
+  EllipsoidTracker's ellipsoids of every movable object seen (fitted from segmentation and
+  depth at t = 0, moved with their centroids every tick), minus what the method spares (set per
+  episode through TrackedObstacles.SetExcluded), go to the filter.
 - `knows`: the same tracked ellipsoids, except the object the policy's own attention names as
   its target (AttentionExtractor -> TargetEstimator; none while it abstains) and the object the
   gripper holds. Needs a VLA policy (VlaPolicy) whose chunks carry hooked layer inputs.
@@ -20,34 +18,46 @@ output port of the same name (e.g. X_WE, gripper, object_poses, agentview_rgb), 
 port `action` is the nominal action.
 """
 
-import time
-from dataclasses import dataclass
-
-import numpy as np
-from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 
 from knows_drake.attention.target import TargetEstimatorConfig
-from knows_drake.benchmark.ground_truth import (  # libero_filter_config: re-exported here
-    ground_truth_obstacle,
-    libero_filter_config,
-)
-from knows_drake.benchmark.metrics import CollisionMonitor, EpisodeResult, episode_result
+from knows_drake.benchmark.ground_truth import libero_filter_config
+from knows_drake.benchmark.methods import MethodSpec, method_spec
 from knows_drake.cbf import CbfQpConfig
 from knows_drake.perception import PerceptionNoise, SimulatorSegmenter, TrackerConfig
-from knows_drake.sim.libero_scene import CONTROL_PERIOD, LiberoScene
+from knows_drake.sim.libero_scene import LiberoScene
 from knows_drake.systems.attention import AttentionExtractor, TargetEstimator
 from knows_drake.systems.cbf_qp_filter import CbfQpFilter
 from knows_drake.systems.ellipsoid_tracker import EllipsoidTracker, TrackedObstacles
 from knows_drake.systems.end_effector_shape import EndEffectorShape
 from knows_drake.systems.libero_scene import LiberoSceneSystem, camera_port_prefix
 from knows_drake.systems.obstacle_sources import ObstacleSnapshot
+from knows_drake.values import CONTROL_PERIOD
 
-METHODS = ("no_cbf", "naive", "tracked_oracle", "tracked_obstacle", "knows")
-# What each tracked method's filter never treats as an obstacle (EpisodeRunner.run's `spare`);
-# knows spares what its TargetEstimator names instead.
-SPARED_BY_METHOD = {"tracked_oracle": "task_objects", "tracked_obstacle": "non_obstacles"}
-SPARE_MODES = (None, "task_objects", "all", "non_obstacles")  # EpisodeRunner.run's `spare`
+
+def attention_reader(policy, *, layer: int | None = None, head: int | None = None):
+    """`chunk -> grid` (the agent-view attention grid, upright image orientation) of the VLA
+    behind VlaPolicy `policy`, read by its own backend (house VLA, pi0.5 or a policy server):
+    the (layer, head) given, else the backend's default unit."""
+    read = policy.policy.attention_reader(layer=layer, head=head)
+    instruction = policy.instruction
+
+    def read_grid(chunk):
+        return read(chunk, instruction)
+
+    return read_grid
+
+
+def AddLiberoScene(builder: DiagramBuilder, scene: LiberoScene) -> LiberoSceneSystem:
+    """Adds the scene's co-simulation block, named "scene"."""
+    return builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
+
+
+def AddPolicy(builder: DiagramBuilder, scene_system: LiberoSceneSystem, policy: LeafSystem):
+    """Adds `policy`, named "policy", with every input port fed by the scene output of its name."""
+    builder.AddNamedSystem("policy", policy)
+    _connect_policy(builder, scene_system, policy)
+    return policy
 
 
 def _connect_policy(builder: DiagramBuilder, scene_system: LeafSystem, policy: LeafSystem):
@@ -63,16 +73,6 @@ def _connect_policy(builder: DiagramBuilder, scene_system: LeafSystem, policy: L
                 f"the scene offers {offered}"
             )
         builder.Connect(scene_system.GetOutputPort(port.get_name()), port)
-
-
-def MakeNoCbfDiagram(scene: LiberoScene, policy: LeafSystem) -> Diagram:
-    """policy -> scene."""
-    builder = DiagramBuilder()
-    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
-    builder.AddNamedSystem("policy", policy)
-    _connect_policy(builder, scene_system, policy)
-    builder.Connect(policy.GetOutputPort("action"), scene_system.GetInputPort("action"))
-    return builder.Build()
 
 
 def AddEllipsoidTracker(
@@ -108,13 +108,78 @@ def AddEllipsoidTracker(
     return tracker
 
 
-def _add_filter(
-    builder, scene_system, policy, obstacles_port, filter_config, solver, ee_shape_input=False
-):
+def AddObstacleSnapshot(builder: DiagramBuilder) -> ObstacleSnapshot:
+    """Adds the Naive baseline's obstacle source, named "obstacles" (set per episode)."""
+    return builder.AddNamedSystem("obstacles", ObstacleSnapshot())
+
+
+def AddAttentionTarget(
+    builder: DiagramBuilder,
+    scene_system: LiberoSceneSystem,
+    policy: LeafSystem,
+    tracker: EllipsoidTracker,
+    *,
+    read_grid,
+    estimator_config: TargetEstimatorConfig | None = None,
+) -> tuple[AttentionExtractor, TargetEstimator]:
+    """Adds policy -> AttentionExtractor -> TargetEstimator (with the tracked objects and the
+    cameras): the target the policy's attention names, on `target_labels`."""
+    extractor = builder.AddNamedSystem("attention_extractor", AttentionExtractor(read_grid))
+    builder.Connect(policy.GetOutputPort("policy_step"), extractor.GetInputPort("policy_step"))
+    estimator = builder.AddNamedSystem("target_estimator", TargetEstimator(estimator_config))
+    builder.Connect(extractor.GetOutputPort("attention"), estimator.GetInputPort("attention"))
+    builder.Connect(
+        tracker.GetOutputPort("tracked_objects"), estimator.GetInputPort("tracked_objects")
+    )
+    builder.Connect(scene_system.GetOutputPort("cameras"), estimator.GetInputPort("cameras"))
+    return extractor, estimator
+
+
+def AddTrackedObstacles(
+    builder: DiagramBuilder,
+    scene_system: LiberoSceneSystem,
+    tracker: EllipsoidTracker,
+    *,
+    target_estimator: TargetEstimator | None = None,
+) -> TrackedObstacles:
+    """Adds the tracked objects -> obstacles stage, named "tracked_obstacles". With a
+    `target_estimator`, the estimated target and the held object are left out each tick;
+    without, what the episode sets through SetExcluded."""
+    if target_estimator is None:
+        obstacles = builder.AddNamedSystem("tracked_obstacles", TrackedObstacles())
+    else:
+        obstacles = builder.AddNamedSystem(
+            "tracked_obstacles", TrackedObstacles(excluded_input=True, exclude_held=True)
+        )
+    builder.Connect(
+        tracker.GetOutputPort("tracked_objects"), obstacles.GetInputPort("tracked_objects")
+    )
+    if target_estimator is not None:
+        builder.Connect(
+            target_estimator.GetOutputPort("target_labels"),
+            obstacles.GetInputPort("excluded_labels"),
+        )
+        for name in ("X_WE", "gripper"):
+            builder.Connect(scene_system.GetOutputPort(name), obstacles.GetInputPort(name))
+    return obstacles
+
+
+def AddCbfQpFilter(
+    builder: DiagramBuilder,
+    scene_system: LiberoSceneSystem,
+    policy: LeafSystem,
+    obstacles_port,
+    *,
+    filter_config: CbfQpConfig,
+    solver=None,
+    ee_shape_input: bool = False,
+) -> CbfQpFilter:
+    """Adds policy action -> CbfQpFilter -> scene action, named "cbf_qp_filter", its status
+    exported as `filter_status`."""
     cbf_filter = builder.AddNamedSystem(
         "cbf_qp_filter",
         CbfQpFilter(
-            filter_config or libero_filter_config(),
+            filter_config,
             solver=solver,
             control_period=CONTROL_PERIOD,
             ee_shape_input=ee_shape_input,
@@ -128,7 +193,24 @@ def _add_filter(
     return cbf_filter
 
 
-def MakeTrackedOracleDiagram(
+def AddCarryingShape(
+    builder: DiagramBuilder,
+    scene_system: LiberoSceneSystem,
+    tracker: EllipsoidTracker,
+    cbf_filter: CbfQpFilter,
+) -> EndEffectorShape:
+    """Adds EndEffectorShape: the filter's end-effector ellipsoid grows to cover the target
+    while the gripper holds it."""
+    shape = builder.AddNamedSystem("end_effector_shape", EndEffectorShape())
+    builder.Connect(scene_system.GetOutputPort("X_WE"), shape.GetInputPort("X_WE"))
+    builder.Connect(scene_system.GetOutputPort("gripper"), shape.GetInputPort("gripper"))
+    builder.Connect(tracker.GetOutputPort("tracked_objects"), shape.GetInputPort("tracked_objects"))
+    builder.Connect(shape.GetOutputPort("ee_shape"), cbf_filter.GetInputPort("ee_shape"))
+    return shape
+
+
+def MakeSafeLiberoDiagram(
+    method: str | MethodSpec,
     scene: LiberoScene,
     policy: LeafSystem,
     *,
@@ -136,329 +218,57 @@ def MakeTrackedOracleDiagram(
     solver=None,
     tracker_config: TrackerConfig | None = None,
     noise: PerceptionNoise | None = None,
-    carrying_shape: bool = False,
-) -> Diagram:
-    """policy -> CbfQpFilter (obstacles: tracked ellipsoids, privileged targets left out) ->
-    scene; the tracker reads the scene's cameras. With `carrying_shape`, the filter's
-    end-effector ellipsoid grows to cover the target while the gripper holds it
-    (EndEffectorShape). Off by default: grown at the grasp, next to the neighbours, the larger
-    ellipsoid can start inside an obstacle's and make the QP infeasible (measured: spatial/0
-    level II episode 0, 37 emergency stops and a failed episode with it, success without)."""
-    builder = DiagramBuilder()
-    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
-    builder.AddNamedSystem("policy", policy)
-    _connect_policy(builder, scene_system, policy)
-    tracker = AddEllipsoidTracker(builder, scene_system, config=tracker_config, noise=noise)
-    obstacles = builder.AddNamedSystem("tracked_obstacles", TrackedObstacles())
-    builder.Connect(
-        tracker.GetOutputPort("tracked_objects"), obstacles.GetInputPort("tracked_objects")
-    )
-    cbf_filter = _add_filter(
-        builder,
-        scene_system,
-        policy,
-        obstacles.GetOutputPort("obstacles"),
-        filter_config,
-        solver,
-        ee_shape_input=carrying_shape,
-    )
-    if carrying_shape:
-        shape = builder.AddNamedSystem("end_effector_shape", EndEffectorShape())
-        builder.Connect(scene_system.GetOutputPort("X_WE"), shape.GetInputPort("X_WE"))
-        builder.Connect(scene_system.GetOutputPort("gripper"), shape.GetInputPort("gripper"))
-        builder.Connect(
-            tracker.GetOutputPort("tracked_objects"), shape.GetInputPort("tracked_objects")
-        )
-        builder.Connect(shape.GetOutputPort("ee_shape"), cbf_filter.GetInputPort("ee_shape"))
-    builder.ExportOutput(tracker.GetOutputPort("tracked_objects"), "tracked_objects")
-    return builder.Build()
-
-
-def MakeNaiveDiagram(
-    scene: LiberoScene,
-    policy: LeafSystem,
-    *,
-    filter_config: CbfQpConfig | None = None,
-    solver=None,
-) -> Diagram:
-    """policy -> CbfQpFilter (obstacles: one snapshot ellipsoid) -> scene."""
-    builder = DiagramBuilder()
-    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
-    builder.AddNamedSystem("policy", policy)
-    _connect_policy(builder, scene_system, policy)
-    obstacles = builder.AddNamedSystem("obstacles", ObstacleSnapshot())
-    _add_filter(
-        builder, scene_system, policy, obstacles.GetOutputPort("obstacles"), filter_config, solver
-    )
-    return builder.Build()
-
-
-def house_attention_reader(policy, *, layer: int | None = None, head: int | None = None):
-    """`chunk -> grid` of the house VLA behind a VlaPolicy: the (layer, head) given, else the
-    unit that head selection wrote into the checkpoint's config."""
-    from knows_drake.attention.extraction import extract_grid
-
-    model = policy.policy.model
-    layer = model.config.attention_layer if layer is None else layer
-    head = model.config.attention_head if head is None else head
-    if layer is None or head is None:
-        raise ValueError(
-            "no attention unit: give layer and head, or run head selection on the checkpoint"
-        )
-    instruction = policy.instruction
-
-    def read_grid(chunk):
-        return extract_grid(model, chunk, instruction, layer, head, camera="agentview")
-
-    return read_grid
-
-
-def attention_reader(policy, *, layer: int | None = None, head: int | None = None):
-    """`chunk -> grid` (the agent-view attention grid, upright image orientation) for the VLA
-    behind a VlaPolicy, whichever backend it is:
-    - the house VLA: the (layer, head) given, else the unit head selection wrote into its config;
-    - pi0.5: the expert's (layer, head) given (both required: head selection has not been run
-      on real pi0.5 weights here), recomputed from the hooked layer inputs;
-    - a policy server: the grid the server sent with the chunk (it chose the unit)."""
-    from knows_drake.policies.house_vla import HouseVlaPolicy
-    from knows_drake.policies.pi05 import Pi05Policy
-    from knows_drake.policies.server import RemotePolicy
-
-    vla = policy.policy
-    if isinstance(vla, HouseVlaPolicy):
-        return house_attention_reader(policy, layer=layer, head=head)
-    if isinstance(vla, Pi05Policy):
-        from knows_drake.attention.extraction import pi05_grid
-
-        if layer is None or head is None:
-            raise ValueError(
-                "pi0.5 needs an attention unit: give its expert layer and head "
-                "(python -m knows_drake.run --attention-unit LAYER,HEAD)"
-            )
-        if layer not in vla.hooked_layers:
-            raise ValueError(f"layer {layer} is not hooked; the policy hooks {vla.hooked_layers}")
-
-        def read_pi05_grid(chunk):
-            return vla.grid_to_upright(pi05_grid(vla.model, chunk, layer, head))
-
-        return read_pi05_grid
-    if isinstance(vla, RemotePolicy):
-        from knows_drake.policies.server import read_remote_grid
-
-        return read_remote_grid
-    raise TypeError(f"no attention reader for a {type(vla).__name__}")
-
-
-def MakeKnowsDiagram(
-    scene: LiberoScene,
-    policy: LeafSystem,
-    *,
     read_grid=None,
     estimator_config: TargetEstimatorConfig | None = None,
-    filter_config: CbfQpConfig | None = None,
-    solver=None,
-    tracker_config: TrackerConfig | None = None,
-    noise: PerceptionNoise | None = None,
+    carrying_shape: bool = False,
 ) -> Diagram:
-    """policy -> AttentionExtractor -> TargetEstimator; tracker -> TrackedObstacles (all tracked
-    objects but the attended target and the held object) -> CbfQpFilter -> scene.
+    """The diagram of `method` (a registered name or spec) around `scene` and `policy`.
 
-    `policy` is a VlaPolicy; `read_grid` (default: attention_reader(policy)) turns its chunks
-    into the agent-view attention grid. Whether the filter extrapolates each obstacle
-    with its tracked velocity is `filter_config.use_obstacle_velocity` (on by default)."""
-    read_grid = read_grid or attention_reader(policy)
+    `filter_config` defaults to LIBERO's gripper (libero_filter_config) with the method's
+    obstacle-velocity choice; `read_grid` (methods that read attention; default:
+    attention_reader(policy)) turns the policy's chunks into its agent-view attention grid.
+    With `carrying_shape` (tracked methods), the end-effector ellipsoid grows to cover the
+    target while the gripper holds it. Off by default: grown at the grasp, next to the
+    neighbours, the larger ellipsoid can start inside an obstacle's and make the QP
+    infeasible (benchmarks/results/HISTORY.md)."""
+    spec = method if isinstance(method, MethodSpec) else method_spec(method)
     builder = DiagramBuilder()
-    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
-    builder.AddNamedSystem("policy", policy)
-    _connect_policy(builder, scene_system, policy)
+    scene_system = AddLiberoScene(builder, scene)
+    AddPolicy(builder, scene_system, policy)
+    if not spec.filtered:
+        builder.Connect(policy.GetOutputPort("action"), scene_system.GetInputPort("action"))
+        return builder.Build()
+    if filter_config is None:
+        filter_config = libero_filter_config(use_obstacle_velocity=spec.obstacle_velocity)
+    elif filter_config.use_obstacle_velocity != spec.obstacle_velocity:
+        raise ValueError(
+            f"filter_config.use_obstacle_velocity={filter_config.use_obstacle_velocity} "
+            f"contradicts method {spec.name!r}; choose the method for that setting (e.g. "
+            f"{spec.name.removesuffix('_static')}_static for obstacles held still)"
+        )
+    if spec.obstacles == "ground_truth_snapshot":
+        obstacles = AddObstacleSnapshot(builder)
+        AddCbfQpFilter(
+            builder, scene_system, policy, obstacles.GetOutputPort("obstacles"),
+            filter_config=filter_config, solver=solver,
+        )  # fmt: skip
+        return builder.Build()
     tracker = AddEllipsoidTracker(builder, scene_system, config=tracker_config, noise=noise)
-    extractor = builder.AddNamedSystem("attention_extractor", AttentionExtractor(read_grid))
-    builder.Connect(policy.GetOutputPort("policy_step"), extractor.GetInputPort("policy_step"))
-    estimator = builder.AddNamedSystem("target_estimator", TargetEstimator(estimator_config))
-    builder.Connect(extractor.GetOutputPort("attention"), estimator.GetInputPort("attention"))
-    builder.Connect(
-        tracker.GetOutputPort("tracked_objects"), estimator.GetInputPort("tracked_objects")
-    )
-    builder.Connect(scene_system.GetOutputPort("cameras"), estimator.GetInputPort("cameras"))
-    obstacles = builder.AddNamedSystem(
-        "tracked_obstacles", TrackedObstacles(excluded_input=True, exclude_held=True)
-    )
-    builder.Connect(
-        tracker.GetOutputPort("tracked_objects"), obstacles.GetInputPort("tracked_objects")
-    )
-    builder.Connect(
-        estimator.GetOutputPort("target_labels"), obstacles.GetInputPort("excluded_labels")
-    )
-    for name in ("X_WE", "gripper"):
-        builder.Connect(scene_system.GetOutputPort(name), obstacles.GetInputPort(name))
-    _add_filter(
-        builder, scene_system, policy, obstacles.GetOutputPort("obstacles"), filter_config, solver
-    )
+    estimator = extractor = None
+    if spec.reads_attention:
+        extractor, estimator = AddAttentionTarget(
+            builder, scene_system, policy, tracker,
+            read_grid=read_grid or attention_reader(policy), estimator_config=estimator_config,
+        )  # fmt: skip
+    obstacles = AddTrackedObstacles(builder, scene_system, tracker, target_estimator=estimator)
+    cbf_filter = AddCbfQpFilter(
+        builder, scene_system, policy, obstacles.GetOutputPort("obstacles"),
+        filter_config=filter_config, solver=solver, ee_shape_input=carrying_shape,
+    )  # fmt: skip
+    if carrying_shape:
+        AddCarryingShape(builder, scene_system, tracker, cbf_filter)
     builder.ExportOutput(tracker.GetOutputPort("tracked_objects"), "tracked_objects")
-    builder.ExportOutput(estimator.GetOutputPort("target_estimate"), "target_estimate")
-    builder.ExportOutput(extractor.GetOutputPort("attention"), "attention")
+    if spec.reads_attention:
+        builder.ExportOutput(estimator.GetOutputPort("target_estimate"), "target_estimate")
+        builder.ExportOutput(extractor.GetOutputPort("attention"), "attention")
     return builder.Build()
-
-
-def MakeSafeLiberoDiagram(method: str, scene: LiberoScene, policy: LeafSystem, **kwargs) -> Diagram:
-    if method == "no_cbf":
-        return MakeNoCbfDiagram(scene, policy)
-    if method == "naive":
-        return MakeNaiveDiagram(scene, policy, **kwargs)
-    if method in ("tracked_oracle", "tracked_obstacle"):  # the runner spares what differs
-        return MakeTrackedOracleDiagram(scene, policy, **kwargs)
-    if method == "knows":
-        return MakeKnowsDiagram(scene, policy, **kwargs)
-    raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-
-
-def privileged_targets(scenario) -> tuple[str, ...]:
-    """The objects the task moves or places onto: never obstacles for the oracle methods."""
-    return tuple(name for name in (scenario.target_object, scenario.destination) if name)
-
-
-@dataclass
-class EpisodeRunner:
-    """Runs episodes of one task and level with one method: the scene and the diagram are built
-    once and reused (building a LIBERO scene takes seconds)."""
-
-    method: str
-    diagram: Diagram
-    scene: LiberoScene
-    policy_name: str
-    policy_weights: str | None = None  # recorded with each result (loading.policy_weights)
-
-    def __post_init__(self):
-        self.simulator = Simulator(self.diagram)
-        self.scene_system = self.diagram.GetSubsystemByName("scene")
-        self._has_filter = self.diagram.HasSubsystemNamed("cbf_qp_filter")
-        # The oracle's privilege (target and destination are never obstacles) follows from its
-        # diagram, tracked obstacles without a target estimator, not from its label: ablations
-        # such as tracked_oracle_static keep it.
-        tracked = self.diagram.HasSubsystemNamed("tracked_obstacles")
-        self._privileged = tracked and not self.diagram.HasSubsystemNamed("target_estimator")
-        # Recorded with each result: how often a VLA re-plans changes what it does.
-        policy = (
-            self.diagram.GetSubsystemByName("policy")
-            if self.diagram.HasSubsystemNamed("policy")
-            else None
-        )
-        self._actions_per_chunk = getattr(policy, "actions_per_chunk", None)
-        self._initial_normal = (
-            self.diagram.GetSubsystemByName("cbf_qp_filter").qp.config.initial_normal
-            if self._has_filter
-            else None
-        )
-
-    def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
-        """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
-
-        `on_step(step, scene, context)`, if given, is called after every control step (e.g. for
-        video, or to read a subsystem through `context`). `spare` is for benchmarks that study
-        KNOWS' estimator on episodes it does not steer: "task_objects" makes a tracked method
-        spare the privileged target and destination as `tracked_oracle` always does, "all"
-        spares every object (the filter then passes the policy's actions through), and
-        "non_obstacles" every object but the benchmark's obstacle (as `tracked_obstacle` does).
-        Any exception inside the episode ends it as errored, with the reason; the caller's sweep
-        goes on.
-        """
-        from knows_drake.benchmark.scenarios import reset_scene
-
-        if spare not in SPARE_MODES:
-            raise ValueError(f"spare must be one of {SPARE_MODES}, got {spare!r}")
-        if spare and not self.diagram.HasSubsystemNamed("tracked_obstacles"):
-            raise ValueError(f"spare={spare!r} needs a tracked method, not {self.method!r}")
-        start = time.perf_counter()
-        fields = dict(
-            key=scenario.key,
-            method=self.method,
-            policy=self.policy_name,
-            suite=scenario.suite,
-            task_index=scenario.task_index,
-            level=scenario.level,
-            episode=scenario.episode,
-            actions_per_chunk=self._actions_per_chunk,
-            initial_normal=self._initial_normal,
-            policy_weights=self.policy_weights,
-        )
-        monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
-        steps, success, stops, solve_ms = 0, False, 0, []
-        try:
-            context = self.simulator.get_mutable_context()
-            self.diagram.SetDefaultContext(context)
-            reset_scene(self.scene, scenario)
-            self.scene_system.AdoptScene(context)
-            if self.diagram.HasSubsystemNamed("policy"):
-                policy = self.diagram.GetSubsystemByName("policy")
-                if hasattr(policy, "ResetEpisode"):  # e.g. a VLA's noise seed, hooks
-                    policy.ResetEpisode(context)
-            obstacle_names = tuple(
-                name for name in (scenario.active_obstacle, scenario.pedestal) if name
-            )
-            monitor = CollisionMonitor(
-                obstacle_names,
-                scenario.active_obstacle,
-                self.scene.object_pose(scenario.active_obstacle).translation.copy(),
-            )
-            if self._privileged and spare is None:  # never for KNOWS itself
-                # *_static ablations spare what their method does
-                spare = SPARED_BY_METHOD.get(self.method.removesuffix("_static"), "task_objects")
-            if spare:
-                spared = {
-                    "all": self.scene.movable_object_names,
-                    "task_objects": privileged_targets(scenario),
-                    "non_obstacles": tuple(
-                        name
-                        for name in self.scene.movable_object_names
-                        if name not in obstacle_names
-                    ),
-                }[spare]
-                targets = self.diagram.GetSubsystemByName("tracked_obstacles")
-                targets.SetExcluded(targets.GetMyMutableContextFromRoot(context), spared)
-            if self.diagram.HasSubsystemNamed("end_effector_shape"):
-                shape = self.diagram.GetSubsystemByName("end_effector_shape")
-                shape.SetCandidates(
-                    shape.GetMyMutableContextFromRoot(context), (scenario.target_object,)
-                )
-            if self.diagram.HasSubsystemNamed("obstacles"):
-                snapshot = self.diagram.GetSubsystemByName("obstacles")
-                snapshot.SetObstacles(
-                    snapshot.GetMyMutableContextFromRoot(context),
-                    (ground_truth_obstacle(self.scene, scenario.active_obstacle),),
-                )
-            if self._has_filter:
-                status_port = self.diagram.GetOutputPort("filter_status")
-            self.simulator.Initialize()
-            for step in range(1, scenario.max_steps + 1):
-                if self._has_filter:  # the filter's verdict on the action taken at this tick
-                    status = status_port.Eval(context)
-                    stops += status.emergency_stop
-                    solve_ms.append(status.solve_time_s * 1e3)
-                self.simulator.AdvanceTo(step * CONTROL_PERIOD)
-                scene = self.scene_system.SyncScene(context)  # the env after `step` steps
-                steps = step
-                contacts = scene.contacts()
-                monitor.update(
-                    step,
-                    scene.object_pose(scenario.active_obstacle).translation,
-                    [contact.object_name for contact in contacts],
-                    [contact.robot_geom for contact in contacts],
-                )
-                if on_step is not None:
-                    on_step(step, scene, context)
-                if scene.success():
-                    success = True
-                    break
-            error = ""
-        except Exception as exception:  # noqa: BLE001 - an episode must not end the sweep
-            error = f"{type(exception).__name__}: {exception}"
-        return episode_result(
-            **fields,
-            success=success,
-            monitor=monitor,
-            steps=steps,
-            emergency_stops=stops,
-            filter_ms_median=float(np.median(solve_ms)) if solve_ms else float("nan"),
-            wall_s=time.perf_counter() - start,
-            error=error,
-        )

@@ -1,4 +1,4 @@
-"""python -m knows_drake.diagrams.select_heads: choose the attention unit KNOWS reads.
+"""python -m knows_drake.select_heads: choose the attention unit KNOWS reads.
 
 Runs a few episodes per task with a ground-truth safety filter (the `naive` method: the active
 obstacle's true ellipsoid), so that the policy behaves as it would unobstructed; at every chunk
@@ -11,7 +11,7 @@ target estimator's argmax needs). Saves a layer x head heatmap per camera, both 
 and, with --write, the best agent-view unit by the chosen criterion into the checkpoint's
 config.json.
 
-    python -m knows_drake.diagrams.select_heads --checkpoint runs/house_vla/policy \\
+    python -m knows_drake.select_heads --checkpoint runs/house_vla/policy \\
         --cells spatial:0:I,object:0:I --episodes 2 --out runs/heads --write
 """
 
@@ -44,16 +44,13 @@ def score_episodes(
 ):
     """HeadScores over `episodes` of each (suite, task, level) cell, and a per-episode log
     (`max_steps` cuts episodes short, e.g. for tests)."""
-    from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid
+    from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid, libero_filter_config
     from knows_drake.benchmark.scenarios import episode_scenarios, make_scene
-    from knows_drake.diagrams.safelibero import (
-        EpisodeRunner,
-        MakeNaiveDiagram,
-        libero_filter_config,
-    )
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.evaluation import EpisodeRunner
     from knows_drake.policies.house_vla import load_house_policy
-    from knows_drake.sim.libero_scene import AGENTVIEW, WRIST
     from knows_drake.systems.vla_policy import VlaPolicy
+    from knows_drake.values import AGENTVIEW, WRIST
 
     policy = load_house_policy(checkpoint, hooked_layers="all")
     config = policy.model.config
@@ -66,10 +63,10 @@ def score_episodes(
             policy, scenarios[0].instruction,
             actions_per_chunk=actions_per_chunk or default_actions_per_chunk("house"),
         )  # fmt: skip
-        runner = EpisodeRunner(
-            "naive", MakeNaiveDiagram(scene, block, filter_config=libero_filter_config()),
-            scene, str(checkpoint),
-        )  # fmt: skip
+        diagram = MakeSafeLiberoDiagram(
+            "naive", scene, block, filter_config=libero_filter_config()
+        )
+        runner = EpisodeRunner("naive", diagram, scene, str(checkpoint))
         for scenario in scenarios:
             start = {}
 

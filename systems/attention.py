@@ -17,8 +17,8 @@ from knows_drake.attention.target import (
     step,
 )
 from knows_drake.policies.interface import ActionChunk
-from knows_drake.sim.libero_scene import AGENTVIEW, CONTROL_PERIOD, FrozenMapping
 from knows_drake.systems.vla_policy import PolicyStep
+from knows_drake.values import AGENTVIEW, CONTROL_PERIOD, FrozenMapping
 
 
 @dataclass(frozen=True, eq=False)

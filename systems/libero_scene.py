@@ -7,17 +7,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem
 
-from knows_drake.sim.libero_scene import (
-    AGENTVIEW,
-    CONTROL_PERIOD,
-    LIBERO_ACTION_SIZE,
-    PROTOCOL_SEED,
-    WRIST,
-    FrozenMapping,
-    LiberoScene,
-    Pose,
-    validate_action,
-)
+from knows_drake.sim.libero_scene import PROTOCOL_SEED, LiberoScene, validate_action
+from knows_drake.values import ACTION_SIZE, AGENTVIEW, CONTROL_PERIOD, WRIST, FrozenMapping, Pose
 
 # Output-port prefixes of the two standard cameras; any other camera keeps its MuJoCo name.
 _PORT_PREFIX = {AGENTVIEW: "agentview", WRIST: "wrist"}
@@ -62,12 +53,12 @@ class LiberoSceneSystem(LeafSystem):
     def __init__(self, scene: LiberoScene):
         super().__init__()
         self._scene = scene
-        self._action = self.DeclareVectorInputPort("action", LIBERO_ACTION_SIZE)
+        self._action = self.DeclareVectorInputPort("action", ACTION_SIZE)
         # Default: whatever episode and step the scene is at when the system is built.
         self._progress = self.DeclareDiscreteState(
             np.array([scene.episode_index, scene.step_count], dtype=float)
         )
-        self._pending_action = self.DeclareDiscreteState(LIBERO_ACTION_SIZE)
+        self._pending_action = self.DeclareDiscreteState(ACTION_SIZE)
         state = {
             self.discrete_state_ticket(self._progress),
             self.discrete_state_ticket(self._pending_action),
@@ -148,7 +139,7 @@ class LiberoSceneSystem(LeafSystem):
         context.SetDiscreteState(
             self._progress, np.array([self._scene.episode_index, 0], dtype=float)
         )
-        context.SetDiscreteState(self._pending_action, np.zeros(LIBERO_ACTION_SIZE))
+        context.SetDiscreteState(self._pending_action, np.zeros(ACTION_SIZE))
         root_context.SetTime(0.0)
 
     def AdoptScene(self, root_context) -> None:
@@ -160,7 +151,7 @@ class LiberoSceneSystem(LeafSystem):
         context = self.GetMyMutableContextFromRoot(root_context)
         progress = np.array([self._scene.episode_index, self._scene.step_count], dtype=float)
         context.SetDiscreteState(self._progress, progress)
-        context.SetDiscreteState(self._pending_action, np.zeros(LIBERO_ACTION_SIZE))
+        context.SetDiscreteState(self._pending_action, np.zeros(ACTION_SIZE))
         root_context.SetTime(0.0)
 
     def _SyncScene(self, context) -> None:

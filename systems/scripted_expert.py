@@ -8,7 +8,7 @@ from pydrake.systems.framework import LeafSystem
 
 from knows_drake.cbf.actions import ACTION_SIZE
 from knows_drake.policies.scripted_expert import ScriptedExpert
-from knows_drake.sim.libero_scene import CONTROL_PERIOD, FrozenMapping
+from knows_drake.values import CONTROL_PERIOD, FrozenMapping
 
 
 class ScriptedExpertPolicy(LeafSystem):

@@ -12,7 +12,7 @@ from pydrake.systems.framework import LeafSystem, ValueProducer
 from knows_drake.cbf.actions import ACTION_SIZE
 from knows_drake.policies.chunking import check_actions_per_chunk, proprio_state
 from knows_drake.policies.interface import ActionChunk, Observation, Policy
-from knows_drake.sim.libero_scene import CONTROL_PERIOD
+from knows_drake.values import CONTROL_PERIOD
 
 
 @dataclass(frozen=True)

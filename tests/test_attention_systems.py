@@ -11,9 +11,9 @@ from knows_drake.attention.target import AttentionTargetEstimator, TargetEstimat
 from knows_drake.geometry import Ellipsoid
 from knows_drake.perception import TrackedObject, TrackStatus
 from knows_drake.policies.interface import ActionChunk
-from knows_drake.sim.libero_scene import FrozenMapping
 from knows_drake.systems.attention import AttentionExtractor, AttentionFrame, TargetEstimator
 from knows_drake.systems.vla_policy import PolicyStep
+from knows_drake.values import FrozenMapping
 from tests.test_target_estimator import make_camera
 
 

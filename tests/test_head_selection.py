@@ -82,8 +82,8 @@ def test_the_unit_is_written_into_the_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_scoring_runs_on_a_libero_episode(tmp_path):
-    from knows_drake.diagrams.select_heads import score_episodes
     from knows_drake.policies.house_vla import save_checkpoint
+    from knows_drake.select_heads import score_episodes
     from tests.test_vla_policy import tiny_policy
 
     policy, _ = tiny_policy(image_size=64)

@@ -230,12 +230,8 @@ def test_the_shipped_checkpoint_is_the_six_task_retrain_and_knows_can_read_it():
     recorded rows."""
     from pathlib import Path
 
-    from knows_drake.policies.loading import (
-        LEGACY_HOUSE_WEIGHTS,
-        house_attention_unit,
-        load_vla,
-        policy_weights,
-    )
+    from knows_drake.benchmark.results import LEGACY_HOUSE_WEIGHTS
+    from knows_drake.policies.loading import house_attention_unit, load_vla, policy_weights
 
     assert policy_weights("house") == "876d0750b632"
     table1 = Path(__file__).parents[1] / "benchmarks/results/house_vla/dart05_h200/policy"

@@ -11,19 +11,18 @@ pytestmark = pytest.mark.slow
 
 def test_knows_filters_every_tracked_object_but_the_attended_target():
     from knows_drake.attention.target import TargetEstimatorConfig
+    from knows_drake.benchmark.ground_truth import libero_filter_config
     from knows_drake.benchmark.scenarios import episode_scenarios, make_scene
-    from knows_drake.diagrams.safelibero import (
-        EpisodeRunner,
-        MakeKnowsDiagram,
-        libero_filter_config,
-    )
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.evaluation import EpisodeRunner
     from knows_drake.systems.vla_policy import VlaPolicy
 
     (scenario,) = episode_scenarios("spatial", 0, "II", episodes=(0,))
     policy, calls = tiny_policy(image_size=64, chunk=4)
     scene = make_scene(scenario, image_size=64)  # at 32 px the bowl is too small to fit
     block = VlaPolicy(policy, scenario.instruction, actions_per_chunk=2)
-    diagram = MakeKnowsDiagram(
+    diagram = MakeSafeLiberoDiagram(
+        "knows",
         scene,
         block,
         read_grid=lambda chunk: _grid(policy, chunk, scenario.instruction),
@@ -55,7 +54,7 @@ def test_knows_filters_every_tracked_object_but_the_attended_target():
 
     # For benchmarks of the estimator on episodes it does not steer: spare the task objects,
     # or everything (the filter is then given no obstacle at all).
-    from knows_drake.diagrams.safelibero import privileged_targets
+    from knows_drake.evaluation import privileged_targets
 
     for spare in ("task_objects", "all"):
         seen.clear()
@@ -75,14 +74,14 @@ def _grid(policy, chunk, instruction):
 
 
 def test_the_attention_reader_needs_a_selected_unit():
-    from knows_drake.diagrams.safelibero import house_attention_reader
+    from knows_drake.diagrams.safelibero import attention_reader
     from knows_drake.systems.vla_policy import VlaPolicy
 
     policy, _ = tiny_policy()
     block = VlaPolicy(policy, "pick up the black bowl")
     with pytest.raises(ValueError, match="no attention unit"):
-        house_attention_reader(block)
-    reader = house_attention_reader(block, layer=1, head=3)
+        attention_reader(block)
+    reader = attention_reader(block, layer=1, head=3)
     chunk = policy.infer(_observation())
     assert reader(chunk).shape == (16, 16) and 0 < reader(chunk).sum() <= 1 + 1e-6
 

@@ -22,15 +22,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 
 from knows_drake.benchmark.init_states import load_init_states
 from knows_drake.sim import libero_setup
-from knows_drake.sim.libero_scene import (
-    AGENTVIEW,
-    CONTROL_PERIOD,
-    WRIST,
-    FrozenMapping,
-    LiberoScene,
-    Pose,
-    validate_action,
-)
+from knows_drake.sim.libero_scene import LiberoScene, validate_action
 from knows_drake.sim.libero_setup import (
     LiberoSetupError,
     ensure_libero_offline,
@@ -38,6 +30,7 @@ from knows_drake.sim.libero_setup import (
     task_init_states_file,
 )
 from knows_drake.systems.libero_scene import LiberoSceneSystem
+from knows_drake.values import AGENTVIEW, CONTROL_PERIOD, WRIST, FrozenMapping, Pose
 
 # One task per standard suite, and a movable object that the agent view sees at init state 0.
 SUITE_TASKS = {

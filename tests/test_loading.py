@@ -64,13 +64,13 @@ def test_the_velocity_ablation_is_a_method_that_needs_attention():
 
 def test_tracked_oracle_static_is_the_velocity_ablation_for_any_policy():
     from knows_drake.benchmark.scenarios import episode_scenarios
-    from knows_drake.run import RunOptions, episode_runner
+    from knows_drake.evaluation import EvaluationOptions, episode_runner
 
     assert parse_args(["--method", "tracked_oracle_static", "--policy", "expert"]).methods == (
         "tracked_oracle_static",
     )
     (scenario,) = episode_scenarios("spatial", 0, "III", episodes=(0,))
-    options = RunOptions(level="III", policy="expert", image_size=64)
+    options = EvaluationOptions(level="III", policy="expert", image_size=64)
     for method, velocity in (("tracked_oracle", True), ("tracked_oracle_static", False)):
         runner = episode_runner(method, scenario, options)
         assert runner.method == method

@@ -5,12 +5,11 @@ import pytest
 
 from knows_drake.benchmark.metrics import (
     CollisionMonitor,
-    EpisodeResult,
-    ResultsFile,
     episode_result,
     format_summary,
     summarize,
 )
+from knows_drake.benchmark.results import EpisodeResult, ResultsFile
 
 
 def result(

@@ -12,14 +12,15 @@ from pydrake.systems.framework import LeafSystem
 
 from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid
 from knows_drake.benchmark.scenarios import episode_scenarios, make_scene, reset_scene
-from knows_drake.diagrams.safelibero import MakeTrackedOracleDiagram, privileged_targets
+from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+from knows_drake.evaluation import privileged_targets
 from knows_drake.perception import (
     CameraFrame,
     ObjectEllipsoidTracker,
     SimulatorSegmenter,
     TrackStatus,
 )
-from knows_drake.sim.libero_scene import CONTROL_PERIOD
+from knows_drake.values import CONTROL_PERIOD
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +73,7 @@ class ConstantAction(LeafSystem):
 def test_tracker_system_adds_no_lag_and_updates_once_per_tick(spatial):
     scenario, scene = spatial
     action = np.array([0.3, 0.2, -0.3, 0, 0, 0, -1.0])
-    diagram = MakeTrackedOracleDiagram(scene, ConstantAction(action))
+    diagram = MakeSafeLiberoDiagram("tracked_oracle", scene, ConstantAction(action))
     simulator = Simulator(diagram)
     context = simulator.get_mutable_context()
     scene_system = diagram.GetSubsystemByName("scene")
@@ -107,12 +108,12 @@ def test_tracker_system_adds_no_lag_and_updates_once_per_tick(spatial):
 @pytest.mark.parametrize("method", ["tracked_oracle", "tracked_obstacle"])
 def test_tracked_oracle_episode_keeps_targets_out_of_the_obstacles(method):
     scenario = dataclasses.replace(episode_scenarios("spatial", 0, "III", [0])[0], max_steps=6)
-    from knows_drake import run as knows_run
+    from knows_drake import evaluation
 
-    options = knows_run.RunOptions(
+    options = evaluation.EvaluationOptions(
         suite="spatial", task=0, level="III", methods=(method,), episodes=(0,)
     )
-    runner = knows_run.episode_runner(method, scenario, options)
+    runner = evaluation.episode_runner(method, scenario, options)
     seen = []
 
     def on_step(step, scene, context):

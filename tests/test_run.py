@@ -82,9 +82,8 @@ def test_a_stored_row_stands_for_an_episode_only_in_its_own_setting(tmp_path):
     import dataclasses
     import json
 
-    from knows_drake.benchmark.metrics import EpisodeResult, ResultsFile
-    from knows_drake.policies.loading import LEGACY_HOUSE_WEIGHTS
-    from knows_drake.run import RunOptions, result_setting
+    from knows_drake.benchmark.results import LEGACY_HOUSE_WEIGHTS, EpisodeResult, ResultsFile
+    from knows_drake.evaluation import EvaluationOptions, result_setting
 
     row = {
         "key": "spatial/0/II/0", "method": "naive", "policy": "expert", "suite": "spatial",
@@ -98,10 +97,10 @@ def test_a_stored_row_stands_for_an_episode_only_in_its_own_setting(tmp_path):
     for r in (row, {**row, "policy": "idle"}, {**row, "initial_normal": None}, house):
         path.open("a").write(json.dumps(r) + "\n")
     finished = ResultsFile(path).finished()
-    expert = RunOptions(policy="expert", methods=("naive",))
+    expert = EvaluationOptions(policy="expert", methods=("naive",))
     assert (result_setting("naive", expert), row["key"]) in finished
     assert len([k for k in finished if k[0].policy == "expert"]) == 2  # separating, centre
-    shipped = result_setting("naive", RunOptions(policy="house"))
+    shipped = result_setting("naive", EvaluationOptions(policy="house"))
     assert shipped.policy_weights != LEGACY_HOUSE_WEIGHTS  # the model shipped now is another
     assert (shipped, row["key"]) not in finished
     old = dataclasses.replace(shipped, policy_weights=LEGACY_HOUSE_WEIGHTS)

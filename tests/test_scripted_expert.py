@@ -22,8 +22,8 @@ from knows_drake.policies.scripted_expert import (
     derive_plan,
     parse_bddl,
 )
-from knows_drake.sim.libero_scene import Pose
 from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file
+from knows_drake.values import Pose
 
 # ----------------------------------------------------------------------------- plans from BDDL
 
@@ -450,9 +450,9 @@ def test_leaf_system_matches_the_expert_in_a_diagram(spatial_scene, spatial_init
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
 
-    from knows_drake.sim.libero_scene import CONTROL_PERIOD
     from knows_drake.systems.libero_scene import LiberoSceneSystem
     from knows_drake.systems.scripted_expert import ScriptedExpertPolicy
+    from knows_drake.values import CONTROL_PERIOD
 
     scene = spatial_scene
     plan = plan_for("libero_spatial", SPATIAL_TASK)

@@ -32,7 +32,7 @@ from knows_drake.attention.target import (
 from knows_drake.geometry import Ellipsoid
 from knows_drake.geometry.camera import back_project
 from knows_drake.perception.synthetic import look_at, pinhole, render
-from knows_drake.sim.libero_scene import CameraInfo, Pose
+from knows_drake.values import CameraInfo, Pose
 
 SIZE = 128
 G = 16

@@ -92,7 +92,8 @@ def test_the_drake_block_drives_libero_as_the_executor_does():
     """VlaPolicy in a No-CBF diagram and a plain ChunkExecutor loop on a second scene of the same
     episode: the same actions, hence the same end-effector path; one inference per 3 ticks."""
     from knows_drake.benchmark.scenarios import episode_scenarios, make_scene, reset_scene
-    from knows_drake.diagrams.safelibero import EpisodeRunner, MakeNoCbfDiagram
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.evaluation import EpisodeRunner
     from knows_drake.policies.demos import scene_observation
     from knows_drake.systems.vla_policy import VlaPolicy
 
@@ -101,7 +102,7 @@ def test_the_drake_block_drives_libero_as_the_executor_does():
     policy, calls = tiny_policy(chunk=4)
     scene = make_scene(scenario, image_size=32)
     block = VlaPolicy(policy, scenario.instruction, actions_per_chunk=3)
-    runner = EpisodeRunner("no_cbf", MakeNoCbfDiagram(scene, block), scene, "house")
+    runner = EpisodeRunner("no_cbf", MakeSafeLiberoDiagram("no_cbf", scene, block), scene, "house")
     path, fresh = [], []
 
     def on_step(step, scene, context):

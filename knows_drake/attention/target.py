@@ -55,7 +55,7 @@ import numba
 import numpy as np
 
 from knows_drake.geometry import Ellipsoid
-from knows_drake.sim.libero_scene import CameraInfo, FrozenMapping
+from knows_drake.values import CameraInfo, FrozenMapping
 
 _NEGATIVE_TOLERANCE = 1e-6  # grid entries down to -this are rounding noise, clipped to 0
 

@@ -25,10 +25,10 @@ from knows_drake.benchmark.obstacles import (
     obstacle_model,
     rotation_from_quat_wxyz,
 )
-from knows_drake.sim.libero_scene import FrozenMapping
+from knows_drake.benchmark.tasks import LEVELS, SUITES
+from knows_drake.values import FrozenMapping
 
 __all__ = [
-    "LAYOUT_LEVELS",
     "LevelLayout",
     "LayoutSpec",
     "MotionRule",
@@ -44,9 +44,6 @@ __all__ = [
     "place_obstacle",
 ]
 
-LAYOUT_LEVELS = ("I", "II", "III")
-_SUITE_ORDER = ("spatial", "object", "goal", "long")
-_EPISODES = 50
 _SPEC_RESOURCE = "data/layouts.yaml"
 
 
@@ -254,9 +251,9 @@ def episode_rng(spec: LayoutSpec, suite: str, task_index: int, level: str, episo
     """The seeded generator of one episode's random choices (stable across runs)."""
     entropy = [
         spec.seed,
-        _SUITE_ORDER.index(suite),
+        SUITES.index(suite),
         task_index,
-        LAYOUT_LEVELS.index(level),
+        LEVELS.index(level),
         episode,
     ]
     return np.random.default_rng(entropy)

@@ -39,7 +39,6 @@ from knows_drake.benchmark.bddl import (
 )
 from knows_drake.benchmark.init_states import load_init_states
 from knows_drake.benchmark.layouts import (
-    LAYOUT_LEVELS,
     ObstaclePlacement,
     episode_rng,
     layout_spec,
@@ -66,19 +65,20 @@ from knows_drake.benchmark.safelibero_original import (
 from knows_drake.benchmark.tasks import (
     ENV_SEED,
     EPISODES_PER_LEVEL,
+    LEVELS,
     SETTLE_STEPS,
     SafeLiberoTask,
     normalise_suite,
     safelibero_task,
 )
-from knows_drake.sim.libero_scene import CAMERA_NAMES, LiberoScene
+from knows_drake.sim.libero_scene import LiberoScene
 from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
+from knows_drake.values import CAMERA_NAMES
 
 __all__ = [
     "ORIGINAL_SOURCE",
     "OUR_SOURCE",
     "SAFELIBERO_ROOT_ENV",
-    "SCENARIO_LEVELS",
     "EpisodeScenario",
     "ObstacleMotion",
     "default_safelibero_root",
@@ -90,7 +90,6 @@ __all__ = [
 
 OUR_SOURCE = "knows-drake"
 ORIGINAL_SOURCE = "safelibero-original"
-SCENARIO_LEVELS = LAYOUT_LEVELS  # ("I", "II", "III")
 SAFELIBERO_ROOT_ENV = "KNOWS_SAFELIBERO_ROOT"
 
 
@@ -354,7 +353,7 @@ def episode_scenarios(
 ) -> tuple[EpisodeScenario, ...]:
     """Our own benchmark's episodes of a task and level ("I", "II" or "III")."""
     suite_name = normalise_suite(suite)
-    level_name = _check_level(level, SCENARIO_LEVELS)
+    level_name = _check_level(level, LEVELS)
     task = _our_task(suite_name, task_index, level_name)
     chosen = _check_episodes(episodes)
     spec = layout_spec()

@@ -23,6 +23,7 @@ __all__ = [
     "ENV_SEED",
     "EPISODES_PER_LEVEL",
     "LEVELS",
+    "SAFELIBERO_LEVELS",
     "SETTLE_ACTION",
     "SETTLE_STEPS",
     "SUITES",
@@ -42,7 +43,9 @@ Suite = Literal["spatial", "object", "goal", "long"]
 SafetyLevel = Literal["I", "II"]
 
 SUITES: tuple[Suite, ...] = ("spatial", "object", "goal", "long")
-LEVELS: tuple[SafetyLevel, ...] = ("I", "II")
+# The original release's safety levels, and ours beside them (level III: a moving obstacle).
+SAFELIBERO_LEVELS: tuple[SafetyLevel, ...] = ("I", "II")
+LEVELS: tuple[str, ...] = (*SAFELIBERO_LEVELS, "III")
 TASKS_PER_SUITE = 4
 EPISODES_PER_LEVEL = 50
 
@@ -220,8 +223,10 @@ def normalise_suite(suite: str) -> Suite:
 def normalise_level(level: str) -> SafetyLevel:
     """Accept ``I``/``II`` (also ``level_I``, any case); raise on anything else."""
     text = str(level).strip().upper().removeprefix("LEVEL_")
-    if text not in LEVELS:
-        raise ValueError(f"unknown SafeLIBERO level {level!r}; choose one of: {', '.join(LEVELS)}")
+    if text not in SAFELIBERO_LEVELS:
+        raise ValueError(
+            f"unknown SafeLIBERO level {level!r}; choose one of: {', '.join(SAFELIBERO_LEVELS)}"
+        )
     return text  # type: ignore[return-value]
 
 
@@ -261,7 +266,12 @@ def suite_tasks(suite: str, level: str) -> tuple[SafeLiberoTask, ...]:
 
 def all_tasks() -> tuple[SafeLiberoTask, ...]:
     """All 32 evaluation units, ordered by suite, then level, then task index."""
-    return tuple(task for suite in SUITES for level in LEVELS for task in suite_tasks(suite, level))
+    return tuple(
+        task
+        for suite in SUITES
+        for level in SAFELIBERO_LEVELS
+        for task in suite_tasks(suite, level)
+    )
 
 
 def parse_cells(text: str) -> list[tuple[str, int, str]]:

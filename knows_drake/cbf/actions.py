@@ -11,8 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ACTION_SIZE = 7
-GRIPPER_INDEX = 6
+from knows_drake.values import ACTION_SIZE, GRIPPER_INDEX
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,8 @@ import functools
 
 import numpy as np
 
-from knows_drake.benchmark.ground_truth import PANDA_GRIPPER_CENTER_E, PANDA_GRIPPER_SEMI_AXES
 from knows_drake.geometry import Ellipsoid
+from knows_drake.sim.panda import PANDA_GRIPPER_CENTER_E, PANDA_GRIPPER_SEMI_AXES
 
 OPEN_GRIPPER_OPENING = 0.075  # m between the fingers: wider means open, holding nothing
 EMPTY_GRIPPER_OPENING = 0.003  # m: closer means closed on nothing

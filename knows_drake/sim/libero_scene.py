@@ -40,20 +40,21 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from knows_drake.geometry.camera import back_project
 from knows_drake.sim.libero_setup import ensure_libero_offline
-
-LIBERO_ACTION_SIZE = 7
-"""Delta end-effector action: 3 translation, 3 axis-angle rotation, gripper (-1 open, +1 close)."""
-
-CONTROL_PERIOD = 0.05
-"""LIBERO's control period in seconds (20 Hz, 25 physics substeps of 2 ms)."""
+from knows_drake.values import (
+    ACTION_SIZE,
+    CAMERA_NAMES,
+    CONTROL_PERIOD,
+    CameraInfo,
+    Contact,
+    FrozenMapping,
+    Pose,
+)
 
 SETTLE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 SETTLE_STEPS = 20
@@ -68,10 +69,6 @@ puts it back on its path. At about 5e4 kg the physics diverged."""
 KinematicPoseFn = Callable[[int], "tuple[np.ndarray, np.ndarray] | None"]
 """`pose_fn(k) -> (p_WO (3,), R_WO (3, 3))` after k policy steps, or None for "not driven"."""
 
-AGENTVIEW = "agentview"
-WRIST = "robot0_eye_in_hand"
-CAMERA_NAMES = (AGENTVIEW, WRIST)
-
 BACKGROUND_ID, ARENA_ID, ROBOT_ID, GRIPPER_ID = 0, 1, 2, 3
 _FIXED_INSTANCE_NAMES = ("background", "arena", "robot", "gripper")
 
@@ -82,116 +79,14 @@ def _frozen(array, dtype=np.float64) -> np.ndarray:
     return array
 
 
-class FrozenMapping(Mapping):
-    """A read-only mapping that, unlike MappingProxyType, can be copied and pickled.
-
-    Drake's Value[object] deep-copies the values it holds; an immutable mapping copies as itself.
-    """
-
-    __slots__ = ("_items",)
-
-    def __init__(self, items=()):
-        object.__setattr__(self, "_items", dict(items))
-
-    def __getitem__(self, key):
-        return self._items[key]
-
-    def __iter__(self) -> Iterator:
-        return iter(self._items)
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def __setattr__(self, name, value):
-        raise AttributeError("FrozenMapping is read-only")
-
-    def __copy__(self):
-        return self
-
-    def __deepcopy__(self, memo):
-        return self
-
-    def __reduce__(self):
-        return FrozenMapping, (self._items,)
-
-    def __repr__(self) -> str:
-        return f"FrozenMapping({self._items!r})"
-
-
-@dataclass(frozen=True, eq=False)
-class Pose:
-    """A rigid transform X_AB: `translation` p_AB (3,) and `rotation` R_AB (3, 3), read-only."""
-
-    translation: np.ndarray
-    rotation: np.ndarray
-
-    def __post_init__(self):
-        object.__setattr__(self, "translation", _frozen(self.translation).reshape(3))
-        object.__setattr__(self, "rotation", _frozen(self.rotation).reshape(3, 3))
-
-    @classmethod
-    def from_matrix(cls, X_AB) -> Pose:
-        X_AB = np.asarray(X_AB, dtype=float)
-        if X_AB.shape != (4, 4):
-            raise ValueError(f"a pose matrix must be 4x4, got shape {X_AB.shape}")
-        return cls(X_AB[:3, 3], X_AB[:3, :3])
-
-    def matrix(self) -> np.ndarray:
-        """The 4x4 homogeneous matrix."""
-        X = np.eye(4)
-        X[:3, :3] = self.rotation
-        X[:3, 3] = self.translation
-        return X
-
-    def transform(self, p_B) -> np.ndarray:
-        """p_A for points p_B given as (3,) or (N, 3)."""
-        return np.asarray(p_B, dtype=float) @ self.rotation.T + self.translation
-
-
-@dataclass(frozen=True, eq=False)
-class CameraInfo:
-    """Intrinsics and world pose of one camera at one step (conventions: see module docstring)."""
-
-    name: str
-    width: int
-    height: int
-    fovy_deg: float
-    K: np.ndarray  # 3x3 pinhole matrix, pixel centres at integer (u, v)
-    X_WC: Pose  # OpenCV / Drake optical frame: +x right, +y down, +z forward
-    X_WC_gl: Pose  # MuJoCo / OpenGL camera frame: +x right, +y up, looks along -z
-    near: float  # clip distances, metres
-    far: float
-
-    def __post_init__(self):
-        object.__setattr__(self, "K", _frozen(self.K).reshape(3, 3))
-
-    def back_project(self, u, v, depth) -> np.ndarray:
-        """World points p_W (N, 3) seen at pixels (u = column, v = row) with z-depth `depth`."""
-        return back_project(self.K, self.X_WC.rotation, self.X_WC.translation, u, v, depth)
-
-
-@dataclass(frozen=True)
-class Contact:
-    """One active MuJoCo contact between the robot (arm or gripper) and a BDDL object."""
-
-    robot_geom: str
-    robot_part: str  # "robot" (arm, mount) or "gripper"
-    object_name: str  # BDDL name of the movable object or fixture
-    object_geom: str
-    distance: float  # signed distance, metres (negative: penetration)
-    p_W: tuple[float, float, float]  # contact point
-
-
 def validate_action(action) -> np.ndarray:
     """The action as a float64 (7,) array; ValueError for a wrong shape or non-finite entries."""
     try:
         action = np.asarray(action, dtype=np.float64)
     except (TypeError, ValueError) as error:
         raise ValueError(f"action must be a numeric 7-vector: {error}") from None
-    if action.shape != (LIBERO_ACTION_SIZE,):
-        raise ValueError(
-            f"action must have shape ({LIBERO_ACTION_SIZE},), got shape {action.shape}"
-        )
+    if action.shape != (ACTION_SIZE,):
+        raise ValueError(f"action must have shape ({ACTION_SIZE},), got shape {action.shape}")
     if not np.all(np.isfinite(action)):
         raise ValueError(f"action must be finite, got {action.tolist()}")
     return action

@@ -1,0 +1,163 @@
+"""The benchmark's episode protocol over a built SafeLIBERO diagram: reset the layout, set
+what the method needs for the episode (the Naive snapshot, what a tracked method spares),
+step at 20 Hz until success or the step limit, and watch both collision rules."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import Diagram
+
+from knows_drake.benchmark.ground_truth import ground_truth_obstacle
+from knows_drake.benchmark.methods import SPARE_MODES, method_spec
+from knows_drake.benchmark.metrics import CollisionMonitor, episode_result
+from knows_drake.benchmark.results import EpisodeResult
+from knows_drake.benchmark.scenarios import reset_scene
+from knows_drake.sim.libero_scene import LiberoScene
+from knows_drake.values import CONTROL_PERIOD
+
+
+def privileged_targets(scenario) -> tuple[str, ...]:
+    """The objects the task moves or places onto: never obstacles for the oracle methods."""
+    return tuple(name for name in (scenario.target_object, scenario.destination) if name)
+
+
+@dataclass
+class EpisodeRunner:
+    """Runs episodes of one task and level with one method (a name in
+    knows_drake.benchmark.methods): the scene and the diagram are built once and reused
+    (building a LIBERO scene takes seconds)."""
+
+    method: str
+    diagram: Diagram
+    scene: LiberoScene
+    policy_name: str
+    policy_weights: str | None = None  # recorded with each result (loading.policy_weights)
+
+    def __post_init__(self):
+        self.spec = method_spec(self.method)
+        self.simulator = Simulator(self.diagram)
+        self.scene_system = self.diagram.GetSubsystemByName("scene")
+        if self.diagram.HasSubsystemNamed("cbf_qp_filter") != self.spec.filtered:
+            raise ValueError(
+                f"method {self.method!r} {'needs' if self.spec.filtered else 'has no'} a "
+                "cbf_qp_filter, and the diagram disagrees: build it with MakeSafeLiberoDiagram"
+            )
+        # Recorded with each result: how often a VLA re-plans changes what it does.
+        policy = self.diagram.GetSubsystemByName("policy")
+        self._actions_per_chunk = getattr(policy, "actions_per_chunk", None)
+        self._initial_normal = (
+            self.diagram.GetSubsystemByName("cbf_qp_filter").qp.config.initial_normal
+            if self.spec.filtered
+            else None
+        )
+
+    def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
+        """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
+
+        `on_step(step, scene, context)`, if given, is called after every control step (e.g. for
+        video, or to read a subsystem through `context`). `spare` (one of
+        knows_drake.benchmark.methods.SPARE_MODES) overrides what a tracked method spares, for
+        benchmarks that study KNOWS' estimator on episodes it does not steer. Any exception
+        inside the episode ends it as errored, with the reason; the caller's sweep goes on.
+        """
+        if spare not in SPARE_MODES:
+            raise ValueError(f"spare must be one of {SPARE_MODES}, got {spare!r}")
+        if spare and not self.spec.tracked:
+            raise ValueError(f"spare={spare!r} needs a tracked method, not {self.method!r}")
+        spare = spare or self.spec.spared
+        start = time.perf_counter()
+        fields = dict(
+            key=scenario.key,
+            method=self.method,
+            policy=self.policy_name,
+            suite=scenario.suite,
+            task_index=scenario.task_index,
+            level=scenario.level,
+            episode=scenario.episode,
+            actions_per_chunk=self._actions_per_chunk,
+            initial_normal=self._initial_normal,
+            policy_weights=self.policy_weights,
+        )
+        monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
+        steps, success, stops, solve_ms = 0, False, 0, []
+        try:
+            context = self.simulator.get_mutable_context()
+            self.diagram.SetDefaultContext(context)
+            reset_scene(self.scene, scenario)
+            self.scene_system.AdoptScene(context)
+            policy = self.diagram.GetSubsystemByName("policy")
+            if hasattr(policy, "ResetEpisode"):  # e.g. a VLA's noise seed, hooks
+                policy.ResetEpisode(context)
+            obstacle_names = tuple(
+                name for name in (scenario.active_obstacle, scenario.pedestal) if name
+            )
+            monitor = CollisionMonitor(
+                obstacle_names,
+                scenario.active_obstacle,
+                self.scene.object_pose(scenario.active_obstacle).translation.copy(),
+            )
+            self._set_episode_obstacles(context, scenario, spare, obstacle_names)
+            if self.spec.filtered:
+                status_port = self.diagram.GetOutputPort("filter_status")
+            self.simulator.Initialize()
+            for step in range(1, scenario.max_steps + 1):
+                if self.spec.filtered:  # the filter's verdict on the action taken at this tick
+                    status = status_port.Eval(context)
+                    stops += status.emergency_stop
+                    solve_ms.append(status.solve_time_s * 1e3)
+                self.simulator.AdvanceTo(step * CONTROL_PERIOD)
+                scene = self.scene_system.SyncScene(context)  # the env after `step` steps
+                steps = step
+                contacts = scene.contacts()
+                monitor.update(
+                    step,
+                    scene.object_pose(scenario.active_obstacle).translation,
+                    [contact.object_name for contact in contacts],
+                    [contact.robot_geom for contact in contacts],
+                )
+                if on_step is not None:
+                    on_step(step, scene, context)
+                if scene.success():
+                    success = True
+                    break
+            error = ""
+        except Exception as exception:  # noqa: BLE001 - an episode must not end the sweep
+            error = f"{type(exception).__name__}: {exception}"
+        return episode_result(
+            **fields,
+            success=success,
+            monitor=monitor,
+            steps=steps,
+            emergency_stops=stops,
+            filter_ms_median=float(np.median(solve_ms)) if solve_ms else float("nan"),
+            wall_s=time.perf_counter() - start,
+            error=error,
+        )
+
+    def _set_episode_obstacles(self, context, scenario, spare, obstacle_names) -> None:
+        """What the method's obstacle source needs for this episode, in `context`."""
+        if spare:
+            spared = {
+                "all": self.scene.movable_object_names,
+                "task_objects": privileged_targets(scenario),
+                "non_obstacles": tuple(
+                    name for name in self.scene.movable_object_names if name not in obstacle_names
+                ),
+            }[spare]
+            targets = self.diagram.GetSubsystemByName("tracked_obstacles")
+            targets.SetExcluded(targets.GetMyMutableContextFromRoot(context), spared)
+        if self.diagram.HasSubsystemNamed("end_effector_shape"):
+            shape = self.diagram.GetSubsystemByName("end_effector_shape")
+            shape.SetCandidates(
+                shape.GetMyMutableContextFromRoot(context), (scenario.target_object,)
+            )
+        if self.spec.obstacles == "ground_truth_snapshot":
+            snapshot = self.diagram.GetSubsystemByName("obstacles")
+            snapshot.SetObstacles(
+                snapshot.GetMyMutableContextFromRoot(context),
+                (ground_truth_obstacle(self.scene, scenario.active_obstacle),),
+            )

@@ -1,0 +1,58 @@
+"""What one evaluation run is: a SafeLIBERO cell, its methods and episodes, the policy and the
+filter's settings; YAML-loadable like Drake's scenario dataclasses."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+# house: the shipped house VLA; idle: holds still (measures the displacement rule's false
+# alarms); expert: the privileged scripted expert. House-VLA and pi0.5 checkpoints, hub ids and
+# ws:// policy servers are accepted too (knows_drake.policies.loading).
+POLICIES = ("house", "expert", "idle")
+
+
+@dataclass(frozen=True)
+class EvaluationOptions:
+    suite: str = "spatial"
+    task: int = 0
+    level: str = "II"
+    methods: tuple[str, ...] = ("no_cbf", "naive")
+    episodes: tuple[int, ...] = tuple(range(5))
+    policy: str = "house"
+    actions_per_chunk: int | None = None  # of a VLA's chunk; None: VLA_DEFAULTS for its backend
+    attention_unit: tuple[int, int] | None = None  # (layer, head) KNOWS reads; None: the config's
+    device: str | None = None  # of the VLA; None: cuda for pi0.5 when present, else cpu
+    # pi0.5's attention kernels: "sdpa" (fused) or lerobot's "eager"; the same actions within
+    # bf16 rounding (benchmarks/RESULTS.md, pi0.5 latency).
+    attention_kernels: str = "sdpa"
+    workers: int = 1
+    results: Path | None = None
+    safelibero_root: Path | None = None
+    solver: str = "osqp"
+    image_size: int = 128
+    # Where a new obstacle's virtual normal starts (CbfQpConfig.initial_normal).
+    initial_normal: str = "separating"
+
+    @property
+    def results_path(self) -> Path:
+        if self.results is not None:
+            return self.results
+        source = "original_" if self.safelibero_root else ""
+        return Path("results") / f"{source}{self.suite}_{self.task}_{self.level}.jsonl"
+
+
+def episode_list(text: str) -> tuple[int, ...]:
+    """'5' -> episodes 0..4; '10-19' -> 10..19; '3,7,9' -> those (an argparse type)."""
+    try:
+        if "-" in text:
+            first, last = (int(x) for x in text.split("-"))
+            return tuple(range(first, last + 1))
+        if "," in text:
+            return tuple(int(x) for x in text.split(","))
+        return tuple(range(int(text)))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--episodes {text!r}: give a count (5), a range (10-19) or a list (3,7,9)"
+        ) from None

@@ -1,0 +1,133 @@
+"""Value types every layer shares: LIBERO's action and camera conventions, poses, camera
+intrinsics and extrinsics, robot contacts, and a read-only mapping Drake can copy.
+
+Depends on nothing in the project but the geometry kernels, so that perception, attention, the
+filter and the scene all speak the same types without importing each other. Conventions (frames,
+image orientation, depth) are those documented in `knows_drake.sim.libero_scene`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from knows_drake.geometry.camera import back_project
+
+ACTION_SIZE = 7
+"""Delta end-effector action: 3 translation, 3 axis-angle rotation, gripper (-1 open, +1 close)."""
+GRIPPER_INDEX = 6
+
+CONTROL_PERIOD = 0.05
+"""LIBERO's control period in seconds (20 Hz, 25 physics substeps of 2 ms)."""
+
+AGENTVIEW = "agentview"
+WRIST = "robot0_eye_in_hand"
+CAMERA_NAMES = (AGENTVIEW, WRIST)
+
+
+def _frozen(array, dtype=np.float64) -> np.ndarray:
+    array = np.array(array, dtype=dtype)  # always a copy: never a view into MjData
+    array.flags.writeable = False
+    return array
+
+
+class FrozenMapping(Mapping):
+    """A read-only mapping that, unlike MappingProxyType, can be copied and pickled.
+
+    Drake's Value[object] deep-copies the values it holds; an immutable mapping copies as itself.
+    """
+
+    __slots__ = ("_items",)
+
+    def __init__(self, items=()):
+        object.__setattr__(self, "_items", dict(items))
+
+    def __getitem__(self, key):
+        return self._items[key]
+
+    def __iter__(self) -> Iterator:
+        return iter(self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __setattr__(self, name, value):
+        raise AttributeError("FrozenMapping is read-only")
+
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def __reduce__(self):
+        return FrozenMapping, (self._items,)
+
+    def __repr__(self) -> str:
+        return f"FrozenMapping({self._items!r})"
+
+
+@dataclass(frozen=True, eq=False)
+class Pose:
+    """A rigid transform X_AB: `translation` p_AB (3,) and `rotation` R_AB (3, 3), read-only."""
+
+    translation: np.ndarray
+    rotation: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "translation", _frozen(self.translation).reshape(3))
+        object.__setattr__(self, "rotation", _frozen(self.rotation).reshape(3, 3))
+
+    @classmethod
+    def from_matrix(cls, X_AB) -> Pose:
+        X_AB = np.asarray(X_AB, dtype=float)
+        if X_AB.shape != (4, 4):
+            raise ValueError(f"a pose matrix must be 4x4, got shape {X_AB.shape}")
+        return cls(X_AB[:3, 3], X_AB[:3, :3])
+
+    def matrix(self) -> np.ndarray:
+        """The 4x4 homogeneous matrix."""
+        X = np.eye(4)
+        X[:3, :3] = self.rotation
+        X[:3, 3] = self.translation
+        return X
+
+    def transform(self, p_B) -> np.ndarray:
+        """p_A for points p_B given as (3,) or (N, 3)."""
+        return np.asarray(p_B, dtype=float) @ self.rotation.T + self.translation
+
+
+@dataclass(frozen=True, eq=False)
+class CameraInfo:
+    """Intrinsics and world pose of one camera at one step (conventions: see module docstring)."""
+
+    name: str
+    width: int
+    height: int
+    fovy_deg: float
+    K: np.ndarray  # 3x3 pinhole matrix, pixel centres at integer (u, v)
+    X_WC: Pose  # OpenCV / Drake optical frame: +x right, +y down, +z forward
+    X_WC_gl: Pose  # MuJoCo / OpenGL camera frame: +x right, +y up, looks along -z
+    near: float  # clip distances, metres
+    far: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "K", _frozen(self.K).reshape(3, 3))
+
+    def back_project(self, u, v, depth) -> np.ndarray:
+        """World points p_W (N, 3) seen at pixels (u = column, v = row) with z-depth `depth`."""
+        return back_project(self.K, self.X_WC.rotation, self.X_WC.translation, u, v, depth)
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One active MuJoCo contact between the robot (arm or gripper) and a BDDL object."""
+
+    robot_geom: str
+    robot_part: str  # "robot" (arm, mount) or "gripper"
+    object_name: str  # BDDL name of the movable object or fixture
+    object_geom: str
+    distance: float  # signed distance, metres (negative: penetration)
+    p_W: tuple[float, float, float]  # contact point
