@@ -73,10 +73,7 @@ class TargetEstimator(LeafSystem):
     (the target's label in a tuple, () while abstaining: for TrackedObstacles' excluded_labels).
 
     The window advances at each fresh grid, in an unrestricted update at the 20 Hz ticks; the
-    outputs are direct feedthrough and idempotent (the EllipsoidTracker's scheme): at a tick
-    whose frame the state already holds they read the state, otherwise they compute the step
-    from the state and the inputs, so the filter sees the same target at t_k before and after
-    the update.
+    outputs are direct feedthrough and idempotent, as knows_drake.systems describes.
     """
 
     def __init__(

@@ -36,9 +36,8 @@ class LiberoSceneSystem(LeafSystem):
       Contact), success (1.0 once LIBERO's goal predicates hold, else 0.0).
     Outputs are computed only when evaluated, so an unconnected image port renders nothing.
 
-    Timing: at tick t_k = k * 0.05 s the outputs describe the env after k steps (the state before
-    the update at t_k), and the update at t_k steps the env with the action read at t_k. A policy
-    fed from these outputs therefore acts on the observation at t_k, with no extra lag.
+    Timing (the loop's convention, knows_drake.systems): at tick t_k = k * 0.05 s the outputs
+    describe the env after k steps, and the update at t_k steps it with the action read at t_k.
 
     Co-simulation with external state: the physics lives in the MuJoCo env, not in the Context.
     The Context holds only [episode index, step count] and the action of the latest update. The

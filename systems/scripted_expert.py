@@ -18,14 +18,8 @@ class ScriptedExpertPolicy(LeafSystem):
     (mapping BDDL name -> RigidTransform X_WO), as LiberoSceneSystem outputs them.
     Output port: action (7-D normalised LIBERO delta action).
 
-    Timing: the output is direct feedthrough, computed from the inputs and the phase state at
-    the same instant, so wired to LiberoSceneSystem the action at tick t_k acts on the
-    observation after k env steps, with no extra tick of lag. The phase state advances in a
-    periodic *discrete* update at the same 20 Hz ticks. Discrete updates at one instant all read
-    the pre-update Context, so the scene's update at t_k consumes exactly the action this
-    system's output shows at t_k, and this system's update advances the phase from that same
-    (state, observation) pair. (An unrestricted update would be applied before the discrete
-    updates and the scene would read an action computed from the already advanced state.)
+    Timing as in knows_drake.systems: the action is direct feedthrough from the inputs and the
+    phase state, which a periodic discrete update advances at the same 20 Hz ticks.
     """
 
     def __init__(

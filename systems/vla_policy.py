@@ -1,4 +1,4 @@
-"""VlaPolicy: a chunking VLA policy (the house VLA, later pi0.5) as a 20 Hz Drake block."""
+"""VlaPolicy: a chunking VLA policy (the house VLA, pi0.5, a remote one) as a 20 Hz Drake block."""
 
 from __future__ import annotations
 
@@ -32,10 +32,9 @@ class VlaPolicy(LeafSystem):
     Output ports: action (7-D normalised LIBERO delta action), policy_step (PolicyStep: the
     freshly inferred chunk with its hooked layer inputs, for the attention extractor).
 
-    Timing follows ScriptedExpertPolicy: the output is direct feedthrough from the inputs and the
-    discrete state (steps into the chunk, the chunk's actions); a periodic discrete update at the
-    same ticks advances it, so the scene consumes the action computed from the observation after
-    k steps. A new chunk is inferred in a cache entry, once per tick, when the current one is
+    Timing as in knows_drake.systems: the output is direct feedthrough from the inputs and the
+    discrete state (steps into the chunk, the chunk's actions), which a periodic discrete update
+    advances. A new chunk is inferred in a cache entry, once per tick, when the current one is
     used up.
     """
 
