@@ -13,6 +13,7 @@ collision rules apart; --by-level pools the cells of each level instead (the pap
         --episodes 10 --results idle.jsonl        # the displacement rule's false positives
     python benchmarks/safelibero_sweep.py --table-only --results sweep.jsonl
     python benchmarks/safelibero_sweep.py --table-only --by-level --results sweep.jsonl
+    python benchmarks/safelibero_sweep.py --table-only --results sweep.jsonl --figure table1.png
 """
 
 from __future__ import annotations
@@ -76,6 +77,10 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--by-level", action="store_true", help="print the table pooled over each level's cells"
     )
+    parser.add_argument(
+        "--figure", type=Path, help="also draw SR / CR / SSR per level and method (Table 1, "
+        "Wilson 95%% intervals) into this image, e.g. table1.png",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from knows_drake.benchmark.results import row_setting
@@ -135,6 +140,10 @@ def main(argv=None) -> int:
                         flush=True,
                     )
     print(level_table(rows) if args.by_level else table(rows))
+    if args.figure:
+        from knows_drake.visualization.tables import table1_figure
+
+        print(f"figure: {table1_figure(rows, args.figure)}")
     return 0
 
 

@@ -32,7 +32,7 @@ from knows_drake.attention.target import TargetEstimate
 from knows_drake.cbf import ACTION_SIZE, CbfQp, CbfQpConfig, FilterStatus
 from knows_drake.cbf.barrier import separating_normal
 from knows_drake.geometry import Ellipsoid
-from knows_drake.sim.libero_scene import CONTROL_PERIOD
+from knows_drake.values import CONTROL_PERIOD
 from knows_drake.visualization.probe import find_sources
 from knows_drake.visualization.roles import ROLE_RGBA, ROLES, object_roles
 

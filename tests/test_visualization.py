@@ -11,10 +11,8 @@ from knows_drake.geometry import Ellipsoid
 
 
 def _runner_class():
-    try:
-        from knows_drake.evaluation import EpisodeRunner
-    except ImportError:  # before the evaluation module
-        from knows_drake.diagrams.safelibero import EpisodeRunner
+    from knows_drake.evaluation import EpisodeRunner
+
     return EpisodeRunner
 
 
@@ -64,33 +62,31 @@ def test_meshcat_visualizer_in_a_naive_diagram_draws_each_tick(spatial_level_one
     from pydrake.systems.framework import DiagramBuilder
 
     from knows_drake.benchmark.ground_truth import ground_truth_obstacle, libero_filter_config
-    from knows_drake.sim.libero_scene import CONTROL_PERIOD
-    from knows_drake.systems.cbf_qp_filter import CbfQpFilter
-    from knows_drake.systems.libero_scene import LiberoSceneSystem
+    from knows_drake.diagrams.safelibero import (
+        AddCbfQpFilter,
+        AddLiberoScene,
+        AddObstacleSnapshot,
+        AddPolicy,
+    )
     from knows_drake.systems.meshcat_visualizer import AddMeshcatVisualizer
-    from knows_drake.systems.obstacle_sources import ObstacleSnapshot
+    from knows_drake.values import CONTROL_PERIOD
     from knows_drake.visualization.meshcat_episode import MeshcatEpisodeRecorder
 
     scenario, scene, expert = spatial_level_one
-    # The naive diagram, assembled in a builder so the visualizer joins it.
+    # The naive diagram, assembled in a builder so that the visualizer joins it.
     builder = DiagramBuilder()
-    scene_system = builder.AddNamedSystem("scene", LiberoSceneSystem(scene))
-    policy = builder.AddNamedSystem("policy", expert())
-    for i in range(policy.num_input_ports()):
-        port = policy.get_input_port(i)
-        builder.Connect(scene_system.GetOutputPort(port.get_name()), port)
-    snapshot = builder.AddNamedSystem("obstacles", ObstacleSnapshot())
-    cbf_filter = builder.AddNamedSystem(
-        "cbf_qp_filter", CbfQpFilter(libero_filter_config(), control_period=CONTROL_PERIOD)
-    )
-    builder.Connect(policy.GetOutputPort("action"), cbf_filter.GetInputPort("nominal_action"))
-    builder.Connect(scene_system.GetOutputPort("X_WE"), cbf_filter.GetInputPort("X_WE"))
-    builder.Connect(snapshot.GetOutputPort("obstacles"), cbf_filter.GetInputPort("obstacles"))
-    builder.Connect(cbf_filter.GetOutputPort("safe_action"), scene_system.GetInputPort("action"))
-    builder.ExportOutput(cbf_filter.GetOutputPort("status"), "filter_status")
+    scene_system = AddLiberoScene(builder, scene)
+    policy = expert()
+    AddPolicy(builder, scene_system, policy)
+    snapshot = AddObstacleSnapshot(builder)
+    cbf_filter = AddCbfQpFilter(
+        builder, scene_system, policy, snapshot.GetOutputPort("obstacles"),
+        filter_config=libero_filter_config(),
+    )  # fmt: skip
     meshcat = Meshcat()
     visualizer = AddMeshcatVisualizer(builder, meshcat)
     diagram = builder.Build()
+
     runner = _runner_class()("naive", diagram, scene, "expert")
     recorder = MeshcatEpisodeRecorder(meshcat, diagram)
     assert recorder.visualizer is visualizer  # publishes by itself
@@ -199,7 +195,7 @@ def test_roles_first_match_wins():
 
 
 def test_silhouette_outline_of_a_sphere_in_front_of_a_camera():
-    from knows_drake.sim.libero_scene import CameraInfo, Pose
+    from knows_drake.values import CameraInfo, Pose
     from knows_drake.visualization.video import outline, silhouette_labels
 
     K = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
@@ -225,3 +221,29 @@ def test_separating_point_lies_between_the_ellipsoids():
     np.testing.assert_allclose(n, [1, 0, 0], atol=1e-4)
     np.testing.assert_allclose(p, [0.175, 0, 0], atol=1e-4)  # halfway between 0.1 and 0.25
     assert barrier_value(robot, obstacle, n) == pytest.approx(0.15, abs=1e-4)
+
+
+def test_wilson_interval_and_table1_figure(tmp_path):
+    from knows_drake.visualization.tables import level_rates, table1_figure, wilson_interval
+
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    low, high = wilson_interval(0, 80)
+    assert low == 0.0 and high == pytest.approx(0.0458, abs=1e-4)  # not empty at 0
+    low, high = wilson_interval(44, 80)
+    assert low == pytest.approx(0.4412, abs=1e-3) and high == pytest.approx(0.6542, abs=1e-3)
+
+    def row(level, method, success, collision, error=""):
+        return dict(level=level, method=method, success=success, collision=collision,
+                    safe_success=success and not collision, error=error, suite="spatial",
+                    task_index=0, policy="expert")  # fmt: skip
+
+    rows = [
+        row("I", "naive", True, False),
+        row("I", "naive", False, True),
+        row("II", "no_cbf", True, True),
+        row("II", "no_cbf", True, True, error="boom"),
+    ]
+    rates = level_rates(rows)
+    assert rates["I", "naive"]["SSR"].count == 1 and rates["II", "no_cbf"]["CR"].episodes == 1
+    path = table1_figure(rows, tmp_path / "t1.png", title="t")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from knows_drake.sim.libero_scene import CONTROL_PERIOD
+from knows_drake.values import CONTROL_PERIOD
 from knows_drake.visualization.probe import DiagramProbe
 
 

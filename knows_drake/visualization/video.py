@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from knows_drake.attention.target import Visibility, project_ellipsoids, rasterise_scene
-from knows_drake.sim.libero_scene import AGENTVIEW, WRIST
+from knows_drake.values import AGENTVIEW, WRIST
 from knows_drake.visualization.probe import DiagramProbe
 from knows_drake.visualization.roles import ROLE_RGBA, object_roles
 
