@@ -1,5 +1,5 @@
 """pi0.5 chunk latency with lerobot's eager attention vs fused SDPA, attention-extraction
-overhead and GPU memory (issue 7; beside the paper's Table 2).
+overhead and GPU memory (beside the paper's Table 2).
 
 Builds lerobot's PI05Policy at full size (PaliGemma with Gemma 2B + the Gemma 300M action
 expert, 18 layers each, two 224 px cameras, 50-action chunks, 10 denoising steps) with random

@@ -73,9 +73,9 @@ class TargetEstimatorConfig:
     """Target estimator parameters (YAML-loadable: pydrake.common.yaml.yaml_load_typed).
 
     The defaults are the best of benchmarks/target_accuracy.py's grid by correct - 2 x obstacle
-    answers on 40 episodes of the house VLA shipped until 2026-12-20 (2802 attention frames, 4
-    tasks; benchmarks/RESULTS.md): a longer window and a wide margin halve the dangerous answers
-    (an obstacle named as the target) at the price of abstaining, which is safe.
+    answers (benchmarks/RESULTS.md, "The attention target estimator"): a longer window and a wide
+    margin halve the dangerous answers (an obstacle named as the target) at the price of
+    abstaining, which is safe.
 
     Attributes:
         window: K, the frames whose masses and areas are summed.

@@ -26,8 +26,8 @@ Conventions (all quantities in the MuJoCo world frame W, metres, radians):
   3 "gripper", then every BDDL object and fixture by its BDDL name.
 
 Rendering uses MuJoCo's own OpenGL renderer on the raw MjModel/MjData (robosuite's offscreen
-renderer is not created) with the cheap settings measured in NOTES.md section 2 (no
-multisampling, shadows or reflections), and only when asked: each camera is rendered at most once
+renderer is not created) with cheap settings (no multisampling, shadows or reflections), and
+only when asked: each camera is rendered at most once
 per step for colour and depth together (one pass yields both) and once for segmentation.
 
 Observations are read from a synchronised MjData: after `env.step` MuJoCo's derived quantities
