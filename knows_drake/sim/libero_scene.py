@@ -27,8 +27,8 @@ Conventions (all quantities in the MuJoCo world frame W, metres, radians):
 
 Rendering uses MuJoCo's own OpenGL renderer on the raw MjModel/MjData (robosuite's offscreen
 renderer is not created) with cheap settings (no multisampling, shadows or reflections), and
-only when asked: each camera is rendered at most once
-per step for colour and depth together (one pass yields both) and once for segmentation.
+only when asked: each camera is rendered at most once per step for colour and depth together
+(one pass yields both) and once for segmentation.
 
 Observations are read from a synchronised MjData: after `env.step` MuJoCo's derived quantities
 (body poses, contacts) are one physics substep (2 ms) behind qpos, so the scene runs `mj_forward`
