@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from knows_drake.attention.extraction import all_grids, extract_grid
-from knows_drake.benchmark.latency import INSTRUCTION, random_observation
+from knows_drake.evaluation.latency import INSTRUCTION, random_observation
 from knows_drake.policies.house_vla import (
     HouseVla,
     HouseVlaConfig,

@@ -22,8 +22,9 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from knows_drake.benchmark.expert import run_episode
-from knows_drake.benchmark.jobs import read_results, run_jobs
+from knows_drake.benchmark.jobs import read_results
+from knows_drake.evaluation.expert import run_episode
+from knows_drake.workers import run_jobs
 
 # The SafeLIBERO task list (4 per suite), by standard LIBERO suite and BDDL name.
 SAFELIBERO_TASKS: tuple[tuple[str, str], ...] = (
@@ -145,7 +146,9 @@ def run(
             )
 
     try:
-        run_jobs(_run_episode_job, jobs, workers, finished)
+        run_jobs(
+            _run_episode_job, jobs, workers=workers, on_result=lambda _job, record: finished(record)
+        )
     finally:
         if out is not None:
             out.close()

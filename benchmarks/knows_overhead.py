@@ -2,7 +2,7 @@
 back-projection + centroids), target estimator update and CBF-QP solve, for 5 and 10 objects at
 128 and 224 px, beside the paper's 30 ms (depth + target + QP) and 9.4 ms (target alone).
 
-Scenes are analytic renderings (knows_drake.benchmark.latency's, as in perception_latency.py):
+Scenes are analytic renderings (knows_drake.evaluation.latency's, as in perception_latency.py):
 objects on a table seen by an agent-view and a wrist camera, one object drifting; masks are
 computed before timing (the segmenter is excluded, as in the paper's figure). The attention grid
 is fixed on one object's patches. The filter guards the Panda gripper ellipsoid against every
@@ -21,11 +21,11 @@ import time
 import numpy as np
 
 from knows_drake.attention.target import AttentionTargetEstimator, TargetEstimatorConfig
-from knows_drake.benchmark.latency import percentiles, recorded_steps
 from knows_drake.cbf import CbfQp, Obstacle
 from knows_drake.diagrams.safelibero import libero_filter_config
+from knows_drake.evaluation.latency import percentiles, recorded_steps
 from knows_drake.perception import ObjectEllipsoidTracker
-from knows_drake.sim.libero_scene import CameraInfo, Pose
+from knows_drake.values import CameraInfo, Pose
 
 PAPER_WRAPPER_MS, PAPER_TARGET_MS = 30.0, 9.4
 

@@ -39,9 +39,9 @@ def _tracks(diagram, context):
 
 def _oracle_runner(scenario, policy: str, image_size: int):
     """The run command's (cached) tracked_oracle episode runner for this scenario's scene."""
-    from knows_drake import run as knows_run
+    from knows_drake import evaluation
 
-    options = knows_run.RunOptions(
+    options = evaluation.EvaluationOptions(
         suite=scenario.suite,
         task=scenario.task_index,
         level=scenario.level,
@@ -49,7 +49,7 @@ def _oracle_runner(scenario, policy: str, image_size: int):
         policy=policy,
         image_size=image_size,
     )
-    return knows_run.episode_runner("tracked_oracle", scenario, options)
+    return evaluation.episode_runner("tracked_oracle", scenario, options)
 
 
 def static_scene(scenario, image_size: int) -> dict:

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from knows_drake.benchmark.latency import percentiles, recorded_steps
+from knows_drake.evaluation.latency import percentiles, recorded_steps
 from knows_drake.perception import ObjectEllipsoidTracker
 from knows_drake.perception.depth import gated_label_sums
 

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import torch
 
-from knows_drake.benchmark.latency import INSTRUCTION, random_observation
+from knows_drake.evaluation.latency import INSTRUCTION, random_observation
 from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig, HouseVlaPolicy
 from knows_drake.policies.loading import default_actions_per_chunk
 

@@ -2,8 +2,9 @@
 
 `python -m knows_drake.run` runs one cell; this runs many, sharing the workers (a 16-core host
 runs a whole table in minutes). Episodes go in chunks of one (cell, method) to a worker, which
-keeps its scenes, so scenes are built once per worker and cell. Results are appended to one
-JSON-lines file as chunks finish; a re-run skips the episodes already there. The table printed
+keeps its scenes, so scenes are built once per worker and cell (knows_drake.evaluation's pool).
+Results are appended to one JSON-lines file as chunks finish; a re-run skips the episodes
+already there. The table printed
 at the end (and by --table-only) is markdown: SR / CR / SSR per cell and method, with the two
 collision rules apart; --by-level pools the cells of each level instead (the paper's Table 1).
 
@@ -19,17 +20,22 @@ collision rules apart; --by-level pools the cells of each level instead (the pap
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import multiprocessing
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from knows_drake.benchmark import tasks
+from knows_drake.benchmark.results import ResultsFile
 from knows_drake.benchmark.tables import level_table, table
+from knows_drake.evaluation import (
+    EvaluationOptions,
+    missing_attention_unit,
+    pending_jobs,
+    run_episodes,
+)
+from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
 
 
 def parse_cells(text: str) -> list[tuple[str, int, str]]:
@@ -38,16 +44,6 @@ def parse_cells(text: str) -> list[tuple[str, int, str]]:
         return tasks.parse_cells(text)
     except ValueError as error:
         raise SystemExit(str(error)) from None
-
-
-def run_chunk(options, method: str, episodes: tuple[int, ...]) -> list[str]:
-    from knows_drake import run as knows_run
-
-    options = dataclasses.replace(options, episodes=episodes, methods=(method,))
-    return [
-        knows_run.run_one(method, scenario, options).to_json()
-        for scenario in knows_run.scenarios_for(options)
-    ]
 
 
 def main(argv=None) -> int:
@@ -83,62 +79,45 @@ def main(argv=None) -> int:
     )  # fmt: skip
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from knows_drake.benchmark.results import row_setting
-    from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
-    from knows_drake.run import RunOptions, missing_attention_unit, result_setting
-
     if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
         raise SystemExit("--actions-per-chunk must be at least 1")
-    if problem := missing_attention_unit(args.policy, args.methods.split(",")):
+    methods = tuple(args.methods.split(","))
+    if problem := missing_attention_unit(args.policy, methods):
         raise SystemExit(problem)  # here, not once per episode in the workers
     chunked = vla_kind(args.policy) is not None
     executed = (
         (args.actions_per_chunk or default_actions_per_chunk(args.policy)) if chunked else None
     )
+    results_file = ResultsFile(args.results)
+    if not args.table_only:
+        episodes = tuple(range(args.first_episode, args.first_episode + args.episodes))
+        jobs = []
+        for suite, task, level in parse_cells(args.cells):
+            options = EvaluationOptions(
+                suite=suite, task=task, level=level, methods=methods, episodes=episodes,
+                policy=args.policy, image_size=args.image_size, actions_per_chunk=executed,
+                initial_normal=args.initial_normal,
+            )  # fmt: skip
+            jobs += pending_jobs(options, results_file, chunk=args.chunk)
+        start_time, finished = time.perf_counter(), 0
+
+        def progress(_result):
+            nonlocal finished
+            finished += 1
+            print(
+                f"{time.perf_counter() - start_time:7.0f} s  {finished} episodes", file=sys.stderr
+            )
+
+        def lost(job, error):  # a job that could not run (e.g. a policy that fails to load)
+            print(f"chunk failed: {type(error).__name__}: {error}", file=sys.stderr)
+
+        run_episodes(
+            jobs, workers=args.workers, results_file=results_file, on_result=progress,
+            on_error=lost,
+        )  # fmt: skip
     rows = []
     if args.results.exists():
         rows = [json.loads(line) for line in args.results.read_text().splitlines() if line]
-    if not args.table_only:
-        done = {(row_setting(r), r["key"]) for r in rows}
-        jobs = []
-        for suite, task, level in parse_cells(args.cells):
-            options = RunOptions(
-                suite=suite, task=task, level=level, policy=args.policy,
-                image_size=args.image_size, actions_per_chunk=executed,
-                initial_normal=args.initial_normal,
-            )  # fmt: skip
-            for method in args.methods.split(","):
-                setting = result_setting(method, options)
-                todo = [
-                    e
-                    for e in range(args.first_episode, args.first_episode + args.episodes)
-                    if (setting, f"{suite}/{task}/{level}/{e}") not in done
-                ]
-                for start in range(0, len(todo), args.chunk):
-                    jobs.append((options, method, tuple(todo[start : start + args.chunk])))
-        args.results.parent.mkdir(parents=True, exist_ok=True)
-        start_time, finished = time.perf_counter(), 0
-        # spawn: forked workers that inherit an OpenGL context fail to render (NOTES.md).
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(args.workers, mp_context=context) as pool:
-            futures = [pool.submit(run_chunk, *job) for job in jobs]
-            with open(args.results, "a") as results:
-                for future in as_completed(futures):
-                    try:
-                        lines = future.result()
-                    except Exception as error:  # noqa: BLE001 - a lost chunk must not end it
-                        print(f"chunk failed: {type(error).__name__}: {error}", file=sys.stderr)
-                        continue
-                    for line in lines:
-                        results.write(line + "\n")
-                        rows.append(json.loads(line))
-                    results.flush()
-                    finished += len(lines)
-                    print(
-                        f"{time.perf_counter() - start_time:7.0f} s  {finished} episodes",
-                        file=sys.stderr,
-                        flush=True,
-                    )
     print(level_table(rows) if args.by_level else table(rows))
     if args.figure:
         from knows_drake.visualization.tables import table1_figure

@@ -35,9 +35,10 @@ import time
 from pathlib import Path
 
 from knows_drake.attention.target import TargetEstimatorConfig
-from knows_drake.benchmark.jobs import read_results, run_jobs
-from knows_drake.benchmark.target_scoring import Setting, best_settings, table
+from knows_drake.benchmark.jobs import read_results
 from knows_drake.benchmark.tasks import parse_cells
+from knows_drake.evaluation.target_scoring import Setting, best_settings, table
+from knows_drake.workers import run_jobs
 
 
 def record_episode(job: dict) -> dict:
@@ -45,10 +46,10 @@ def record_episode(job: dict) -> dict:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from knows_drake.attention.head_selection import task_phase
     from knows_drake.benchmark.scenarios import episode_scenarios
-    from knows_drake.run import RunOptions, episode_runner
+    from knows_drake.evaluation import EvaluationOptions, episode_runner
 
     (scenario,) = episode_scenarios(job["suite"], job["task"], job["level"], (job["episode"],))
-    options = RunOptions(
+    options = EvaluationOptions(
         suite=job["suite"], task=job["task"], level=job["level"], methods=("knows",),
         policy=job["policy"], image_size=job["image_size"],
     )  # fmt: skip
@@ -131,7 +132,12 @@ def main(argv=None) -> int:
                 out.write(json.dumps(record) + "\n")
             print(f"{record['key']}: {len(record['frames'])} frames, success {record['success']}")
 
-        run_jobs(record_episode, jobs, args.workers, finished)
+        run_jobs(
+            record_episode,
+            jobs,
+            workers=args.workers,
+            on_result=lambda _job, record: finished(record),
+        )
     episodes = [record for record in read_results(args.results) if not record["error"]]
     frames = sum(len(record["frames"]) for record in episodes)
     print(f"{len(episodes)} episodes, {frames} frames (errored episodes left out)\n")

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from knows_drake.benchmark.studies import release_point, summary
+from knows_drake.evaluation.studies import release_point, summary
 
 BASKET = np.array([0.0, 0.3, 0.0])
 

@@ -4,7 +4,7 @@ rotation."""
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from knows_drake.benchmark.studies import AntipodalState, antipode
+from knows_drake.evaluation.studies import AntipodalState, antipode
 
 
 def test_the_antipode_is_the_same_rotation_written_the_other_way():

@@ -4,9 +4,8 @@ resume into each other nor share a table row."""
 
 import json
 
-from knows_drake.benchmark.metrics import row_setting
+from knows_drake.benchmark.results import LEGACY_HOUSE_WEIGHTS, row_setting
 from knows_drake.benchmark.tables import level_table, policy_label, table
-from knows_drake.policies.loading import LEGACY_HOUSE_WEIGHTS
 
 from .benchmark_scripts import load_script
 
@@ -106,6 +105,6 @@ def test_knows_on_a_checkpoint_without_head_selection_stops_before_any_episode(
     folder = unselected_checkpoint
     results = tmp_path / "r.jsonl"
     argv = ["--policy", str(folder), "--methods", "naive,knows", "--results", str(results)]
-    with pytest.raises(SystemExit, match="has none; run python -m knows_drake.diagrams.select"):
+    with pytest.raises(SystemExit, match="has none; run python -m knows_drake.select"):
         main(argv)
     assert not results.exists()

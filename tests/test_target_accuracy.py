@@ -1,4 +1,4 @@
-"""The offline re-scoring of logged attention frames (knows_drake.benchmark.target_scoring,
+"""The offline re-scoring of logged attention frames (knows_drake.evaluation.target_scoring,
 which benchmarks/target_accuracy.py runs) agrees with the estimator itself and classifies its
 decisions by what they do to the filter."""
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from knows_drake.attention.target import FrameRecord, TargetEstimatorConfig
-from knows_drake.benchmark.target_scoring import Setting, outcome, rates, replay
+from knows_drake.evaluation.target_scoring import Setting, outcome, rates, replay
 
 
 def frame(phase, bowl, plate, mug, areas=(0.02, 0.08, 0.02)):

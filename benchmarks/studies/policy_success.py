@@ -25,8 +25,9 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from knows_drake.benchmark.expert import run_episode as run_expert_episode
-from knows_drake.benchmark.jobs import read_results, run_jobs
+from knows_drake.benchmark.jobs import read_results
+from knows_drake.evaluation.expert import run_episode as run_expert_episode
+from knows_drake.workers import run_jobs
 
 FIRST_HELD_OUT_EPISODE = 25
 
@@ -84,8 +85,8 @@ def run_policy_episode(
 def label(record: dict) -> str:
     """The policy with its weights and the actions it executes per chunk
     ("house@3b3d1211b154 x8"); records written before those were recorded ran VLAs at 4, the
-    default then, and "house" was the checkpoint shipped then (loading.LEGACY_HOUSE_WEIGHTS)."""
-    from knows_drake.policies.loading import LEGACY_ACTIONS_PER_CHUNK, recorded_policy_weights
+    default then, and "house" was the checkpoint shipped then (results.LEGACY_HOUSE_WEIGHTS)."""
+    from knows_drake.benchmark.results import LEGACY_ACTIONS_PER_CHUNK, recorded_policy_weights
 
     policy = record["policy"]
     if policy == "expert":
@@ -239,7 +240,7 @@ def main(argv=None) -> int:
             out.flush()
 
     try:
-        run_jobs(_job, jobs, args.workers, finished)
+        run_jobs(_job, jobs, workers=args.workers, on_result=lambda _job, record: finished(record))
     finally:
         if out is not None:
             out.close()

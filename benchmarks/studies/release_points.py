@@ -20,14 +20,14 @@ import argparse
 import json
 from pathlib import Path
 
-from knows_drake.benchmark.jobs import run_jobs
-from knows_drake.benchmark.studies import release_point, summary
+from knows_drake.evaluation.studies import release_point, summary
+from knows_drake.workers import run_jobs
 
 
 def run_episode(job: dict) -> dict:
-    from knows_drake.run import RunOptions, episode_runner, scenarios_for
+    from knows_drake.evaluation import EvaluationOptions, episode_runner, scenarios_for
 
-    options = RunOptions(
+    options = EvaluationOptions(
         suite=job["suite"], task=job["task"], level=job["level"], methods=(job["method"],),
         episodes=(job["episode"],), policy=job["policy"],
         actions_per_chunk=job["actions_per_chunk"],
@@ -72,7 +72,7 @@ def run_episode(job: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    from knows_drake.run import episode_list
+    from knows_drake.evaluation import episode_list
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cells", default="object:1:I", help="suite:task:level,...")
@@ -107,7 +107,9 @@ def main(argv=None) -> int:
         print(json.dumps({k: row[k] for k in ("method", "episode", "success", "release_step",
                                               "release_distance_m")}), flush=True)  # fmt: skip
 
-    run_jobs(run_episode, jobs, args.workers, finished)
+    run_jobs(
+        run_episode, jobs, workers=args.workers, on_result=lambda _job, record: finished(record)
+    )
     print(summary(rows))
     return 0
 

@@ -14,15 +14,15 @@ from __future__ import annotations
 
 import argparse
 
-from knows_drake.benchmark.studies import AntipodalState
 from knows_drake.benchmark.tasks import parse_cells
+from knows_drake.evaluation.studies import AntipodalState
 
 
 def run(*, cell: str, episodes, policy: str = "house") -> dict[str, list[bool]]:
     from knows_drake.benchmark.scenarios import episode_scenarios, make_scene
-    from knows_drake.diagrams.safelibero import EpisodeRunner, MakeNoCbfDiagram
-    from knows_drake.policies.loading import load_vla
-    from knows_drake.run import VLA_DEFAULTS
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.evaluation import EpisodeRunner
+    from knows_drake.policies.loading import VLA_DEFAULTS, load_vla
     from knows_drake.systems.vla_policy import VlaPolicy
 
     ((suite, task, level),) = parse_cells(cell)
@@ -33,7 +33,8 @@ def run(*, cell: str, episodes, policy: str = "house") -> dict[str, list[bool]]:
     runners = {
         variant: EpisodeRunner(
             "no_cbf",
-            MakeNoCbfDiagram(
+            MakeSafeLiberoDiagram(
+                "no_cbf",
                 scene,
                 VlaPolicy(wrapped, scenarios[0].instruction, actions_per_chunk=actions_per_chunk),
             ),

@@ -196,42 +196,55 @@ def episode_runner(method: str, scenario, options: EvaluationOptions) -> Episode
 
 @dataclass(frozen=True)
 class EpisodeJob:
-    """One episode for the pool: picklable, self-contained."""
+    """Episodes of one method for the pool, run in order by one worker (which keeps their
+    scenes): picklable, self-contained."""
 
     method: str
-    scenario: object
+    scenarios: tuple
     options: EvaluationOptions
 
 
-def _run_job(job: EpisodeJob) -> EpisodeResult:
-    return run_one(job.method, job.scenario, job.options)
+def _run_job(job: EpisodeJob) -> list[EpisodeResult]:
+    return [run_one(job.method, scenario, job.options) for scenario in job.scenarios]
 
 
 def run_episodes(
-    jobs: Iterable[EpisodeJob], *, workers: int, results_file: ResultsFile, on_result=None
+    jobs: Iterable[EpisodeJob],
+    *,
+    workers: int,
+    results_file: ResultsFile,
+    on_result=None,
+    on_error=None,
 ) -> None:
     """Runs `jobs` over the worker pool; this process alone appends each finished row to
-    `results_file` (so rows never interleave), then calls `on_result(result)` if given."""
+    `results_file` (so rows never interleave), then calls `on_result(result)` if given. A job
+    that raises (episodes themselves never do) goes to `on_error(job, exception)` if given."""
 
-    def finished(_job, result: EpisodeResult) -> None:
-        results_file.append(result)
-        if on_result is not None:
-            on_result(result)
+    def finished(_job, results: list[EpisodeResult]) -> None:
+        for result in results:
+            results_file.append(result)
+            if on_result is not None:
+                on_result(result)
 
-    run_jobs(_run_job, jobs, workers=workers, on_result=finished)
+    run_jobs(_run_job, jobs, workers=workers, on_result=finished, on_error=on_error)
 
 
-def pending_jobs(options: EvaluationOptions, results_file: ResultsFile) -> list[EpisodeJob]:
-    """The episodes of `options` that `results_file` has no row for in the same setting."""
+def pending_jobs(
+    options: EvaluationOptions, results_file: ResultsFile, *, chunk: int = 1
+) -> list[EpisodeJob]:
+    """The episodes of `options` that `results_file` has no row for in the same setting, in
+    jobs of up to `chunk` episodes of one method."""
     finished = results_file.finished()
     scenarios = scenarios_for(options)
-    settings = {m: result_setting(m, options) for m in options.methods}
-    return [
-        EpisodeJob(m, s, options)
-        for m in options.methods
-        for s in scenarios
-        if (settings[m], s.key) not in finished
-    ]
+    jobs = []
+    for method in options.methods:
+        setting = result_setting(method, options)
+        todo = [s for s in scenarios if (setting, s.key) not in finished]
+        jobs += [
+            EpisodeJob(method, tuple(todo[i : i + chunk]), options)
+            for i in range(0, len(todo), chunk)
+        ]
+    return jobs
 
 
 def run(*, options: EvaluationOptions, progress: bool = True) -> list[EpisodeResult]:
@@ -240,7 +253,7 @@ def run(*, options: EvaluationOptions, progress: bool = True) -> list[EpisodeRes
     results_file = ResultsFile(options.results_path)
     jobs = pending_jobs(options, results_file)
     bar = tqdm(
-        total=len(jobs),
+        total=sum(len(job.scenarios) for job in jobs),
         desc=f"{options.suite}/{options.task} level {options.level}",
         unit="episode",
         disable=not progress,

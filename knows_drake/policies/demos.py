@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from knows_drake.workers import run_jobs
+
 logger = logging.getLogger(__name__)
 
 FPS = 20
@@ -39,11 +41,16 @@ IMAGE_KEYS = {"agentview": "observation.images.image", "wrist": "observation.ima
 def demo_tasks() -> list[tuple[str, str, str]]:
     """(LIBERO suite, task name, instruction) of every task of the SafeLIBERO benchmark (the 16
     of level I and the goal suite's level II swap), each once."""
-    from knows_drake.benchmark.tasks import LEVELS, SUITES, TASKS_PER_SUITE, safelibero_task
+    from knows_drake.benchmark.tasks import (
+        SAFELIBERO_LEVELS,
+        SUITES,
+        TASKS_PER_SUITE,
+        safelibero_task,
+    )
 
     seen = {}
     for suite in SUITES:
-        for level in LEVELS:
+        for level in SAFELIBERO_LEVELS:
             for index in range(TASKS_PER_SUITE):
                 task = safelibero_task(suite, index, level)
                 seen.setdefault(task.name, (task.libero_suite, task.name, task.instruction))
@@ -74,7 +81,7 @@ def scene_proprio_state(scene) -> np.ndarray:
 def scene_observation(scene, instruction: str):
     """What a VLA sees in `scene` now (the same images and state the demonstrations record)."""
     from knows_drake.policies.interface import Observation
-    from knows_drake.sim.libero_scene import AGENTVIEW, WRIST
+    from knows_drake.values import AGENTVIEW, WRIST
 
     return Observation(
         agentview_rgb=np.array(scene.rgb(AGENTVIEW)),
@@ -100,8 +107,9 @@ def task_scene(libero_suite: str, name: str, image_size: int):
     """(scene with both cameras, the task's LIBERO init states) of an obstacle-free task; this
     process's scene of the same task is reused (building one takes seconds)."""
     from knows_drake.benchmark.init_states import load_init_states
-    from knows_drake.sim.libero_scene import AGENTVIEW, WRIST, LiberoScene
+    from knows_drake.sim.libero_scene import LiberoScene
     from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
+    from knows_drake.values import AGENTVIEW, WRIST
 
     key = (libero_suite, name, image_size)
     if key not in _SCENES:
@@ -339,21 +347,11 @@ def record_demonstrations(
         key=lambda job: -max_steps_for(job.libero_suite),
     )
     bar.update(len(jobs) - len(todo))
-    if workers <= 1:
-        for job in todo:
-            results[job.shard] = record_shard(job)
-            bar.update()
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+    def finished(job, result) -> None:
+        results[job.shard] = result
+        bar.update()
 
-        # spawn: forked workers that inherit an OpenGL context fail to render (NOTES.md).
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(workers, mp_context=context) as pool:
-            futures = {pool.submit(record_shard, job): job for job in todo}
-            for future in as_completed(futures):
-                results[futures[future].shard] = future.result()
-                bar.update()
+    run_jobs(record_shard, todo, workers=workers, on_result=finished)
     bar.close()
     kept_shards = []
     for job in jobs:
