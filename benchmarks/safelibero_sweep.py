@@ -53,8 +53,8 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", default="expert")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per cell")
     parser.add_argument(
-        "--first-episode", type=int, default=0, help="first episode (layouts 0..29 trained the "
-        "house VLA shipped until 2026-12-20: its rows start at 30, and so do the shipped one's)",
+        "--first-episode", type=int, default=0, help="first episode (the house VLA's "
+        "tables start at 30: an earlier checkpoint was trained on layouts 0..29)",
     )  # fmt: skip
     parser.add_argument("--chunk", type=int, default=5, help="episodes per worker job")
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))

@@ -1,11 +1,11 @@
 """Success rate of a VLA checkpoint beside the scripted expert, on obstacle-free LIBERO tasks.
 
-The issue-5 evidence: the house VLA (default: the checkpoint shipped in the package) and the
-privileged expert run the same episodes of the same tasks under SafeLIBERO's protocol without
-obstacles (LIBERO init state, env.seed(7), 20 settling steps, at most 300 control steps, 550
-for libero_10), No CBF. The shipped checkpoint learned from sampler-drawn layouts, so every
-LIBERO layout is new to it; older checkpoints learned from init states 0..N-1 (N = 25 or 30),
-hence the default episodes 25..44.
+The house VLA (default: the checkpoint shipped in the package) and the privileged expert run
+the same episodes of the same tasks under SafeLIBERO's protocol without obstacles (LIBERO init
+state, env.seed(7), 20 settling steps, at most 300 control steps, 550 for libero_10), No CBF.
+A checkpoint trained on sampler-drawn layouts (`demos --layouts sampled`) has seen none of
+LIBERO's layouts; the default first episode, 25, is held out from a recording made on LIBERO's
+own init states with `demos --episodes 25`.
 
 One JSON line per finished episode goes to --results as soon as it finishes; a re-run skips the
 episodes already there.
@@ -84,8 +84,8 @@ def run_policy_episode(
 
 def label(record: dict) -> str:
     """The policy with its weights and the actions it executes per chunk
-    ("house@3b3d1211b154 x8"); records written before those were recorded ran VLAs at 4, the
-    default then, and "house" was the checkpoint shipped then (results.LEGACY_HOUSE_WEIGHTS)."""
+    ("house@3b3d1211b154 x8"); records without those fields read as
+    results.LEGACY_ACTIONS_PER_CHUNK and results.LEGACY_HOUSE_WEIGHTS."""
     from knows_drake.benchmark.results import LEGACY_ACTIONS_PER_CHUNK, recorded_policy_weights
 
     policy = record["policy"]
