@@ -89,7 +89,7 @@ def test_meshcat_visualizer_in_a_naive_diagram_draws_each_tick(spatial_level_one
 
     runner = _runner_class()("naive", diagram, scene, "expert")
     recorder = MeshcatEpisodeRecorder(meshcat, diagram)
-    assert recorder.visualizer is visualizer  # publishes by itself
+    assert recorder.drawing is visualizer.drawing  # it publishes by itself
     recorder.begin(scenario)
     result = runner.run(scenario, on_step=recorder.on_step)
     assert result.error == "" and result.steps == scenario.max_steps
@@ -212,7 +212,7 @@ def test_silhouette_outline_of_a_sphere_in_front_of_a_camera():
 
 def test_separating_point_lies_between_the_ellipsoids():
     from knows_drake.cbf.barrier import barrier_value, separating_normal
-    from knows_drake.systems.meshcat_visualizer import separating_point
+    from knows_drake.visualization.meshcat_drawing import separating_point
 
     robot = Ellipsoid.sphere([0.3, 0.0, 0.0], 0.05)
     obstacle = Ellipsoid(np.zeros(3), np.eye(3), np.array([0.1, 0.05, 0.05]))

@@ -47,8 +47,9 @@ class EpisodeVisualization:
         if meshcat is True or (meshcat is None and html_path is not None):
             from pydrake.geometry import Meshcat
 
+            live = meshcat is True  # asked for: say where to look
             meshcat = Meshcat()
-            if html_path is None or meshcat is True:
+            if live:
                 print(f"Meshcat: {meshcat.web_url()}", flush=True)
         self.meshcat = meshcat or None
         self.html_path = None if html_path is None else str(html_path)
@@ -104,9 +105,7 @@ class EpisodeVisualization:
         if self._recorder is not None:
             try:
                 if not self._scene_drawn:  # the scene has been reset by now: shapes are valid
-                    self._recorder.visualizer.SetSceneGeometry(
-                        object_points(scene), table_top(scene)
-                    )
+                    self._recorder.drawing.SetSceneGeometry(object_points(scene), table_top(scene))
                     self._scene_drawn = True
                 self._recorder.on_step(step, scene, context)
             except Exception as error:  # noqa: BLE001

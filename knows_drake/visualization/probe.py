@@ -53,7 +53,8 @@ class FilterView:
     obstacles: tuple  # of knows_drake.cbf.Obstacle
     tracked_objects: tuple  # of knows_drake.perception.TrackedObject
     target_estimate: object  # knows_drake.attention.target.TargetEstimate | None
-    attention: object  # knows_drake.systems.attention.AttentionFrame | None
+    attention: object  # an AttentionFrame (its .grid) | None
+    object_poses: object = None  # mapping name -> RigidTransform | None
 
     def ellipsoids(self) -> dict[str, Ellipsoid]:
         """Every object ellipsoid of this tick: the tracks, and the filter's obstacles (the
@@ -61,6 +62,13 @@ class FilterView:
         out = {t.label: t.ellipsoid for t in self.tracked_objects if t.ellipsoid is not None}
         out.update((o.name, o.ellipsoid) for o in self.obstacles)
         return out
+
+
+def filter_config_of(system_lookup):
+    """The CbfQpFilter's configuration (a CbfQpConfig), if the diagram has a filter."""
+    if system_lookup.HasSubsystemNamed("cbf_qp_filter"):
+        return system_lookup.GetSubsystemByName("cbf_qp_filter").qp.config
+    return None
 
 
 class DiagramProbe:
@@ -98,6 +106,7 @@ class DiagramProbe:
             tracked_objects=tuple(values.get("tracked_objects") or ()),
             target_estimate=values.get("target_estimate"),
             attention=values.get("attention"),
+            object_poses=values.get("object_poses"),
         )
 
     def values(self, root_context) -> dict:
