@@ -30,8 +30,12 @@ def test_systems_and_diagrams_are_subpackages_only(tmp_path):
 def test_algorithm_modules_do_not_import_the_systems_framework():
     root = Path(knows_drake.__file__).parent
     offenders = []
+    # The commands and the evaluation layer above the diagrams wire them by design
+    # (tests/test_layers.py checks the whole layering).
+    above_diagrams = {Path("run.py"), Path("select_heads.py"), Path("evaluation")}
     for path in root.rglob("*.py"):
-        if path.name == "run.py":  # the entry point wires diagrams by design
+        relative = path.relative_to(root)
+        if relative in above_diagrams or Path(relative.parts[0]) in above_diagrams:
             continue
         if FRAMEWORK_IMPORT.search(path.read_text()):
             offenders.append(str(path.relative_to(root)))
