@@ -94,7 +94,7 @@ def parse_args(argv=None) -> EvaluationOptions:
     parser.add_argument(
         "--initial-normal", choices=("separating", "centre"), default="separating",
         help="where each new obstacle's virtual normal starts: the best separating hyperplane's "
-        "or along c_R - c_O (the results recorded before 2026-12-19)",
+        "or along c_R - c_O (what result rows without the field ran with)",
     )  # fmt: skip
     args = parser.parse_args(argv)
 

@@ -111,7 +111,7 @@ def scene_objects(scene) -> tuple[str, ...]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", default=None, help="checkpoint folder (default: shipped)")
-    # The shipped checkpoint's four tasks (a checkpoint of your own: pass the tasks it learned).
+    # Cells to score heads on: tasks the checkpoint learned (pass your own checkpoint's).
     parser.add_argument("--cells", default="spatial:0:I,spatial:1:I,object:1:I,object:3:I")
     parser.add_argument("--episodes", type=int, default=2, help="episodes per cell")
     parser.add_argument("--out", type=Path, default=Path("runs/heads"))
