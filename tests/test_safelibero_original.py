@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from knows_drake.benchmark.bddl import parse_bddl
 from knows_drake.benchmark.init_states import (
     ForbiddenPickleGlobalError,
     InitStatesFormatError,
@@ -26,7 +27,6 @@ from knows_drake.benchmark.safelibero_original import (
     SafeLiberoTree,
     StateLayout,
     obstacle_type_cycle,
-    parse_bddl,
 )
 from knows_drake.benchmark.tasks import (
     EPISODES_PER_LEVEL,

@@ -16,14 +16,13 @@ import numpy as np
 import pytest
 
 from knows_drake.benchmark import obstacles
-from knows_drake.benchmark.bddl import PARKING_REGION_PREFIX, write_benchmark_bddl
+from knows_drake.benchmark.bddl import PARKING_REGION_PREFIX, parse_bddl, write_benchmark_bddl
 from knows_drake.benchmark.init_states import load_init_states
 from knows_drake.benchmark.layouts import layout_spec, obstacle_rotation, push_clear
 from knows_drake.benchmark.safelibero_original import (
     WORKSPACE_HALF_WIDTH_M,
     SafeLiberoTree,
     StateLayout,
-    parse_bddl,
 )
 from knows_drake.benchmark.scenarios import (
     ORIGINAL_SOURCE,

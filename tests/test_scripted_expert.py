@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from knows_drake.benchmark.bddl import bddl_symbols
 from knows_drake.policies.scripted_expert import (
     OBJECT_MODELS,
     STATE_SIZE,
@@ -20,7 +21,6 @@ from knows_drake.policies.scripted_expert import (
     ScriptedExpert,
     UnsupportedTaskError,
     derive_plan,
-    parse_bddl,
 )
 from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file
 from knows_drake.values import Pose
@@ -148,7 +148,7 @@ def test_plan_from_bddl_text():
       (:fixtures floor - floor)
       (:objects milk_1 - milk basket_1 - basket)  ; a comment
       (:goal (And (In milk_1 basket_1_contain_region))))"""
-    symbols = parse_bddl(text)
+    symbols = bddl_symbols(text)
     assert symbols.objects == {"milk_1": "milk", "basket_1": "basket"}
     assert symbols.regions["basket_1_contain_region"] == "basket_1"
     plan = derive_plan(text, task="demo")

@@ -21,7 +21,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
-import re
 import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
@@ -32,6 +31,12 @@ from typing import Any
 
 import numpy as np
 
+from knows_drake.benchmark.bddl import (
+    OBSTACLE_CATEGORY_SUFFIX,
+    BddlObject,
+    BddlProblem,
+    parse_bddl,
+)
 from knows_drake.benchmark.init_states import load_init_states
 from knows_drake.benchmark.tasks import (
     SUITES,
@@ -43,8 +48,6 @@ from knows_drake.sim.libero_setup import ensure_libero_offline, find_libero_asse
 
 __all__ = [
     "AssetNote",
-    "BddlObject",
-    "BddlProblem",
     "EpisodeLayout",
     "ObjectPose",
     "ObstacleTypeCycle",
@@ -55,7 +58,6 @@ __all__ = [
     "extract_episode_layouts",
     "in_workspace",
     "obstacle_type_cycle",
-    "parse_bddl",
 ]
 
 ROBOT_QPOS = 9  # Panda: 7 arm joints + 2 finger joints (the mount has none)
@@ -64,8 +66,6 @@ FREE_JOINT_QVEL = 6
 # SafeLIBERO parks unused objects 5-100 m from the table; everything in use lies within 1 m of
 # the world origin. 2 m separates the two with a wide margin on both sides.
 WORKSPACE_HALF_WIDTH_M = 2.0
-PEDESTAL_CATEGORIES = frozenset({"box_base", "box_small_base"})
-OBSTACLE_CATEGORY_SUFFIX = "_obstacle"
 
 _SUITE_DIRS = tuple(f"safelibero_{suite}" for suite in SUITES)
 # Where a SafeLIBERO checkout keeps the data folders, relative to a path a user may give.
@@ -78,143 +78,6 @@ class SafeLiberoLayoutError(FileNotFoundError):
 
 class SafeLiberoDataError(ValueError):
     """The SafeLIBERO files contradict what the benchmark promises (e.g. two active obstacles)."""
-
-
-# --------------------------------------------------------------------------------------------
-# BDDL
-
-
-@dataclass(frozen=True)
-class BddlObject:
-    name: str  # instance, e.g. "moka_pot_obstacle_1"
-    category: str  # class in LIBERO's object registry, e.g. "moka_pot_obstacle"
-
-    @property
-    def is_obstacle(self) -> bool:
-        return self.category.endswith(OBSTACLE_CATEGORY_SUFFIX)
-
-    @property
-    def is_pedestal(self) -> bool:
-        return self.category in PEDESTAL_CATEGORIES
-
-
-@dataclass(frozen=True)
-class BddlProblem:
-    """What the layout extraction and the env set-up need from a BDDL file."""
-
-    problem_name: str  # e.g. "LIBERO_Tabletop_Manipulation"
-    language: str  # the (:language ...) words, case kept
-    objects: tuple[BddlObject, ...]  # free objects in (:objects ...) order
-    fixtures: tuple[BddlObject, ...]
-    obj_of_interest: tuple[str, ...]
-    goal_subjects: tuple[str, ...]  # first argument of each goal predicate: what gets moved
-
-    def object_named(self, name: str) -> BddlObject:
-        for obj in self.objects:
-            if obj.name == name:
-                return obj
-        raise KeyError(f"{name!r} is not an object of this problem; objects: {self.object_names}")
-
-    @property
-    def object_names(self) -> tuple[str, ...]:
-        return tuple(obj.name for obj in self.objects)
-
-    @property
-    def obstacles(self) -> tuple[BddlObject, ...]:
-        return tuple(obj for obj in self.objects if obj.is_obstacle)
-
-    @property
-    def pedestals(self) -> tuple[BddlObject, ...]:
-        return tuple(obj for obj in self.objects if obj.is_pedestal)
-
-    @property
-    def target_objects(self) -> tuple[str, ...]:
-        """Free objects the goal moves, in goal order (fixture regions excluded)."""
-        names = set(self.object_names)
-        return tuple(dict.fromkeys(s for s in self.goal_subjects if s in names))
-
-
-def tokenise_sexpr(text: str) -> list[Any]:
-    """Nested lists of words, as LIBERO's BDDL scanner builds them (';' comments dropped)."""
-    text = re.sub(r";[^\n]*", "", text)
-    stack: list[list[Any]] = [[]]
-    for token in re.findall(r"[()]|[^\s()]+", text):
-        if token == "(":
-            stack.append([])
-        elif token == ")":
-            if len(stack) == 1:
-                raise ValueError("unbalanced ')' in BDDL")
-            group = stack.pop()
-            stack[-1].append(group)
-        else:
-            stack[-1].append(token)
-    if len(stack) != 1 or len(stack[0]) != 1:
-        raise ValueError("unbalanced '(' or several top-level expressions in BDDL")
-    return stack[0][0]
-
-
-def _typed_list(words: Sequence[str], section: str) -> tuple[BddlObject, ...]:
-    """``a b - cat c - cat2`` -> objects, in order. LIBERO keys by category, so no repeats."""
-    result: list[BddlObject] = []
-    pending: list[str] = []
-    seen_categories: set[str] = set()
-    items = list(words)
-    while items:
-        word = items.pop(0)
-        if word != "-":
-            pending.append(word)
-            continue
-        if not items or not pending:
-            raise ValueError(f"malformed typed list in BDDL section {section}")
-        category = items.pop(0)
-        if category in seen_categories:
-            # LIBERO's parser would keep only the last list of a repeated category.
-            raise ValueError(f"category {category!r} appears twice in BDDL section {section}")
-        seen_categories.add(category)
-        result.extend(BddlObject(name, category) for name in pending)
-        pending = []
-    if pending:
-        raise ValueError(f"BDDL section {section} ends with untyped names {pending}")
-    return tuple(result)
-
-
-def _goal_subjects(expression: Any) -> list[str]:
-    if not isinstance(expression, list) or not expression:
-        return []
-    head = expression[0]
-    if isinstance(head, str) and head.lower() in ("and", "or", "not"):
-        return [s for sub in expression[1:] for s in _goal_subjects(sub)]
-    if isinstance(head, str) and len(expression) >= 2 and isinstance(expression[1], str):
-        return [expression[1]]
-    return []
-
-
-def parse_bddl(path: str | Path) -> BddlProblem:
-    """Parse the parts of a LIBERO BDDL problem file that SafeLIBERO tooling needs."""
-    path = Path(path)
-    try:
-        tree = tokenise_sexpr(path.read_text())
-    except ValueError as error:
-        raise ValueError(f"{path}: {error}") from error
-    if not (isinstance(tree, list) and tree and tree[0] == "define"):
-        raise ValueError(f"{path} is not a BDDL problem: it does not start with (define ...)")
-    sections = {group[0]: group for group in tree[1:] if isinstance(group, list) and group}
-    missing = [key for key in ("problem", ":objects", ":goal") if key not in sections]
-    if missing:
-        raise ValueError(f"{path} lacks the BDDL sections {missing}")
-
-    def words(key: str) -> list[str]:
-        return [w for w in sections.get(key, [key])[1:] if isinstance(w, str)]
-
-    goal = sections[":goal"][1:]
-    return BddlProblem(
-        problem_name=sections["problem"][1],
-        language=" ".join(words(":language")),
-        objects=_typed_list(words(":objects"), ":objects"),
-        fixtures=_typed_list(words(":fixtures"), ":fixtures"),
-        obj_of_interest=tuple(words(":obj_of_interest")),
-        goal_subjects=tuple(s for expression in goal for s in _goal_subjects(expression)),
-    )
 
 
 # --------------------------------------------------------------------------------------------

@@ -33,7 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from knows_drake.benchmark.bddl import (
+    BddlProblem,
     parking_position,
+    parse_bddl,
     section_bounds,
     write_benchmark_bddl,
 )
@@ -57,10 +59,8 @@ from knows_drake.benchmark.obstacles import (
 from knows_drake.benchmark.safelibero_original import (
     FREE_JOINT_QPOS,
     ROBOT_QPOS,
-    BddlProblem,
     SafeLiberoTree,
     StateLayout,
-    parse_bddl,
 )
 from knows_drake.benchmark.tasks import (
     ENV_SEED,

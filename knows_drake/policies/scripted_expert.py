@@ -49,7 +49,7 @@ from typing import Literal
 
 import numpy as np
 
-from knows_drake.benchmark.safelibero_original import tokenise_sexpr
+from knows_drake.benchmark.bddl import BddlSymbols, bddl_symbols
 from knows_drake.cbf.actions import ACTION_SIZE, GRIPPER_INDEX, OscActionScaling
 
 GRIPPER_OPEN = -1.0
@@ -60,24 +60,6 @@ GRIPPER_CLOSE = 1.0
 
 class UnsupportedTaskError(NotImplementedError):
     """The scripted expert cannot do this task (drawers, knobs, containers that need opening)."""
-
-
-@dataclass(frozen=True)
-class GoalPredicate:
-    """One atom of a BDDL goal, e.g. GoalPredicate("On", ("akita_black_bowl_1", "plate_1"))."""
-
-    name: str
-    args: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class BddlSymbols:
-    """What a BDDL problem declares: objects and fixtures with their types, regions' targets."""
-
-    objects: Mapping[str, str]  # movable object name -> type (e.g. "akita_black_bowl")
-    fixtures: Mapping[str, str]  # fixture name -> type (e.g. "flat_stove")
-    regions: Mapping[str, str]  # full region name (target + "_" + region) -> target name
-    goal: tuple[GoalPredicate, ...]
 
 
 DestinationKind = Literal["object", "object_region", "fixture_region"]
@@ -114,60 +96,6 @@ class PickPlacePlan:
     steps: tuple[PickPlaceStep, ...]
 
 
-def _typed_names(entries) -> dict[str, str]:
-    """`a b - type c - type2` -> {a: type, b: type, c: type2}."""
-    names: dict[str, str] = {}
-    pending: list[str] = []
-    i = 0
-    while i < len(entries):
-        token = entries[i]
-        if token == "-" and i + 1 < len(entries):
-            for name in pending:
-                names[name] = entries[i + 1]
-            pending = []
-            i += 2
-            continue
-        pending.append(token)
-        i += 1
-    return names
-
-
-def _goal_atoms(expression) -> list[GoalPredicate]:
-    if not isinstance(expression, list) or not expression:
-        raise ValueError(f"malformed goal expression {expression!r}")
-    head = expression[0]
-    if isinstance(head, str) and head.lower() == "and":
-        return [atom for sub in expression[1:] for atom in _goal_atoms(sub)]
-    if not all(isinstance(x, str) for x in expression):
-        raise ValueError(f"unsupported goal expression {expression!r} (only And of atoms)")
-    return [GoalPredicate(head, tuple(expression[1:]))]
-
-
-def parse_bddl(text: str) -> BddlSymbols:
-    """Objects, fixtures, regions and goal atoms of a LIBERO BDDL problem (no simulation)."""
-    tree = [tokenise_sexpr(text)]  # the one top-level (define ...) expression
-    problem = next((x for x in tree if isinstance(x, list) and x and x[0] == "define"), None)
-    if problem is None:
-        raise ValueError("not a BDDL problem: no (define ...)")
-    sections = {x[0]: x[1:] for x in problem if isinstance(x, list) and x and isinstance(x[0], str)}
-    objects = _typed_names(sections.get(":objects", []))
-    fixtures = _typed_names(sections.get(":fixtures", []))
-    regions: dict[str, str] = {}
-    for region in sections.get(":regions", []):
-        if not isinstance(region, list) or not region:
-            continue
-        target = next(
-            (x[1] for x in region[1:] if isinstance(x, list) and x and x[0] == ":target"), None
-        )
-        if target is not None:
-            regions[f"{target}_{region[0]}"] = target
-    goal_section = sections.get(":goal")
-    if not goal_section:
-        raise ValueError("BDDL problem has no (:goal ...)")
-    goal = tuple(atom for expression in goal_section for atom in _goal_atoms(expression))
-    return BddlSymbols(objects=objects, fixtures=fixtures, regions=regions, goal=goal)
-
-
 def derive_plan(bddl: str | os.PathLike, *, task: str | None = None) -> PickPlacePlan:
     """The pick-and-place plan of a LIBERO task from its BDDL goal predicates.
 
@@ -184,7 +112,7 @@ def derive_plan(bddl: str | os.PathLike, *, task: str | None = None) -> PickPlac
     else:
         text = str(bddl)
     task = task or "<bddl text>"
-    symbols = parse_bddl(text)
+    symbols = bddl_symbols(text)
     steps = []
     for atom in symbols.goal:
         where = f"task {task!r}: goal atom ({atom.name} {' '.join(atom.args)})"
