@@ -18,7 +18,8 @@ attention unit from its checkpoint; for pi0.5 give it with --attention-unit LAYE
 
 Each finished episode is appended as one JSON line to the results file (default
 results/<suite>_<task>_<level>.jsonl); a re-run skips the episodes already there. A summary table
-of SR / CR / SSR per method ends the run. `--workers N` runs episodes in N processes.
+of SR / CR / SSR per method ends the run. `--workers N` runs episodes in N processes;
+`--backend ray --ray-address auto` runs each as a task on a Ray cluster (README, "Ray").
 """
 
 import argparse
@@ -39,6 +40,7 @@ from knows_drake.evaluation import (
 )
 from knows_drake.policies.loading import VLA_DEFAULTS, vla_kind
 from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
+from knows_drake.workers import BACKENDS
 
 
 def parse_args(argv=None) -> EvaluationOptions:
@@ -80,7 +82,23 @@ def parse_args(argv=None) -> EvaluationOptions:
         help="pi0.5: fused SDPA attention or lerobot's eager attention (same actions within "
         "bf16 rounding; extraction works under both)",
     )  # fmt: skip
-    parser.add_argument("--workers", type=int, default=1, help="parallel episode processes")
+    parser.add_argument(
+        "--workers", type=int, default=1,
+        help="parallel episodes (processes, or Ray tasks in flight; 0 with --ray-address: one "
+        "per CPU of the cluster)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--backend", choices=BACKENDS, default="process",
+        help="where episodes run: this host's processes, or one Ray task each",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ray-address", help="--backend ray: the cluster's head (auto, or HOST:PORT); default: "
+        "a local Ray of --workers CPUs",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ray-gpus", type=float, default=0.0,
+        help="--backend ray: GPUs each episode task holds (a VLA run inside the worker)",
+    )  # fmt: skip
     parser.add_argument("--results", type=Path, help="JSON-lines results file")
     parser.add_argument(
         "--safelibero-root",
@@ -142,8 +160,12 @@ def parse_args(argv=None) -> EvaluationOptions:
         fail("--actions-per-chunk must be at least 1")
     if not all(0 <= e < 50 for e in args.episodes) or not args.episodes:
         fail("episodes must lie in 0-49 (50 per task and level)")
-    if args.workers < 1:
-        fail("--workers must be at least 1")
+    if args.workers < (0 if args.ray_address else 1):
+        fail("--workers must be at least 1 (0 only with --ray-address)")
+    if args.backend != "ray" and (args.ray_address or args.ray_gpus):
+        fail("--ray-address and --ray-gpus need --backend ray")
+    if args.ray_gpus < 0:
+        fail("--ray-gpus must be >= 0")
     if args.safelibero_root is not None:
         if args.level == "III":
             fail(
@@ -171,6 +193,9 @@ def parse_args(argv=None) -> EvaluationOptions:
         solver=args.solver,
         image_size=args.image_size or default_size,
         initial_normal=args.initial_normal,
+        backend=args.backend,
+        ray_address=args.ray_address,
+        gpus_per_worker=args.ray_gpus,
     )
 
 

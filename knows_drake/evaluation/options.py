@@ -34,6 +34,16 @@ class EvaluationOptions:
     image_size: int = 128
     # Where a new obstacle's virtual normal starts (CbfQpConfig.initial_normal).
     initial_normal: str = "separating"
+    # Where episodes run (knows_drake.workers.BACKENDS): "process", this host's spawned pool, or
+    # "ray", one task per episode job on the cluster at ray_address ("auto", "HOST:PORT"; None:
+    # a local one of `workers` CPUs; there `workers` 0 means as many as the cluster's CPUs).
+    backend: str = "process"
+    ray_address: str | None = None
+    gpus_per_worker: float = 0.0  # ray: GPUs each task declares (for a VLA run inside it)
+    max_retries: int = 1  # ray: resubmissions of a job whose worker or node died
+    # ws:// servers of `policy` (e.g. one per GPU): jobs go to them round-robin, and the rows
+    # still name `policy`, which the servers must serve.
+    policy_servers: tuple[str, ...] = ()
 
     @property
     def results_path(self) -> Path:

@@ -4,6 +4,7 @@ spread over the one worker pool with every finished row appended to the results 
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -34,7 +35,7 @@ from knows_drake.policies.scripted_expert import (
 from knows_drake.systems.idle_policy import IdlePolicy
 from knows_drake.systems.scripted_expert import ScriptedExpertPolicy
 from knows_drake.systems.vla_policy import VlaPolicy
-from knows_drake.workers import run_jobs
+from knows_drake.workers import JobLostError, run_jobs
 
 
 def scenarios_for(options: EvaluationOptions):
@@ -132,9 +133,12 @@ class RunnerCache:
             ScriptedExpert(plan, fixed_targets=fixed_targets_from_scene(plan, scene))
         )
 
-    def episode_runner(self, method: str, scenario, options: EvaluationOptions) -> EpisodeRunner:
+    def episode_runner(
+        self, method: str, scenario, options: EvaluationOptions, policy_server: str | None = None
+    ) -> EpisodeRunner:
         """The EpisodeRunner of `method` for `scenario`, built once per (method, policy,
-        options, scene) and reused (its diagram is exported for on_step readers)."""
+        options, scene) and reused (its diagram is exported for on_step readers). With
+        `policy_server` (a ws:// URL serving `options.policy`) the policy runs there."""
         spec = method_spec(method)
         key = (
             method,
@@ -145,6 +149,7 @@ class RunnerCache:
             options.image_size,
             options.initial_normal,
             scenario.scene_key,
+            policy_server,
         )
         if key in self.runners:
             return self.runners[key]
@@ -155,7 +160,7 @@ class RunnerCache:
         if vla_kind(options.policy) == "pi05":
             hooked = (options.attention_unit[0],) if options.attention_unit else ()
         policy = self.policy_system(
-            options.policy, scenario, scene,
+            policy_server or options.policy, scenario, scene,
             actions_per_chunk=options.actions_per_chunk
             or default_actions_per_chunk(options.policy),
             device=options.device, hooked_layers=hooked,
@@ -183,9 +188,11 @@ class RunnerCache:
 _PROCESS_CACHE = RunnerCache()  # the cache of this process (each pool worker has its own)
 
 
-def run_one(method: str, scenario, options: EvaluationOptions) -> EpisodeResult:
+def run_one(
+    method: str, scenario, options: EvaluationOptions, policy_server: str | None = None
+) -> EpisodeResult:
     """Runs one episode in this process (reusing its scenes); never raises for episode errors."""
-    return _PROCESS_CACHE.episode_runner(method, scenario, options).run(scenario)
+    return _PROCESS_CACHE.episode_runner(method, scenario, options, policy_server).run(scenario)
 
 
 def episode_runner(method: str, scenario, options: EvaluationOptions) -> EpisodeRunner:
@@ -202,10 +209,68 @@ class EpisodeJob:
     method: str
     scenarios: tuple
     options: EvaluationOptions
+    policy_server: str | None = None  # one of options.policy_servers, where the policy runs
 
 
 def _run_job(job: EpisodeJob) -> list[EpisodeResult]:
-    return [run_one(job.method, scenario, job.options) for scenario in job.scenarios]
+    return [
+        run_one(job.method, scenario, job.options, job.policy_server) for scenario in job.scenarios
+    ]
+
+
+def lost_results(job: EpisodeJob, reason: str) -> list[EpisodeResult]:
+    """Errored rows, built here from `job`, for episodes whose worker died on every attempt:
+    in the setting of `job` (so a re-run skips them as it skips other errored episodes)."""
+    setting = result_setting(job.method, job.options)
+    return [
+        EpisodeResult(
+            key=scenario.key,
+            method=job.method,
+            policy=job.options.policy,
+            suite=scenario.suite,
+            task_index=scenario.task_index,
+            level=scenario.level,
+            episode=scenario.episode,
+            success=False,
+            collision_displacement=False,
+            collision_contact=False,
+            steps=0,
+            first_displacement_step=None,
+            first_contact_step=None,
+            max_displacement_m=float("nan"),
+            error=reason,
+            actions_per_chunk=setting.actions_per_chunk,
+            initial_normal=setting.initial_normal,
+            policy_weights=setting.policy_weights,
+        )  # fmt: skip
+        for scenario in job.scenarios
+    ]
+
+
+class EpisodeProgress:
+    """The driver's one progress bar over a run or a sweep: episodes done (of the total),
+    failed (errored rows), jobs retried after a lost worker, and the rate."""
+
+    def __init__(self, total: int, desc: str = "episodes", *, disable: bool = False):
+        self.failed = self.retried = 0
+        self.bar = tqdm(total=total, desc=desc, unit="episode", disable=disable)
+        self._show()
+
+    def _show(self) -> None:
+        self.bar.set_postfix(failed=self.failed, retried=self.retried, refresh=False)
+
+    def result(self, result: EpisodeResult) -> None:
+        self.failed += result.errored
+        self._show()
+        self.bar.update()
+
+    def retry(self, _job, _error) -> None:
+        self.retried += 1
+        self._show()
+        self.bar.refresh()
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def run_episodes(
@@ -215,10 +280,19 @@ def run_episodes(
     results_file: ResultsFile,
     on_result=None,
     on_error=None,
+    backend: str = "process",
+    ray_address: str | None = None,
+    gpus_per_worker: float = 0.0,
+    max_retries: int = 1,
+    on_retry=None,
 ) -> None:
     """Runs `jobs` over the worker pool; this process alone appends each finished row to
     `results_file` (so rows never interleave), then calls `on_result(result)` if given. A job
-    that raises (episodes themselves never do) goes to `on_error(job, exception)` if given."""
+    that raises (episodes themselves never do) goes to `on_error(job, exception)` if given.
+
+    `backend="ray"`: jobs are Ray tasks on the cluster at `ray_address` (knows_drake.workers);
+    a job whose worker or node dies is resubmitted up to `max_retries` times (`on_retry(job,
+    error)` each time), then its episodes are appended as errored rows with the reason."""
 
     def finished(_job, results: list[EpisodeResult]) -> None:
         for result in results:
@@ -226,7 +300,19 @@ def run_episodes(
             if on_result is not None:
                 on_result(result)
 
-    run_jobs(_run_job, jobs, workers=workers, on_result=finished, on_error=on_error)
+    def failed(job, error: BaseException) -> None:
+        if isinstance(error, JobLostError):
+            finished(job, lost_results(job, f"{type(error).__name__}: {error}"))
+        elif on_error is not None:
+            on_error(job, error)
+        else:
+            raise error
+
+    run_jobs(
+        _run_job, jobs, workers=workers, on_result=finished, on_error=failed, backend=backend,
+        ray_address=ray_address, gpus_per_job=gpus_per_worker, max_retries=max_retries,
+        on_retry=on_retry,
+    )  # fmt: skip
 
 
 def pending_jobs(
@@ -244,7 +330,18 @@ def pending_jobs(
             EpisodeJob(method, tuple(todo[i : i + chunk]), options)
             for i in range(0, len(todo), chunk)
         ]
-    return jobs
+    return route_to_servers(jobs)
+
+
+def route_to_servers(jobs: list[EpisodeJob]) -> list[EpisodeJob]:
+    """`jobs` with their options' policy servers handed out round-robin (unchanged without)."""
+    routed = []
+    for number, job in enumerate(jobs):
+        servers = job.options.policy_servers
+        if servers:
+            job = dataclasses.replace(job, policy_server=servers[number % len(servers)])
+        routed.append(job)
+    return routed
 
 
 def run(*, options: EvaluationOptions, progress: bool = True) -> list[EpisodeResult]:
@@ -252,16 +349,20 @@ def run(*, options: EvaluationOptions, progress: bool = True) -> list[EpisodeRes
     these episodes (those found there included)."""
     results_file = ResultsFile(options.results_path)
     jobs = pending_jobs(options, results_file)
-    bar = tqdm(
-        total=sum(len(job.scenarios) for job in jobs),
-        desc=f"{options.suite}/{options.task} level {options.level}",
-        unit="episode",
+    bar = EpisodeProgress(
+        sum(len(job.scenarios) for job in jobs),
+        f"{options.suite}/{options.task} level {options.level}",
         disable=not progress,
     )
-    run_episodes(
-        jobs, workers=options.workers, results_file=results_file, on_result=lambda _: bar.update()
-    )
-    bar.close()
+    try:
+        run_episodes(
+            jobs, workers=options.workers, results_file=results_file, on_result=bar.result,
+            backend=options.backend, ray_address=options.ray_address,
+            gpus_per_worker=options.gpus_per_worker, max_retries=options.max_retries,
+            on_retry=bar.retry,
+        )  # fmt: skip
+    finally:
+        bar.close()
     settings = {m: result_setting(m, options) for m in options.methods}
     keys = {(settings[m], s.key) for m in options.methods for s in scenarios_for(options)}
     return [r for key, r in results_file.finished().items() if key in keys]
