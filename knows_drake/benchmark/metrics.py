@@ -78,7 +78,11 @@ def episode_result(
     actions_per_chunk=None,
     initial_normal=None,
     policy_weights=None,
+    added_rotations_rad=(),
 ) -> EpisodeResult:
+    """The row of one episode; `added_rotations_rad` holds the filter's added rotation of each
+    step (none: no filter)."""
+    rotations = np.asarray(added_rotations_rad, dtype=float)
     return EpisodeResult(
         key=key,
         method=method,
@@ -102,6 +106,8 @@ def episode_result(
         actions_per_chunk=actions_per_chunk,
         initial_normal=initial_normal,
         policy_weights=policy_weights,
+        added_rotation_mean_rad=float(rotations.mean()) if rotations.size else float("nan"),
+        added_rotation_max_rad=float(rotations.max()) if rotations.size else float("nan"),
     )
 
 

@@ -56,6 +56,11 @@ class EpisodeResult:
     policy_weights: str | None = None
     # CollisionMonitor.first_contact_robot_geom; None: no contact, or a row from before the field.
     first_contact_robot_geom: str | None = None
+    # Filtered methods: the rotation the filter added to the policy's steps [rad per step]
+    # (knows_drake.cbf.actions.added_rotation), mean and largest over the episode; NaN: no
+    # filter, or a row from before the fields.
+    added_rotation_mean_rad: float = float("nan")
+    added_rotation_max_rad: float = float("nan")
 
     @property
     def setting(self) -> RowSetting:
@@ -94,7 +99,7 @@ class EpisodeResult:
         row = json.loads(line)
         names = {f.name for f in dataclasses.fields(cls)}
         values = {
-            k: (float("nan") if v is None and k == "filter_ms_median" else v)
+            k: (float("nan") if v is None and k in _FLOAT_FIELDS else v)
             for k, v in row.items()
             if k in names
         }
@@ -135,6 +140,10 @@ def recorded_policy_weights(row: Mapping) -> str | None:
     if weights is None and row["policy"] == "house":
         return LEGACY_HOUSE_WEIGHTS
     return weights
+
+
+# Float fields that JSON holds as null when they are NaN.
+_FLOAT_FIELDS = ("filter_ms_median", "added_rotation_mean_rad", "added_rotation_max_rad")
 
 
 def _json_number(value):

@@ -45,3 +45,18 @@ def emergency_stop_action(nominal_action) -> np.ndarray:
     if nominal_action.shape == (ACTION_SIZE,) and np.isfinite(nominal_action[GRIPPER_INDEX]):
         action[GRIPPER_INDEX] = np.clip(nominal_action[GRIPPER_INDEX], -1.0, 1.0)
     return action
+
+
+def added_rotation(delta_theta, delta_theta_nominal) -> float:
+    """The rotation in a filtered step that the policy did not ask for [same unit as the
+    inputs]: |dtheta - s dtheta_nominal| with s in [0, 1] the best scaling of the policy's
+    rotation (slowing the policy's own rotation adds none)."""
+    delta_theta = np.asarray(delta_theta, dtype=float)
+    delta_theta_nominal = np.asarray(delta_theta_nominal, dtype=float)
+    nominal_sq = float(delta_theta_nominal @ delta_theta_nominal)
+    s = (
+        0.0
+        if nominal_sq < 1e-18
+        else float(np.clip(delta_theta @ delta_theta_nominal / nominal_sq, 0.0, 1.0))
+    )
+    return float(np.linalg.norm(delta_theta - s * delta_theta_nominal))

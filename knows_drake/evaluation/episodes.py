@@ -16,6 +16,7 @@ from knows_drake.benchmark.methods import SPARE_MODES, method_spec
 from knows_drake.benchmark.metrics import CollisionMonitor, episode_result
 from knows_drake.benchmark.results import EpisodeResult
 from knows_drake.benchmark.scenarios import reset_scene
+from knows_drake.cbf.actions import added_rotation
 from knows_drake.sim.libero_scene import LiberoScene
 from knows_drake.values import CONTROL_PERIOD
 
@@ -83,7 +84,7 @@ class EpisodeRunner:
             policy_weights=self.policy_weights,
         )
         monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
-        steps, success, stops, solve_ms = 0, False, 0, []
+        steps, success, stops, solve_ms, rotations = 0, False, 0, [], []
         try:
             context = self.simulator.get_mutable_context()
             self.diagram.SetDefaultContext(context)
@@ -109,6 +110,7 @@ class EpisodeRunner:
                     status = status_port.Eval(context)
                     stops += status.emergency_stop
                     solve_ms.append(status.solve_time_s * 1e3)
+                    rotations.append(self._added_rotation(context))
                 self.simulator.AdvanceTo(step * CONTROL_PERIOD)
                 scene = self.scene_system.SyncScene(context)  # the env after `step` steps
                 steps = step
@@ -136,7 +138,19 @@ class EpisodeRunner:
             filter_ms_median=float(np.median(solve_ms)) if solve_ms else float("nan"),
             wall_s=time.perf_counter() - start,
             error=error,
+            added_rotations_rad=rotations,
         )
+
+    def _added_rotation(self, context) -> float:
+        """The rotation [rad] the filter adds to the policy's action at this tick."""
+        policy = self.diagram.GetSubsystemByName("policy")
+        cbf_filter = self.diagram.GetSubsystemByName("cbf_qp_filter")
+        nominal = policy.GetOutputPort("action").Eval(policy.GetMyContextFromRoot(context))
+        safe = cbf_filter.GetOutputPort("safe_action").Eval(
+            cbf_filter.GetMyContextFromRoot(context)
+        )
+        scale = cbf_filter.qp.config.max_rotation
+        return scale * added_rotation(safe[3:6], nominal[3:6])
 
     def _set_episode_obstacles(self, context, scenario, spare, obstacle_names) -> None:
         """What the method's obstacle source needs for this episode, in `context`."""
