@@ -15,6 +15,11 @@ collision rules apart; --by-level pools the cells of each level instead (the pap
     python benchmarks/safelibero_sweep.py --table-only --results sweep.jsonl
     python benchmarks/safelibero_sweep.py --table-only --by-level --results sweep.jsonl
     python benchmarks/safelibero_sweep.py --table-only --results sweep.jsonl --figure table1.png
+    python benchmarks/safelibero_sweep.py --backend ray --ray-address auto --workers 0 \
+        --cells all:I,all:II --methods no_cbf,naive --results sweep.jsonl   # a Ray cluster
+    python benchmarks/safelibero_sweep.py --backend ray --ray-address auto --workers 0 \
+        --policy lerobot/pi05_libero_finetuned --policy-servers 8 --cells all:II \
+        --methods no_cbf --results pi05.jsonl       # pi0.5: 8 servers of one GPU, on the cluster
 """
 
 from __future__ import annotations
@@ -22,20 +27,24 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
-import time
 from pathlib import Path
 
 from knows_drake.benchmark import tasks
 from knows_drake.benchmark.results import ResultsFile
 from knows_drake.benchmark.tables import level_table, table
 from knows_drake.evaluation import (
+    EpisodeProgress,
     EvaluationOptions,
     missing_attention_unit,
     pending_jobs,
     run_episodes,
 )
+from knows_drake.evaluation.policy_servers import start_policy_servers
+from knows_drake.evaluation.runners import route_to_servers
 from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
+from knows_drake.workers import BACKENDS, connect_ray
 
 
 def parse_cells(text: str) -> list[tuple[str, int, str]]:
@@ -44,6 +53,20 @@ def parse_cells(text: str) -> list[tuple[str, int, str]]:
         return tasks.parse_cells(text)
     except ValueError as error:
         raise SystemExit(str(error)) from None
+
+
+def policy_servers(text: str | None) -> tuple[tuple[str, ...], int]:
+    """--policy-servers: (the ws:// URLs given, 0) or ((), N servers to start)."""
+    if not text:
+        return (), 0
+    if text.isdigit():
+        if int(text) < 1:
+            raise SystemExit("--policy-servers N: N must be at least 1")
+        return (), int(text)
+    urls = tuple(u.strip() for u in text.split(",") if u.strip())
+    if not urls or not all(u.startswith(("ws://", "wss://")) for u in urls):
+        raise SystemExit(f"--policy-servers {text!r}: give N, or ws://HOST:PORT,... URLs")
+    return urls, 0
 
 
 def main(argv=None) -> int:
@@ -57,7 +80,32 @@ def main(argv=None) -> int:
         "tables start at 30: an earlier checkpoint was trained on layouts 0..29)",
     )  # fmt: skip
     parser.add_argument("--chunk", type=int, default=5, help="episodes per worker job")
-    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
+    parser.add_argument(
+        "--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1),
+        help="parallel jobs (processes, or Ray tasks in flight; 0 with --ray-address: one per "
+        "CPU of the cluster)",
+    )  # fmt: skip
+    parser.add_argument("--backend", choices=BACKENDS, default="process")
+    parser.add_argument(
+        "--ray-address", help="--backend ray: the cluster's head (auto, or HOST:PORT); default: "
+        "a local Ray of --workers CPUs",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ray-gpus", type=float, default=0.0,
+        help="--backend ray: GPUs each job holds (a VLA run inside the worker)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-retries", type=int, default=1,
+        help="--backend ray: resubmissions of a job whose worker or node died",
+    )  # fmt: skip
+    parser.add_argument(
+        "--policy-servers", help="ws://HOST:PORT,... serving --policy, or N (--backend ray): "
+        "start N servers of --policy as Ray actors of one GPU each; jobs go to them round-robin",
+    )  # fmt: skip
+    parser.add_argument(
+        "--server-args", default="", help="more flags for started servers, e.g. "
+        "'--attention-layer 9 --attention-head 0'",
+    )  # fmt: skip
     parser.add_argument("--results", type=Path, default=Path("results/sweep.jsonl"))
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument(
@@ -81,6 +129,15 @@ def main(argv=None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     if args.actions_per_chunk is not None and args.actions_per_chunk < 1:
         raise SystemExit("--actions-per-chunk must be at least 1")
+    if args.workers < (0 if args.ray_address else 1):
+        raise SystemExit("--workers must be at least 1 (0 only with --ray-address)")
+    if args.backend != "ray" and (args.ray_address or args.ray_gpus):
+        raise SystemExit("--ray-address and --ray-gpus need --backend ray")
+    if args.ray_gpus < 0 or args.max_retries < 0:
+        raise SystemExit("--ray-gpus and --max-retries must be >= 0")
+    servers, server_count = policy_servers(args.policy_servers)
+    if server_count and args.backend != "ray":
+        raise SystemExit("--policy-servers N starts Ray actors: it needs --backend ray")
     methods = tuple(args.methods.split(","))
     if problem := missing_attention_unit(args.policy, methods):
         raise SystemExit(problem)  # here, not once per episode in the workers
@@ -90,31 +147,41 @@ def main(argv=None) -> int:
     )
     results_file = ResultsFile(args.results)
     if not args.table_only:
+        started = False
+        if server_count:  # the servers first, in the Ray session the jobs then share
+            started = connect_ray(args.ray_address, cpus=args.workers + server_count)
+            _actors, servers = start_policy_servers(
+                args.policy, server_count, server_args=tuple(shlex.split(args.server_args))
+            )
+            print(f"policy servers: {', '.join(servers)}", file=sys.stderr)
         episodes = tuple(range(args.first_episode, args.first_episode + args.episodes))
         jobs = []
         for suite, task, level in parse_cells(args.cells):
             options = EvaluationOptions(
                 suite=suite, task=task, level=level, methods=methods, episodes=episodes,
                 policy=args.policy, image_size=args.image_size, actions_per_chunk=executed,
-                initial_normal=args.initial_normal,
+                initial_normal=args.initial_normal, policy_servers=servers,
             )  # fmt: skip
             jobs += pending_jobs(options, results_file, chunk=args.chunk)
-        start_time, finished = time.perf_counter(), 0
-
-        def progress(_result):
-            nonlocal finished
-            finished += 1
-            print(
-                f"{time.perf_counter() - start_time:7.0f} s  {finished} episodes", file=sys.stderr
-            )
+        jobs = route_to_servers(jobs)  # round-robin over the whole sweep, not per cell
+        bar = EpisodeProgress(sum(len(job.scenarios) for job in jobs), "sweep")
 
         def lost(job, error):  # a job that could not run (e.g. a policy that fails to load)
-            print(f"chunk failed: {type(error).__name__}: {error}", file=sys.stderr)
+            bar.bar.write(f"chunk failed: {type(error).__name__}: {error}", file=sys.stderr)
 
-        run_episodes(
-            jobs, workers=args.workers, results_file=results_file, on_result=progress,
-            on_error=lost,
-        )  # fmt: skip
+        try:
+            run_episodes(
+                jobs, workers=args.workers, results_file=results_file, on_result=bar.result,
+                on_error=lost, backend=args.backend, ray_address=args.ray_address,
+                gpus_per_worker=args.ray_gpus, max_retries=args.max_retries,
+                on_retry=bar.retry,
+            )  # fmt: skip
+        finally:
+            bar.close()
+            if started:
+                import ray
+
+                ray.shutdown()
     rows = []
     if args.results.exists():
         rows = [json.loads(line) for line in args.results.read_text().splitlines() if line]
