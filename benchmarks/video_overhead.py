@@ -1,15 +1,19 @@
-"""What writing an episode video adds to an episode's wall time: the same episode run with and
-without EpisodeVisualization(video_dir=...), side by side, for a few policy x method settings.
+"""What writing an episode video adds to an episode: the same episode run with and without
+EpisodeVisualization(video_dir=...), side by side, for a few policy x method settings.
 
 The episode is deterministic (the expert; the house VLA reseeds its noise each episode), so both
-runs take the same steps; they alternate (without, with, with, without, ...) so that a noisy
-neighbour on the CPU hits both alike, and the table gives the median of the repeats. The video's
-on_step is timed too, but it is not the video's own cost: reading the tick's values there
-evaluates (and renders) what the diagram computes at that tick anyway, cached for its update.
-Where the method renders no camera every step (the expert with no_cbf or naive; the house VLA
-reads its cameras only at each chunk's inference), the video pays for the renders.
+runs take the same steps; they alternate (without, with, with, without, ...) so that a busy
+neighbour on the CPU hits both alike, and the table gives the fastest of the repeats (the
+least disturbed). Besides wall and process CPU time (every thread, the encoder's included) it
+accounts for the video's own work, which neighbours cannot blur: the CPU time of its overlays
+and encoding (EpisodeVideo.cpu_s) and the camera renders it adds (counted in the renderer),
+as a share of the episode's CPU time without it. Reading the tick's values costs nothing of
+its own: what the video evaluates at a tick the diagram computes at that tick anyway (cached for
+its update). Where the method does not render both cameras every step (the expert with no_cbf
+or naive; the house VLA reads its cameras only at each chunk's inference), the video pays for
+the renders.
 
-    python benchmarks/video_overhead.py --settings house:knows,expert:tracked_oracle --steps 120
+    python benchmarks/video_overhead.py --settings house:knows,expert:tracked_oracle --steps 60
 """
 
 from __future__ import annotations
@@ -17,50 +21,66 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import statistics
 import tempfile
 import time
 
 
-def run_pair(runner, scenario, video_dir, repeats: int):
-    """[(wall without, wall with, CPU without, CPU with, steps, video s per frame)] for
-    `repeats` alternating pairs (CPU: this process's, every thread's, the encoder's included)."""
+class RenderCounter:
+    """Counts the scene's camera renders and their CPU time (a wrapper around LiberoScene's
+    offscreen renderer, installed for the benchmark only)."""
+
+    def __init__(self):
+        from knows_drake.sim import libero_scene
+
+        self.count, self.cpu_s = 0, 0.0
+        renderer = libero_scene._OffscreenRenderer
+        original = renderer._render
+
+        def counted(renderer_self, *args, **kwargs):
+            start = time.process_time()
+            try:
+                return original(renderer_self, *args, **kwargs)
+            finally:
+                self.count += 1
+                self.cpu_s += time.process_time() - start
+
+        renderer._render = counted
+
+    def reset(self):
+        self.count, self.cpu_s = 0, 0.0
+
+
+def run_pairs(runner, scenario, video_dir, repeats: int, renders: RenderCounter) -> list[dict]:
+    """One dict per alternating pair: wall and CPU time, renders, the video's own CPU time."""
     from knows_drake.visualization import EpisodeVisualization
 
     pairs = []
     for repeat in range(repeats):
-        walls, cpus, video_s, steps = {}, {}, [], {}
-        order = (False, True) if repeat % 2 == 0 else (True, False)
-        for with_video in order:
-            cpu_start = time.process_time()
+        pair = {}
+        for with_video in (False, True) if repeat % 2 == 0 else (True, False):
+            renders.reset()
+            wall, cpu = time.perf_counter(), time.process_time()
             if with_video:
-                viz = EpisodeVisualization(video_dir=video_dir).attach(runner)
-                viz.begin(scenario)
-                video_on_step = viz.on_step
-
-                def on_step(step, scene, context, video_on_step=video_on_step, video_s=video_s):
-                    start = time.perf_counter()
-                    video_on_step(step, scene, context)
-                    video_s.append(time.perf_counter() - start)
-
-                result = runner.run(scenario, on_step=on_step)
-                start = time.perf_counter()
-                viz.finish(result)  # flushing the encoder belongs to the episode's cost
-                finish_s = time.perf_counter() - start
-                walls[True] = result.wall_s + finish_s
+                viz = EpisodeVisualization(video_dir=video_dir)
+                result = viz.run(runner, scenario)  # finish() flushes the encoder: counted
                 if viz.errors:
                     raise RuntimeError(f"the video failed: {viz.errors}")
+                video = viz.last_video
+                pair.update(
+                    frames=video.frames, **{f"video_{k}": v for k, v in video.cpu_s.items()}
+                )
             else:
                 result = runner.run(scenario)
-                walls[False] = result.wall_s
-            cpus[with_video] = time.process_time() - cpu_start
+            key = "with" if with_video else "without"
+            pair[f"wall_{key}"] = time.perf_counter() - wall
+            pair[f"cpu_{key}"] = time.process_time() - cpu
+            pair[f"renders_{key}"], pair[f"render_cpu_{key}"] = renders.count, renders.cpu_s
             if result.error:
                 raise RuntimeError(f"the episode failed: {result.error}")
-            steps[with_video] = result.steps
-        if steps[True] != steps[False]:
-            raise RuntimeError(f"the two runs took different steps: {steps}")
-        pairs.append((walls[False], walls[True], cpus[False], cpus[True], steps[True],
-                      statistics.median(video_s)))  # fmt: skip
+            pair[f"steps_{key}"] = result.steps
+        if pair["steps_with"] != pair["steps_without"]:
+            raise RuntimeError(f"the two runs took different steps: {pair}")
+        pairs.append(pair)
     return pairs
 
 
@@ -68,7 +88,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
         "--settings",
-        default="house:knows,house:no_cbf,expert:tracked_oracle,expert:naive",
+        default="house:knows,expert:tracked_oracle,house:no_cbf,expert:naive",
         help="comma-separated POLICY:METHOD pairs",
     )
     parser.add_argument("--suite", default="spatial")
@@ -76,11 +96,12 @@ def main(argv=None) -> int:
     parser.add_argument("--level", default="I")
     parser.add_argument("--episode", type=int, default=0)
     parser.add_argument("--steps", type=int, help="cut the episode to this many steps")
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from knows_drake.evaluation import EvaluationOptions, episode_runner, scenarios_for
 
+    renders = RenderCounter()
     rows = []
     with tempfile.TemporaryDirectory() as video_dir:
         for setting in args.settings.split(","):
@@ -93,23 +114,39 @@ def main(argv=None) -> int:
             if args.steps:
                 scenario = dataclasses.replace(scenario, max_steps=args.steps)
             runner = episode_runner(method, scenario, options)
-            # Warm-up: compiled kernels, the renderer and the policy's first call.
-            runner.run(dataclasses.replace(scenario, max_steps=3))
-            pairs = run_pair(runner, scenario, video_dir, args.repeats)
-            medians = [statistics.median(p[i] for p in pairs) for i in range(4)]
-            rows.append((policy, method, pairs[0][4], *medians,
-                         statistics.median(p[5] for p in pairs)))  # fmt: skip
-            print(f"{setting}: {[tuple(round(x, 3) for x in p) for p in pairs]}", flush=True)
+            # Warm-up: compiled kernels, the renderer, the policy's first call, the encoder.
+            from knows_drake.visualization import EpisodeVisualization
+
+            EpisodeVisualization(video_dir=video_dir).run(
+                runner, dataclasses.replace(scenario, max_steps=3)
+            )
+            pairs = run_pairs(runner, scenario, video_dir, args.repeats, renders)
+            for pair in pairs:
+                print(setting, {k: round(v, 3) for k, v in pair.items()}, flush=True)
+            rows.append((policy, method, pairs))
     print()
-    print(f"{args.suite}/{args.task} level {args.level} episode {args.episode}, "
-          f"median of {args.repeats} alternating pairs, {os.cpu_count()} CPUs")  # fmt: skip
+    print(f"{args.suite}/{args.task} level {args.level} episode {args.episode}, {args.repeats} "
+          f"alternating pairs (fastest of each), {os.cpu_count()} CPUs")  # fmt: skip
     print("| policy | method | steps | wall without (s) | wall with video (s) | wall added | "
-          "CPU without (s) | CPU with (s) | CPU added | video on_step ms |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for policy, method, steps, wall, wall_video, cpu, cpu_video, per_frame in rows:
-        print(f"| {policy} | {method} | {steps} | {wall:.1f} | {wall_video:.1f} | "
-              f"{100 * (wall_video - wall) / wall:+.0f} % | {cpu:.1f} | {cpu_video:.1f} | "
-              f"{100 * (cpu_video - cpu) / cpu:+.0f} % | {1e3 * per_frame:.1f} |")  # fmt: skip
+          "CPU without (s) | CPU with (s) | CPU added | overlays + encoding ms / frame | "
+          "renders added | video's own work / CPU without |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for policy, method, pairs in rows:
+        wall = min(p["wall_without"] for p in pairs)
+        wall_video = min(p["wall_with"] for p in pairs)
+        cpu = min(p["cpu_without"] for p in pairs)
+        cpu_video = min(p["cpu_with"] for p in pairs)
+        frames = pairs[0]["frames"]
+        own = min(p["video_drawing"] + p["video_encoding"] for p in pairs)
+        added = pairs[0]["renders_with"] - pairs[0]["renders_without"]
+        render_s = sum(p["render_cpu_with"] + p["render_cpu_without"] for p in pairs) / max(
+            sum(p["renders_with"] + p["renders_without"] for p in pairs), 1
+        )
+        accounted = (own + added * render_s) / cpu
+        print(f"| {policy} | {method} | {pairs[0]['steps_with']} | {wall:.1f} | {wall_video:.1f} "
+              f"| {100 * (wall_video - wall) / wall:+.0f} % | {cpu:.1f} | {cpu_video:.1f} | "
+              f"{100 * (cpu_video - cpu) / cpu:+.0f} % | {1e3 * own / frames:.1f} | {added} | "
+              f"{100 * accounted:.0f} % |")  # fmt: skip
     return 0
 
 

@@ -7,10 +7,10 @@ from pathlib import Path
 
 from knows_drake.visualization.scene_geometry import object_points, table_top
 
-# A three-quarter view of the LIBERO table from the front right (W: x towards the robot's base
-# is negative, z up; the table top is at about z = 0.9 m).
-CAMERA_IN_WORLD = (0.45, -0.5, 1.35)
-CAMERA_TARGET = (-0.1, 0.1, 0.95)
+# The LIBERO table seen from above its front left edge, facing the robot (W: the robot's base
+# lies towards -x, z up; the table top is at about z = 0.9 m).
+CAMERA_IN_WORLD = (0.5, 0.55, 1.55)
+CAMERA_TARGET = (-0.1, 0.05, 0.95)
 
 
 def episode_stem(result_or_scenario, method: str | None = None) -> str:
@@ -59,6 +59,7 @@ class EpisodeVisualization:
         self._runner = None
         self._recorder = None
         self._video = None
+        self.last_video = None  # the EpisodeVideo of the last finished episode (its cpu_s)
         self._scenario = None
         self._scene_drawn = False
         self.written: list[Path] = []  # every file written so far
@@ -139,7 +140,7 @@ class EpisodeVisualization:
                 written.append(path)
         if self._video is not None:
             written.append(self._video.close())
-            self._video = None
+            self.last_video, self._video = self._video, None
         self.written.extend(written)
         return written
 

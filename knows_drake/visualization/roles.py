@@ -9,7 +9,7 @@ ROLES = ("target", "destination", "obstacle", "spared")
 ROLE_RGBA = {
     "target": (0.15, 0.75, 0.25, 0.55),
     "destination": (0.2, 0.45, 0.95, 0.45),
-    "obstacle": (0.9, 0.2, 0.15, 0.55),
+    "obstacle": (0.9, 0.2, 0.15, 0.4),
     "spared": (0.6, 0.6, 0.6, 0.3),
 }
 

@@ -10,6 +10,7 @@ writer lerobot's video datasets use).
 
 from __future__ import annotations
 
+import time
 import zlib
 from pathlib import Path
 
@@ -113,6 +114,9 @@ class EpisodeVideo:
         self._stops: list[int] = []
         self._grid = None  # the latest attention grid (held between inferences)
         self.frames = 0
+        # Process CPU seconds per part: reading the tick (evaluations the diagram shares, and
+        # renders no one else asked for), drawing the overlays, encoding.
+        self.cpu_s = {"inputs": 0.0, "drawing": 0.0, "encoding": 0.0}
         self.width = self._view * len(cameras)
         self.height = self._view + self._strip_height
         self._container = av.open(str(self.path), mode="w")
@@ -125,10 +129,9 @@ class EpisodeVideo:
 
     # ------------------------------------------------------------------ drawing
 
-    def _draw_view(self, scene, camera, ellipsoids, roles, named_target, attention) -> np.ndarray:
-        info = scene.camera_info(camera)
+    def _draw_view(self, rgb, info, ellipsoids, roles, named_target, attention) -> np.ndarray:
         size = self._view
-        image = cv2.resize(np.asarray(scene.rgb(camera)), (size, size), cv2.INTER_LINEAR)
+        image = cv2.resize(np.asarray(rgb), (size, size), cv2.INTER_LINEAR)
         if attention is not None:
             grid = np.asarray(attention, dtype=float)
             weight = cv2.resize(grid / max(grid.max(), 1e-12), (size, size), cv2.INTER_LINEAR)
@@ -146,7 +149,7 @@ class EpisodeVideo:
             if len(rows):
                 origin = (int(cols.min()), max(int(rows.min()) - 3, 10))
                 cv2.putText(image, named_target, origin, _FONT, 0.35, _WHITE, 1, cv2.LINE_AA)
-        cv2.putText(image, camera, (4, size - 6), _FONT, 0.35, _WHITE, 1, cv2.LINE_AA)
+        cv2.putText(image, info.name, (4, size - 6), _FONT, 0.35, _WHITE, 1, cv2.LINE_AA)
         return image
 
     def _draw_strip(self, step: int) -> np.ndarray:
@@ -187,7 +190,11 @@ class EpisodeVideo:
     # ------------------------------------------------------------------ the hook
 
     def on_step(self, step: int, scene, context) -> None:
+        start = time.process_time()
         view = self._probe.read(context)
+        images = {camera: scene.rgb(camera) for camera in self._cameras}
+        drawing = time.process_time()
+        self.cpu_s["inputs"] += drawing - start
         status = view.filter_status
         for label, h in zip(status.obstacle_names, status.barrier_values, strict=False):
             self._history.setdefault(label, []).append((step, float(h)))
@@ -203,8 +210,8 @@ class EpisodeVideo:
         )
         views = [
             self._draw_view(
-                scene,
-                camera,
+                images[camera],
+                scene.camera_info(camera),
                 ellipsoids,
                 roles,
                 named_target,
@@ -219,7 +226,10 @@ class EpisodeVideo:
         if status.emergency_stop:
             caption += "  EMERGENCY STOP"
         cv2.putText(frame, caption, (4, 12), _FONT, 0.38, _WHITE, 1, cv2.LINE_AA)
+        encoding = time.process_time()
+        self.cpu_s["drawing"] += encoding - drawing
         self.write(frame)
+        self.cpu_s["encoding"] += time.process_time() - encoding
 
     def write(self, frame: np.ndarray) -> None:
         """Appends one (height, width, 3) uint8 RGB frame."""
@@ -229,9 +239,11 @@ class EpisodeVideo:
         self.frames += 1
 
     def close(self) -> Path:
+        start = time.process_time()
         for packet in self._stream.encode(None):
             self._container.mux(packet)
         self._container.close()
+        self.cpu_s["encoding"] += time.process_time() - start
         return self.path
 
 
