@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from knows_drake.geometry.camera import back_project
+from knows_drake.geometry.ellipsoid import Ellipsoid
 
 ACTION_SIZE = 7
 """Delta end-effector action: 3 translation, 3 axis-angle rotation, gripper (-1 open, +1 close)."""
@@ -131,3 +132,32 @@ class Contact:
     object_geom: str
     distance: float  # signed distance, metres (negative: penetration)
     p_W: tuple[float, float, float]  # contact point
+
+
+@dataclass(frozen=True, eq=False)
+class RobotPart:
+    """One ellipsoid of the robot body that the safety filter keeps away from obstacles.
+
+    name: the part ("hand", "finger1", "link5", ...). ellipsoid: where it is now, in W.
+    J_PE: (6, 6) its motion over one step per commanded end-effector motion,
+    [dc_C; dtheta_C] = J_PE [dc_E; dtheta_E] (world frame; c_C the ellipsoid's centre, dtheta_E
+    about E's origin, dtheta_C the ellipsoid's own rotation).
+    """
+
+    name: str
+    ellipsoid: Ellipsoid
+    J_PE: np.ndarray
+
+    def __post_init__(self):
+        J_PE = _frozen(self.J_PE)
+        if J_PE.shape != (6, 6):
+            raise ValueError(f"RobotPart J_PE must have shape (6, 6), got {J_PE.shape}")
+        object.__setattr__(self, "J_PE", J_PE)
+
+
+def rigid_part(name: str, ellipsoid: Ellipsoid, p_WE) -> RobotPart:
+    """A part rigidly attached to E: its centre moves by dc_E + dtheta_E x (c_C - p_WE)."""
+    x, y, z = np.asarray(ellipsoid.center, dtype=float) - np.asarray(p_WE, dtype=float)
+    J_PE = np.eye(6)
+    J_PE[:3, 3:] = [[0.0, z, -y], [-z, 0.0, x], [y, -x, 0.0]]  # -[r]x
+    return RobotPart(name, ellipsoid, J_PE)

@@ -32,8 +32,9 @@ class LiberoSceneSystem(LeafSystem):
       wrist_segmentation (read-only numpy arrays; see knows_drake.sim.libero_scene for
       orientation, units and labels), cameras (read-only mapping: MuJoCo camera name ->
       CameraInfo with K, X_WC), X_WE (RigidTransform), gripper (2 finger joint positions, m),
-      object_poses (read-only mapping: BDDL name -> RigidTransform X_WO), contacts (tuple of
-      Contact), success (1.0 once LIBERO's goal predicates hold, else 0.0).
+      q_arm (the arm's 7 joint positions, rad), object_poses (read-only mapping: BDDL name ->
+      RigidTransform X_WO), contacts (tuple of Contact), success (1.0 once LIBERO's goal
+      predicates hold, else 0.0).
     Outputs are computed only when evaluated, so an unconnected image port renders nothing.
 
     Timing (the loop's convention, knows_drake.systems): at tick t_k = k * 0.05 s the outputs
@@ -104,6 +105,7 @@ class LiberoSceneSystem(LeafSystem):
         )
         declare_abstract("X_WE", RigidTransform(), lambda: _rigid_transform(scene.X_WE()))
         declare_vector("gripper", 2, scene.gripper_qpos)
+        declare_vector("q_arm", 7, scene.arm_joint_positions)
         declare_abstract(
             "object_poses",
             FrozenMapping({}),

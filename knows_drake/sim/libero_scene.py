@@ -203,7 +203,8 @@ class LiberoScene:
     """One LIBERO environment (BDDL task) with on-demand sensing and privileged ground truth.
 
     Usage: `scene.reset(init_state)`, then alternate reads (`rgb`, `depth`, `segmentation`,
-    `camera_info`, `X_WE`, `gripper_qpos`, `object_poses`, `contacts`, `success`) and `step`.
+    `camera_info`, `X_WE`, `gripper_qpos`, `arm_joint_positions`, `object_poses`, `contacts`,
+    `success`) and `step`.
     Reads are cached until the next `step`, `reset` or `set_object_pose`; images are rendered
     only when asked for. Not thread-safe; the GL context belongs to the creating thread.
     `set_kinematic_object` drives an object along a scripted path (a moving obstacle).
@@ -307,6 +308,7 @@ class LiberoScene:
         self._geom_names = tuple(model.geom(g).name or f"geom{g}" for g in range(model.ngeom))
         self._eef_site = int(model.site(robot.controller.eef_name).id)
         self._gripper_qpos_indices = np.array(robot._ref_gripper_joint_pos_indexes, dtype=int)
+        self._arm_qpos_indices = np.array(robot._ref_joint_pos_indexes, dtype=int)
         self._free_joint = {}
         for name in self._movable_object_names:
             joint = model.joint(env.objects_dict[name].joints[-1])
@@ -611,6 +613,11 @@ class LiberoScene:
         """The two finger joint positions (LIBERO's robot0_gripper_qpos), metres."""
         self._require_episode()
         return _frozen(self._data.qpos[self._gripper_qpos_indices])
+
+    def arm_joint_positions(self) -> np.ndarray:
+        """The arm's seven joint positions (robot0_joint1 ... robot0_joint7), radians."""
+        self._require_episode()
+        return _frozen(self._data.qpos[self._arm_qpos_indices])
 
     def gripper_opening(self) -> float:
         """Distance between the fingers, metres (finger 1 qpos minus finger 2 qpos)."""

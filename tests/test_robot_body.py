@@ -1,0 +1,179 @@
+"""The robot-body model: its ellipsoids enclose LIBERO's Panda collision geometry, and its
+one-step motion prediction matches what LIBERO's OSC does."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from knows_drake.benchmark.init_states import load_init_states
+from knows_drake.sim.libero_scene import LiberoScene
+from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file, task_init_states_file
+from knows_drake.sim.panda import PANDA_GRIPPER_PARTS
+from knows_drake.sim.robot_body import (
+    ARM_LINK_BODIES,
+    ARM_LINK_MARGIN,
+    FINGER_JOINTS,
+    FINGER_STEP_TRAVEL,
+    GRIPPER_PART_BODIES,
+    RobotBodyModel,
+    calibrate_gripper_parts,
+    gripper_parts,
+    part_geometry_points,
+    rotation_vector,
+)
+
+OPENINGS = (0.0, 0.02, 0.04)  # each finger's joint position: closed, half, full (its range)
+
+
+@pytest.fixture(scope="module")
+def spatial_scene():
+    suite = "libero_spatial"
+    task = suite_task_names(suite)[0]
+    scene = LiberoScene(task_bddl_file(suite, task), image_size=64, cameras=())
+    scene.reset(load_init_states(task_init_states_file(suite, task))[0])
+    yield scene
+    scene.close()
+
+
+@pytest.fixture(scope="module")
+def body(spatial_scene):
+    return RobotBodyModel(spatial_scene.model)
+
+
+def _posed(scene, q_arm, q_gripper):
+    """A private MjData of the scene's model at the given joint positions, forwarded."""
+    data = mujoco.MjData(scene.model)
+    data.qpos[:] = scene.data.qpos
+    data.qpos[:7] = q_arm
+    for name, q in zip(FINGER_JOINTS.values(), q_gripper, strict=True):
+        data.qpos[scene.model.joint(name).qposadr[0]] = q
+    mujoco.mj_kinematics(scene.model, data)
+    return data
+
+
+def _arm_configurations(scene):
+    rng = np.random.default_rng(0)
+    q0 = scene.arm_joint_positions()
+    return [q0, *(q0 + rng.uniform(-0.4, 0.4, 7) for _ in range(3))]
+
+
+def test_calibration_constants_match_the_scene(spatial_scene):
+    calibrated = calibrate_gripper_parts(spatial_scene.model, spatial_scene.data)
+    for name, shape in PANDA_GRIPPER_PARTS.items():
+        np.testing.assert_allclose(shape.semi_axes, calibrated[name].semi_axes, atol=1e-3)
+        np.testing.assert_allclose(shape.p_FC, calibrated[name].p_FC, atol=1e-3)
+
+
+def test_gripper_parts_enclose_the_gripper_at_every_opening(spatial_scene):
+    model, site = spatial_scene.model, spatial_scene.model.site("gripper0_grip_site").id
+    for q_arm in _arm_configurations(spatial_scene):
+        for opening in OPENINGS:
+            q_gripper = (opening, -opening)
+            data = _posed(spatial_scene, q_arm, q_gripper)
+            parts = gripper_parts(
+                data.site_xpos[site], data.site_xmat[site].reshape(3, 3), q_gripper
+            )
+            for part in parts:
+                points = part_geometry_points(model, data, GRIPPER_PART_BODIES[part.name])
+                assert len(points) >= 8
+                assert part.ellipsoid.contains(points).all(), (part.name, opening)
+            # A finger's ellipsoid also holds the finger one step's travel further either way.
+            R_WE = data.site_xmat[site].reshape(3, 3)
+            for part in parts[1:]:
+                shape = PANDA_GRIPPER_PARTS[part.name]
+                points = part_geometry_points(model, data, GRIPPER_PART_BODIES[part.name])
+                step_W = FINGER_STEP_TRAVEL * (R_WE @ np.array(shape.axis_F))
+                for sign in (-1.0, 1.0):
+                    assert part.ellipsoid.contains(points + sign * step_W).all(), part.name
+
+
+def test_fingers_slide_with_the_measured_opening():
+    p_WE, R_WE = np.zeros(3), np.eye(3)
+    closed = {p.name: p for p in gripper_parts(p_WE, R_WE, (0.0, 0.0))}
+    opened = {p.name: p for p in gripper_parts(p_WE, R_WE, (0.04, -0.04))}
+    shift = {n: opened[n].ellipsoid.center - closed[n].ellipsoid.center for n in closed}
+    np.testing.assert_allclose(shift["hand"], 0.0)
+    np.testing.assert_allclose(shift["finger1"], [-0.04, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(shift["finger2"], [0.04, 0.0, 0.0], atol=1e-6)
+    # Near the fingertips (grip site level) the closed gripper is a few centimetres wide.
+    half_width = max(closed[n].ellipsoid.support([1.0, 0, 0]) for n in ("finger1", "finger2"))
+    assert half_width < 0.05
+
+
+def test_links_enclose_their_collision_geometry(spatial_scene, body):
+    for q_arm in _arm_configurations(spatial_scene):
+        data = _posed(spatial_scene, q_arm, (0.02, -0.02))
+        parts = {p.name: p for p in body.parts(q_arm, (0.02, -0.02))}
+        for name, bodies in ARM_LINK_BODIES.items():
+            points = part_geometry_points(spatial_scene.model, data, bodies)
+            assert parts[name].ellipsoid.contains(points).all(), name
+        np.testing.assert_allclose(
+            parts["hand"].ellipsoid.center,
+            gripper_parts(
+                data.site_xpos[spatial_scene.model.site("gripper0_grip_site").id],
+                data.site_xmat[spatial_scene.model.site("gripper0_grip_site").id].reshape(3, 3),
+                (0.02, -0.02),
+            )[0].ellipsoid.center,
+            atol=1e-9,
+        )
+
+
+def test_body_model_matches_the_scene_end_effector(spatial_scene, body):
+    body.parts(spatial_scene.arm_joint_positions(), spatial_scene.gripper_qpos())
+    p_WE, R_WE = body.end_effector_pose()
+    X_WE = spatial_scene.X_WE()
+    np.testing.assert_allclose(p_WE, X_WE.translation, atol=1e-9)
+    np.testing.assert_allclose(R_WE, X_WE.rotation, atol=1e-9)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_joints_raise(body, bad):
+    q_arm = np.zeros(7)
+    q_arm[3] = bad
+    with pytest.raises(ValueError, match="finite"):
+        body.parts(q_arm, (0.0, 0.0))
+    with pytest.raises(ValueError, match="finite"):
+        body.parts(np.zeros(7), (bad, 0.0))
+    with pytest.raises(ValueError, match="finite"):
+        gripper_parts(np.zeros(3), np.eye(3), (0.0, bad))
+
+
+def test_link_motion_prediction_against_the_osc(spatial_scene, body):
+    """Each link's one-step motion, predicted from the end-effector motion the OSC achieved,
+    is within the links' margin at p95 and twice it at worst (benchmarks/arm_prediction.py
+    measures the distribution over whole episodes)."""
+    scene = spatial_scene
+    rng = np.random.default_rng(1)
+    errors = {name: [] for name in ARM_LINK_BODIES}
+    q_gripper = scene.gripper_qpos()
+    parts = body.parts(scene.arm_joint_positions(), q_gripper)
+    action = np.zeros(7)
+    for _ in range(40):
+        # A smooth random command, as policies give (OSC saturation included).
+        action[:6] = np.clip(0.7 * action[:6] + rng.normal(0.0, 0.4, 6), -1.0, 1.0)
+        X_WE = scene.X_WE()
+        scene.step(action)
+        X_next = scene.X_WE()
+        achieved = np.concatenate(
+            [
+                X_next.translation - X_WE.translation,
+                rotation_vector(X_next.rotation @ X_WE.rotation.T),
+            ]
+        )
+        after = body.parts(scene.arm_joint_positions(), q_gripper)
+        for part, moved in zip(parts, after, strict=True):
+            if part.name not in errors:
+                continue
+            actual = np.concatenate(
+                [
+                    moved.ellipsoid.center - part.ellipsoid.center,
+                    rotation_vector(moved.ellipsoid.rotation @ part.ellipsoid.rotation.T),
+                ]
+            )
+            error = actual - part.J_PE @ achieved
+            reach = part.ellipsoid.semi_axes.max()
+            errors[part.name].append(np.linalg.norm(error[:3]) + reach * np.linalg.norm(error[3:]))
+        parts = after
+    for name, values in errors.items():
+        assert np.percentile(values, 95) <= ARM_LINK_MARGIN, name
+        assert np.max(values) <= 2 * ARM_LINK_MARGIN, name
