@@ -10,10 +10,12 @@ import contextlib
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -258,13 +260,13 @@ def two_node_cluster(tmp_path):
     own process group); both groups, and anything left holding this cluster's folder, are
     killed at the end, even on failure."""
     port = _free_port()
-    folder = tmp_path / "ray"  # unique: what identifies this cluster's processes
+    # Unique, it identifies this cluster's processes; short, for Ray's AF_UNIX socket paths.
+    folder = Path(tempfile.mkdtemp(prefix="kdray", dir="/tmp"))
     env = {**os.environ, "MUJOCO_GL": "egl", "RAY_USAGE_STATS_ENABLED": "0"}
     common = ["--num-cpus=1", "--block", "--disable-usage-stats"]
     head = [
         str(RAY), "start", "--head", f"--port={port}", f"--temp-dir={folder}",
-        "--include-dashboard=false", f"--ray-client-server-port={_free_port()}",
-        f"--dashboard-agent-listen-port={_free_port()}", *common,
+        "--include-dashboard=false", f"--dashboard-agent-listen-port={_free_port()}", *common,
     ]  # fmt: skip
     node = [
         str(RAY), "start", f"--address=127.0.0.1:{port}",
@@ -275,10 +277,10 @@ def two_node_cluster(tmp_path):
         log = open(tmp_path / "ray_start.log", "w")  # noqa: SIM115 - closed below
         starters.append(subprocess.Popen(head, env=env, stdout=log, stderr=log,
                                          start_new_session=True))  # fmt: skip
-        _wait_for_nodes(port, 1, tmp_path)
+        _wait_for_nodes(port, 1, tmp_path, starters)
         starters.append(subprocess.Popen(node, env=env, stdout=log, stderr=log,
                                          start_new_session=True))  # fmt: skip
-        _wait_for_nodes(port, 2, tmp_path)
+        _wait_for_nodes(port, 2, tmp_path, starters)
         yield f"127.0.0.1:{port}", folder
     finally:
         for starter in reversed(starters):
@@ -286,30 +288,36 @@ def two_node_cluster(tmp_path):
                 os.killpg(starter.pid, signal.SIGTERM)
         for starter in starters:
             try:
-                starter.wait(timeout=30)
+                starter.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                os.killpg(starter.pid, signal.SIGKILL)
-        deadline = time.monotonic() + 10
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(starter.pid, signal.SIGKILL)
+                starter.wait()
+        deadline = time.monotonic() + 5
         while _processes_mentioning(str(folder)) and time.monotonic() < deadline:
             time.sleep(0.5)
         for pid in _processes_mentioning(str(folder)):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         log.close()
+        shutil.rmtree(folder, ignore_errors=True)
 
 
-def _wait_for_nodes(port: int, count: int, tmp_path, timeout=120):
+def _wait_for_nodes(port: int, count: int, tmp_path, starters, timeout=120):
     """Waits until the cluster at `port` has `count` live nodes (asked by a short driver)."""
     script = (
         "import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False); "
         "print(sum(n['Alive'] for n in ray.nodes()))"
     )
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        probe = subprocess.run(
-            [sys.executable, "-c", script, f"127.0.0.1:{port}"], capture_output=True, text=True,
-            timeout=60,
-        )  # fmt: skip
+    while time.monotonic() < deadline and all(s.poll() is None for s in starters):
+        try:
+            probe = subprocess.run(
+                [sys.executable, "-c", script, f"127.0.0.1:{port}"], capture_output=True,
+                text=True, timeout=30,
+            )  # fmt: skip
+        except subprocess.TimeoutExpired:
+            continue
         if probe.returncode == 0 and probe.stdout.strip().splitlines()[-1:] == [str(count)]:
             return
         time.sleep(1)
