@@ -23,6 +23,9 @@ LEGACY_ACTIONS_PER_CHUNK = 4
 # The house-VLA weights that rows naming "house" ran before rows recorded `policy_weights`
 # (benchmarks/RESULTS.md names the checkpoint).
 LEGACY_HOUSE_WEIGHTS = "ad11b9ec2c7d"
+# The robot body that filtered rows written before they recorded `robot_body` protected: the one
+# end-effector ellipsoid.
+LEGACY_ROBOT_BODY = "end_effector"
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,9 @@ class EpisodeResult:
     # filter, or a row from before the fields.
     added_rotation_mean_rad: float = float("nan")
     added_rotation_max_rad: float = float("nan")
+    # Filtered methods: the robot body the filter protected (CbfQpConfig.robot_body); None: no
+    # filter, or a row from before the field (LEGACY_ROBOT_BODY).
+    robot_body: str | None = None
 
     @property
     def setting(self) -> RowSetting:
@@ -116,13 +122,15 @@ class RowSetting:
     policy_weights: str | None
     actions_per_chunk: int | None
     initial_normal: str | None
+    robot_body: str | None = None
 
 
 def row_setting(row: Mapping) -> RowSetting:
     """The setting of result row `row` (a dict as read from JSON). Fields that rows written
     before them lack (or hold as null) take the value those rows ran with: VLA rows executed
     LEGACY_ACTIONS_PER_CHUNK actions per chunk, filtered rows started their normals along the
-    centre line, and rows naming "house" ran LEGACY_HOUSE_WEIGHTS."""
+    centre line, filtered rows protected LEGACY_ROBOT_BODY, and rows naming "house" ran
+    LEGACY_HOUSE_WEIGHTS."""
     policy, method = row["policy"], row["method"]
     actions = row.get("actions_per_chunk")
     if actions is None and policy not in UNCHUNKED_POLICIES:
@@ -130,7 +138,10 @@ def row_setting(row: Mapping) -> RowSetting:
     normal = row.get("initial_normal")
     if normal is None and method != "no_cbf":
         normal = "centre"
-    return RowSetting(method, policy, recorded_policy_weights(row), actions, normal)
+    body = row.get("robot_body")
+    if body is None and method != "no_cbf":
+        body = LEGACY_ROBOT_BODY
+    return RowSetting(method, policy, recorded_policy_weights(row), actions, normal, body)
 
 
 def recorded_policy_weights(row: Mapping) -> str | None:
@@ -153,7 +164,8 @@ def _json_number(value):
 class ResultsFile:
     """Append-only JSON lines, one per finished episode, flushed to disk as each one ends so
     that a sweep that dies keeps what it finished; a re-run skips the episodes it finished in
-    the same setting (RowSetting: method, policy, its weights, actions per chunk, normals)."""
+    the same setting (RowSetting: method, policy, its weights, actions per chunk, normals,
+    robot body)."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)

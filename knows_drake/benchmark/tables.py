@@ -16,8 +16,12 @@ def policy_label(row: dict) -> str:
         label = f"{label}@{setting.policy_weights}"
     if setting.actions_per_chunk is not None:
         label = f"{label} x{setting.actions_per_chunk}"
-    # The filter's start is named only where it is not today's default.
-    return f"{label}, centre normals" if setting.initial_normal == "centre" else label
+    # The filter's start and body are named only where they are not the defaults.
+    if setting.initial_normal == "centre":
+        label = f"{label}, centre normals"
+    if setting.robot_body not in (None, "end_effector"):
+        label = f"{label}, {setting.robot_body} body"
+    return label
 
 
 def _grouped(rows: list[dict], key) -> list[tuple[tuple, list[dict], list[dict]]]:

@@ -71,8 +71,10 @@ def result_setting(method: str, options: EvaluationOptions) -> RowSetting:
     actions = None
     if vla_kind(options.policy) is not None:
         actions = options.actions_per_chunk or default_actions_per_chunk(options.policy)
-    normal = options.initial_normal if method_spec(method).filtered else None
-    return RowSetting(method, options.policy, policy_weights(options.policy), actions, normal)
+    filtered = method_spec(method).filtered
+    normal = options.initial_normal if filtered else None
+    body = options.robot_body if filtered else None
+    return RowSetting(method, options.policy, policy_weights(options.policy), actions, normal, body)
 
 
 @dataclass
@@ -148,6 +150,7 @@ class RunnerCache:
             options.solver,
             options.image_size,
             options.initial_normal,
+            options.robot_body,
             scenario.scene_key,
             policy_server,
         )
@@ -241,6 +244,7 @@ def lost_results(job: EpisodeJob, reason: str) -> list[EpisodeResult]:
             error=reason,
             actions_per_chunk=setting.actions_per_chunk,
             initial_normal=setting.initial_normal,
+            robot_body=setting.robot_body,
             policy_weights=setting.policy_weights,
         )  # fmt: skip
         for scenario in job.scenarios
