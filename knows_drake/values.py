@@ -134,6 +134,11 @@ class Contact:
     p_W: tuple[float, float, float]  # contact point
 
 
+ROBOT_BODIES = ("end_effector", "gripper", "arm")
+"""The robot bodies the safety filter can protect: the one end-effector ellipsoid (the paper's),
+the gripper's hand and fingers, or the gripper and the arm links (knows_drake.sim.robot_body)."""
+
+
 @dataclass(frozen=True, eq=False)
 class RobotPart:
     """One ellipsoid of the robot body that the safety filter keeps away from obstacles.
@@ -141,23 +146,48 @@ class RobotPart:
     name: the part ("hand", "finger1", "link5", ...). ellipsoid: where it is now, in W.
     J_PE: (6, 6) its motion over one step per commanded end-effector motion,
     [dc_C; dtheta_C] = J_PE [dc_E; dtheta_E] (world frame; c_C the ellipsoid's centre, dtheta_E
-    about E's origin, dtheta_C the ellipsoid's own rotation).
+    about E's origin, dtheta_C the ellipsoid's own rotation), to first order.
+    p_EC, R_EC: for a part rigidly attached to E, the ellipsoid's pose in E, so that its motion
+    can be followed exactly (None for parts that move through the arm's joints).
     """
 
     name: str
     ellipsoid: Ellipsoid
     J_PE: np.ndarray
+    p_EC: np.ndarray | None = None
+    R_EC: np.ndarray | None = None
 
     def __post_init__(self):
         J_PE = _frozen(self.J_PE)
         if J_PE.shape != (6, 6):
             raise ValueError(f"RobotPart J_PE must have shape (6, 6), got {J_PE.shape}")
         object.__setattr__(self, "J_PE", J_PE)
+        if (self.p_EC is None) != (self.R_EC is None):
+            raise ValueError("RobotPart: give both p_EC and R_EC, or neither")
+        if self.p_EC is not None:
+            object.__setattr__(self, "p_EC", _frozen(self.p_EC).reshape(3))
+            object.__setattr__(self, "R_EC", _frozen(self.R_EC).reshape(3, 3))
+
+    @property
+    def rigid(self) -> bool:
+        """Whether the part is rigidly attached to the end effector."""
+        return self.p_EC is not None
 
 
-def rigid_part(name: str, ellipsoid: Ellipsoid, p_WE) -> RobotPart:
+def rigid_part(name: str, ellipsoid: Ellipsoid, p_WE, R_WE) -> RobotPart:
     """A part rigidly attached to E: its centre moves by dc_E + dtheta_E x (c_C - p_WE)."""
-    x, y, z = np.asarray(ellipsoid.center, dtype=float) - np.asarray(p_WE, dtype=float)
+    p_WE, R_WE = np.asarray(p_WE, dtype=float), np.asarray(R_WE, dtype=float)
+    x, y, z = np.asarray(ellipsoid.center, dtype=float) - p_WE
     J_PE = np.eye(6)
     J_PE[:3, 3:] = [[0.0, z, -y], [-z, 0.0, x], [y, -x, 0.0]]  # -[r]x
-    return RobotPart(name, ellipsoid, J_PE)
+    p_EC = R_WE.T @ (ellipsoid.center - p_WE)
+    return RobotPart(name, ellipsoid, J_PE, p_EC, R_WE.T @ ellipsoid.rotation)
+
+
+@dataclass(frozen=True, eq=False)
+class RobotBody:
+    """The robot body the safety filter protects at one step: its parts, or, when its inputs
+    were unusable (non-finite joint positions), no parts and the reason (the filter stops)."""
+
+    parts: tuple[RobotPart, ...] = ()
+    invalid_reason: str = ""

@@ -177,3 +177,42 @@ def test_link_motion_prediction_against_the_osc(spatial_scene, body):
     for name, values in errors.items():
         assert np.percentile(values, 95) <= ARM_LINK_MARGIN, name
         assert np.max(values) <= 2 * ARM_LINK_MARGIN, name
+
+
+def test_robot_body_source_outputs_the_parts_and_stops_on_bad_joints():
+    from pydrake.math import RigidTransform, RotationMatrix
+
+    from knows_drake.sim.robot_body import PANDA_HOME_Q, panda_model
+    from knows_drake.systems.robot_body import RobotBodySource
+
+    source = RobotBodySource("arm", model=panda_model())
+    context = source.CreateDefaultContext()
+    body = source.body_model
+    body.parts(PANDA_HOME_Q, (0.02, -0.02))
+    p_WE, R_WE = body.end_effector_pose()
+    source.GetInputPort("X_WE").FixValue(context, RigidTransform(RotationMatrix(R_WE), p_WE))
+    source.GetInputPort("gripper").FixValue(context, [0.02, -0.02])
+    source.GetInputPort("q_arm").FixValue(context, list(PANDA_HOME_Q))
+    value = source.GetOutputPort("robot_body").Eval(context)
+    assert [p.name for p in value.parts] == [
+        "hand", "finger1", "finger2", "link3", "link4", "link5", "link6",
+    ]  # fmt: skip
+    assert value.invalid_reason == ""
+    assert value.parts[0].rigid and not value.parts[-1].rigid
+    source.GetInputPort("q_arm").FixValue(context, [0.0, np.nan, 0, 0, 0, 0, 0])
+    value = source.GetOutputPort("robot_body").Eval(context)
+    assert value.parts == () and "finite" in value.invalid_reason
+    gripper = RobotBodySource("gripper")
+    context = gripper.CreateDefaultContext()
+    gripper.GetInputPort("X_WE").FixValue(context, RigidTransform(RotationMatrix(R_WE), p_WE))
+    gripper.GetInputPort("gripper").FixValue(context, [0.02, -0.02])
+    parts = gripper.GetOutputPort("robot_body").Eval(context).parts
+    np.testing.assert_allclose(
+        [p.ellipsoid.center for p in parts], [p.ellipsoid.center for p in value_parts(body)]
+    )
+
+
+def value_parts(body):
+    from knows_drake.sim.robot_body import PANDA_HOME_Q
+
+    return body.parts(PANDA_HOME_Q, (0.02, -0.02), arm=False)

@@ -58,8 +58,6 @@ GRIPPER_PART_NAMES = tuple(GRIPPER_PART_BODIES)
 ARM_LINK_BODIES = {f"link{i}": (f"robot0_link{i}",) for i in (3, 4, 5, 6)}
 ARM_LINK_NAMES = tuple(ARM_LINK_BODIES)
 
-ROBOT_BODIES = ("end_effector", "gripper", "arm")
-
 
 @dataclass(frozen=True)
 class PartShape:
@@ -215,7 +213,7 @@ def gripper_parts(
         if shape.axis_F is not None:
             p_EC = p_EC + q[shape.finger_index] * np.array(shape.axis_F)
         ellipsoid = Ellipsoid(p_WE + R_WE @ p_EC, R_WE @ shape.R_FC, shape.semi_axes)
-        parts.append(rigid_part(name, ellipsoid, p_WE))
+        parts.append(rigid_part(name, ellipsoid, p_WE, R_WE))
     return tuple(parts)
 
 
