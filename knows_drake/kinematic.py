@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from knows_drake.cbf import ACTION_SIZE, CbfQp, FilterStatus, Obstacle, OscActionScaling
+from knows_drake.geometry import Ellipsoid
 
 
 def rotation_from_axis_angle(rotation_vector) -> np.ndarray:
@@ -135,8 +136,6 @@ def random_reach_scene(rng: np.random.Generator, *, clearance: float = 0.04) -> 
     """An obstacle ellipsoid (semi-axes 3-12 cm, random orientation) at the origin, a start 25-40
     cm to one side and a goal on the other side, offset sideways so that it lies beside the
     obstacle (at least `clearance` outside it) while the straight line to it cuts through it."""
-    from knows_drake.geometry import Ellipsoid
-
     while True:
         ellipsoid = Ellipsoid(np.zeros(3), random_rotation(rng), rng.uniform(0.03, 0.12, 3))
         u = rng.normal(size=3)

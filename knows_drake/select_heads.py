@@ -33,8 +33,15 @@ from knows_drake.attention.head_selection import (
     task_phase,
     write_attention_unit,
 )
+from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid, libero_filter_config
+from knows_drake.benchmark.scenarios import episode_scenarios, make_scene
 from knows_drake.benchmark.tasks import parse_cells
+from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+from knows_drake.evaluation import EpisodeRunner
+from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT, load_house_policy
 from knows_drake.policies.loading import default_actions_per_chunk
+from knows_drake.systems.vla_policy import VlaPolicy
+from knows_drake.values import AGENTVIEW, WRIST
 
 CAMERAS = ("agentview", "wrist")
 
@@ -44,14 +51,6 @@ def score_episodes(
 ):
     """HeadScores over `episodes` of each (suite, task, level) cell, and a per-episode log
     (`max_steps` cuts episodes short, e.g. for tests)."""
-    from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid, libero_filter_config
-    from knows_drake.benchmark.scenarios import episode_scenarios, make_scene
-    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
-    from knows_drake.evaluation import EpisodeRunner
-    from knows_drake.policies.house_vla import load_house_policy
-    from knows_drake.systems.vla_policy import VlaPolicy
-    from knows_drake.values import AGENTVIEW, WRIST
-
     policy = load_house_policy(checkpoint, hooked_layers="all")
     config = policy.model.config
     scores = HeadScores(config.layers, config.heads)
@@ -63,9 +62,7 @@ def score_episodes(
             policy, scenarios[0].instruction,
             actions_per_chunk=actions_per_chunk or default_actions_per_chunk("house"),
         )  # fmt: skip
-        diagram = MakeSafeLiberoDiagram(
-            "naive", scene, block, filter_config=libero_filter_config()
-        )
+        diagram = MakeSafeLiberoDiagram("naive", scene, block, filter_config=libero_filter_config())
         runner = EpisodeRunner("naive", diagram, scene, str(checkpoint))
         for scenario in scenarios:
             start = {}
@@ -128,8 +125,6 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.actions_per_chunk < 1:
         parser.error("--actions-per-chunk must be at least 1")
-    from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT
-
     checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     try:
         cells = parse_cells(args.cells)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import os
 import random
@@ -36,6 +37,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
+
+from knows_drake.policies.demos import fingerprint
 
 
 @dataclass
@@ -69,7 +73,7 @@ class TrainConfig:
 
 
 def _seed_everything(seed: int) -> None:
-    import torch
+    import torch  # lazy: torch takes seconds to import
 
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002 - the global RNG that data libraries draw from
@@ -87,7 +91,7 @@ def _datasets(config: TrainConfig) -> list:
     """One LeRobotDataset per --data folder; refuses folders that are not one, and recordings
     whose images or state/action vectors differ in shape (they could not share a model)."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset  # lazy: lerobot imports torch
 
     roots, datasets = _roots(config), []
     for root in roots:
@@ -113,7 +117,7 @@ class PreloadedFrames:
     episode's end (episodes of different datasets are numbered apart, so no chunk crosses)."""
 
     def __init__(self, datasets, model, chunk: int, device, workers: int = 0):
-        import torch
+        import torch  # lazy: torch takes seconds to import
 
         datasets = datasets if isinstance(datasets, (list, tuple)) else [datasets]
         columns = {k: [] for k in ("image", "wrist", "state", "action", "episode", "words")}
@@ -148,7 +152,7 @@ class PreloadedFrames:
         return len(self.state)
 
     def batch(self, indices, generator, shift: int):
-        import torch
+        import torch  # lazy: torch takes seconds to import
 
         steps = indices[:, None] + self.offsets[None]
         valid = steps <= self.episode_end[indices, None]
@@ -165,6 +169,7 @@ class PreloadedFrames:
 
 def _shifted(images, shift: int, generator):
     """uint8 (B, 3, H, W) -> float [0, 1], each image translated by up to `shift` px."""
+    # lazy: torch takes seconds to import
     import torch
     from torch.nn import functional
 
@@ -181,6 +186,7 @@ def _shifted(images, shift: int, generator):
 
 
 def _model_config(config: TrainConfig, datasets):
+    # lazy: house_vla imports torch
     from knows_drake.policies.house_vla import HouseVlaConfig, build_vocabulary
 
     size = datasets[0].meta.features["observation.images.image"]["shape"][0]
@@ -200,7 +206,7 @@ def _model_config(config: TrainConfig, datasets):
 
 
 def _loss(model, batch):
-    import torch
+    import torch  # lazy: torch takes seconds to import
 
     predicted = model(
         batch["observation.images.image"],
@@ -219,7 +225,7 @@ def chunk_errors(model, frames: PreloadedFrames, batch_size: int = 256) -> dict:
     shift, eval mode): "per_offset" (H, 7) mean absolute error at each chunk step and action
     dimension, "label_size" (7,) the labels' mean magnitude, and "l1" the training loss's
     average over all of them (padding after an episode's end left out, as in training)."""
-    import torch
+    import torch  # lazy: torch takes seconds to import
 
     model.eval()
     error = torch.zeros(model.config.chunk, 7, dtype=torch.float64)
@@ -254,10 +260,9 @@ def train(
     `stop_at` saves `last.pt` and exports nothing; running out of `config.time_limit` saves and
     exports the policy as it is (its metadata records the step reached and the steps planned).
     Either way, the same command again continues."""
+    # lazy: torch takes seconds to import, and house_vla imports it
     import torch
-    from tqdm import tqdm
 
-    from knows_drake.policies.demos import fingerprint
     from knows_drake.policies.house_vla import CONFIG, HouseVla, save_checkpoint, warm_start
 
     out = Path(config.out)
@@ -390,8 +395,6 @@ def train(
 
 
 def _combined(fingerprints: list[str]) -> str:
-    import hashlib
-
     return hashlib.sha256("".join(fingerprints).encode()).hexdigest()
 
 
@@ -399,7 +402,7 @@ def _write_loss_curve(out: Path, losses: list[float]) -> None:
     (out / "loss.csv").write_text(
         "step,loss\n" + "".join(f"{i + 1},{v}\n" for i, v in enumerate(losses))
     )
-    try:
+    try:  # lazy: matplotlib is optional (dev extra) and ~1 s to import
         import matplotlib
 
         matplotlib.use("Agg")

@@ -113,7 +113,7 @@ def connect_ray(address: str | None, *, cpus: float = 1) -> bool:
     """Opens this process's Ray session unless one is open: connects to the cluster at `address`
     ("auto", "HOST:PORT"), or with None starts a local one of `cpus` CPUs; FORWARDED_ENV goes
     to the workers. True when it opened one (the caller then calls `ray.shutdown()`)."""
-    import ray
+    import ray  # lazy: Ray is optional, not a dependency
 
     if ray.is_initialized():
         return False
@@ -158,7 +158,7 @@ def run_ray_jobs(
     open, this connects to `address` (None: starts a local cluster of `workers` CPUs) with
     FORWARDED_ENV passed to the workers, and disconnects at the end (stopping a cluster it
     started). Ctrl-C (any exception) cancels the outstanding tasks before it propagates."""
-    try:
+    try:  # lazy: Ray is optional, not a dependency
         import ray
         from ray.exceptions import RayError, RayTaskError
     except ImportError:

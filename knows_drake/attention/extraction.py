@@ -223,6 +223,7 @@ def gemma_queries_keys(
     is used when None). Gemma 3's per-layer-type RoPE: pass
     functools.partial(model.rotary_emb, layer_type=attention.layer_type).
     """
+    # lazy: transformers takes seconds to import (only the pi0.5 backend needs it)
     from transformers.models.gemma.modeling_gemma import apply_rotary_pos_emb
 
     rotary = (

@@ -137,7 +137,7 @@ class HeadScores:
 
 def save_heatmaps(scores: HeadScores, directory) -> list[Path]:
     """One PNG per camera: layer x head mean mass, reach | place | both."""
-    import matplotlib
+    import matplotlib  # lazy: optional (dev extra), ~1 s; only the heatmaps need it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

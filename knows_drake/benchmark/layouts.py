@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+import yaml
 
 from knows_drake.benchmark.obstacles import (
     collision_shape,
@@ -229,8 +230,6 @@ def _parse_spec(raw: Mapping) -> LayoutSpec:
 
 @functools.cache
 def _cached_spec(path: str | None) -> LayoutSpec:
-    import yaml
-
     if path is None:
         text = resources.files("knows_drake.benchmark").joinpath(_SPEC_RESOURCE).read_text()
     else:

@@ -465,7 +465,7 @@ _FREE_JOINT = ({"type": "free", "damping": "0.0005"},)
 @functools.cache
 def _benchmark_object_base() -> type:
     """Base class of the registered models (built lazily: robosuite is slow to import)."""
-    from robosuite.models.objects import MujocoXMLObject
+    from robosuite.models.objects import MujocoXMLObject  # lazy: robosuite takes seconds
 
     class KnowsDrakeBenchmarkObject(MujocoXMLObject):
         """An obstacle or pedestal of the knows-drake benchmark (free joint, like LIBERO's)."""
@@ -500,7 +500,7 @@ def register_benchmark_objects(cache_dir: Path | None = None) -> tuple[str, ...]
     categories.
     """
     ensure_libero_offline()
-    from libero.libero.envs.base_object import OBJECTS_DICT
+    from libero.libero.envs.base_object import OBJECTS_DICT  # lazy: imports robosuite
 
     base = _benchmark_object_base()
     registered = []

@@ -434,7 +434,7 @@ def _obstacle_class_name(category: str) -> str:
 @functools.cache
 def _obstacle_base_class() -> type:
     """The base of all registered obstacle classes (built lazily: robosuite is slow to import)."""
-    from robosuite.models.objects import MujocoXMLObject
+    from robosuite.models.objects import MujocoXMLObject  # lazy: robosuite takes seconds
 
     class SafeLiberoObstacleObject(MujocoXMLObject):
         """A SafeLIBERO obstacle model, built as the fork builds its obstacle objects."""
@@ -640,7 +640,7 @@ class SafeLiberoTree:
         earlier classes. Refuses to shadow a class some other code registered under that name.
         """
         ensure_libero_offline()  # hf-libero: no config prompt, no asset download
-        from libero.libero.envs.base_object import OBJECTS_DICT
+        from libero.libero.envs.base_object import OBJECTS_DICT  # lazy: imports robosuite
 
         registered = []
         for category, xml_path in sorted(self._patched[0].items()):
@@ -678,7 +678,7 @@ class SafeLiberoTree:
     ) -> Any:
         """Build LIBERO's ``OffScreenRenderEnv`` for ``task``, obstacles registered."""
         self.register_obstacle_objects()
-        from libero.libero.envs import OffScreenRenderEnv
+        from libero.libero.envs import OffScreenRenderEnv  # lazy: imports robosuite
 
         kwargs = self.env_kwargs(task, original_scene=original_scene)
         kwargs.update(camera_heights=camera_heights, camera_widths=camera_widths)

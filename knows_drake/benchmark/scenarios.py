@@ -291,7 +291,7 @@ def original_episode_scenarios(
 
 
 def _quat_wxyz(R: np.ndarray) -> np.ndarray:
-    import mujoco
+    import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
     quat = np.empty(4)
     mujoco.mju_mat2Quat(quat, np.asarray(R, dtype=float).reshape(-1))
@@ -574,7 +574,7 @@ def initial_overlaps(
     """(obstacle or pedestal, other body, depth in m) for every contact deeper than
     `tolerance` at the scenario's initial state, before any settling step: a layout must not
     start its obstacle inside something (it would be thrown out while settling)."""
-    import mujoco
+    import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
     scene.reset(scenario.init_state, seed=ENV_SEED, settle_steps=0)
     model, data = scene.model, scene.data

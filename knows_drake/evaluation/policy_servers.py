@@ -10,15 +10,15 @@ import socket
 import threading
 import time
 
+from knows_drake.policies import server
+
 
 class _PolicyServerActor:
     """Runs the server's command line in a thread of this actor's process, so that it lives and
     dies with the actor (and holds the actor's GPU: Ray sets CUDA_VISIBLE_DEVICES)."""
 
     def __init__(self, argv: list[str], startup_timeout_s: float):
-        import ray
-
-        from knows_drake.policies import server
+        import ray  # lazy: Ray is optional, not a dependency
 
         with socket.socket() as probe:  # a free port on this node
             probe.bind(("", 0))
@@ -59,7 +59,7 @@ def start_policy_servers(
     actors of `gpus_per_server` GPUs each, in this process's Ray session, and returns (actors,
     their ws:// URLs). `server_args`: more of the server's flags (e.g. --attention-layer 9
     --attention-head 0). The servers go when the actors do (`ray.kill`, or the session's end)."""
-    import ray
+    import ray  # lazy: Ray is optional, not a dependency
 
     if count < 1:
         raise ValueError(f"count must be at least 1, got {count}")

@@ -40,6 +40,7 @@ def fit_enclosing_ellipsoid(points, *, min_semi_axis: float = DEFAULT_MIN_SEMI_A
     vertices = _hull_vertices(points)
     if vertices is not None:
         try:
+            # lazy: Drake's optimization module (~0.2 s) stays out of importing geometry
             from pydrake.geometry.optimization import Hyperellipsoid
 
             fit = Hyperellipsoid.MinimumVolumeCircumscribedEllipsoid(vertices.T)
@@ -52,7 +53,7 @@ def fit_enclosing_ellipsoid(points, *, min_semi_axis: float = DEFAULT_MIN_SEMI_A
 
 def _hull_vertices(points: np.ndarray) -> np.ndarray | None:
     """The convex hull's vertices, or None if the points span less than three dimensions."""
-    from scipy.spatial import ConvexHull, QhullError
+    from scipy.spatial import ConvexHull, QhullError  # lazy: scipy.spatial takes ~0.6 s
 
     centered = points - points.mean(axis=0)
     singular_values = np.linalg.svd(centered, compute_uv=False)
@@ -65,6 +66,7 @@ def _hull_vertices(points: np.ndarray) -> np.ndarray | None:
 
 
 def _affine_ball_fit(points: np.ndarray, min_semi_axis: float) -> Ellipsoid:
+    # lazy: Drake's optimization module (~0.2 s) stays out of importing geometry
     from pydrake.geometry.optimization import AffineBall
 
     try:

@@ -576,7 +576,7 @@ class ObjectEllipsoidTracker:
 
     def _reassociate(self, state, frames, masks, mask_labels):
         """Assigns the segmenter's labels to tracks by colour and distance (Hungarian)."""
-        from scipy.optimize import linear_sum_assignment
+        from scipy.optimize import linear_sum_assignment  # lazy: scipy.optimize takes ~0.8 s
 
         candidates = list(
             dict.fromkeys(

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+from pydrake.math import RotationMatrix
 
 from knows_drake.policies.interface import ActionChunk, Observation, Policy
 
@@ -19,8 +20,6 @@ from knows_drake.policies.interface import ActionChunk, Observation, Policy
 def proprio_state(X_WE: np.ndarray, fingers) -> np.ndarray:
     """LIBERO's 8-D proprioception from a 4x4 pose and the two finger joint positions:
     [p_WE (3), axis-angle of R_WE (3), fingers (2)]."""
-    from pydrake.math import RotationMatrix
-
     X_WE = np.asarray(X_WE, dtype=float)
     angle_axis = RotationMatrix(X_WE[:3, :3]).ToAngleAxis()
     return np.concatenate(

@@ -1,4 +1,4 @@
-"""Demonstrations from the scripted expert, saved as a LeRobotDataset (issue 5).
+"""Demonstrations from the scripted expert, saved as a LeRobotDataset.
 
 Obstacle-free LIBERO (as LIBERO's own training data has no obstacles): for each task, either
 LIBERO's fixed initial states (`layouts="libero"`: episode e uses init state e, with
@@ -24,12 +24,39 @@ import hashlib
 import json
 import logging
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
+from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid, libero_filter_config
+from knows_drake.benchmark.init_states import load_init_states
+from knows_drake.benchmark.tasks import (
+    SAFELIBERO_LEVELS,
+    SUITES,
+    TASKS_PER_SUITE,
+    safelibero_task,
+)
+from knows_drake.geometry import Ellipsoid
+from knows_drake.policies.chunking import proprio_state
+from knows_drake.policies.deflection import (
+    DEFLECTION_SEED,
+    InvisibleObstacleFilter,
+    sample_invisible_obstacle,
+)
+from knows_drake.policies.interface import Observation
+from knows_drake.policies.scripted_expert import (
+    ScriptedExpert,
+    UnsupportedTaskError,
+    derive_plan,
+    fixed_targets_from_scene,
+)
+from knows_drake.sim.libero_scene import LiberoScene
+from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
+from knows_drake.values import AGENTVIEW, WRIST
 from knows_drake.workers import run_jobs
 
 logger = logging.getLogger(__name__)
@@ -41,13 +68,6 @@ IMAGE_KEYS = {"agentview": "observation.images.image", "wrist": "observation.ima
 def demo_tasks() -> list[tuple[str, str, str]]:
     """(LIBERO suite, task name, instruction) of every task of the SafeLIBERO benchmark (the 16
     of level I and the goal suite's level II swap), each once."""
-    from knows_drake.benchmark.tasks import (
-        SAFELIBERO_LEVELS,
-        SUITES,
-        TASKS_PER_SUITE,
-        safelibero_task,
-    )
-
     seen = {}
     for suite in SUITES:
         for level in SAFELIBERO_LEVELS:
@@ -73,16 +93,11 @@ def features(image_size: int, video: bool = False) -> dict:
 
 def scene_proprio_state(scene) -> np.ndarray:
     """[p_WE (3), axis-angle of R_WE (3), finger positions (2)] as LIBERO policies read it."""
-    from knows_drake.policies.chunking import proprio_state
-
     return proprio_state(scene.X_WE().matrix(), scene.gripper_qpos())
 
 
 def scene_observation(scene, instruction: str):
     """What a VLA sees in `scene` now (the same images and state the demonstrations record)."""
-    from knows_drake.policies.interface import Observation
-    from knows_drake.values import AGENTVIEW, WRIST
-
     return Observation(
         agentview_rgb=np.array(scene.rgb(AGENTVIEW)),
         wrist_rgb=np.array(scene.rgb(WRIST)),
@@ -106,11 +121,6 @@ _SCENES: dict = {}  # per process: the scene of the task it used last
 def task_scene(libero_suite: str, name: str, image_size: int):
     """(scene with both cameras, the task's LIBERO init states) of an obstacle-free task; this
     process's scene of the same task is reused (building one takes seconds)."""
-    from knows_drake.benchmark.init_states import load_init_states
-    from knows_drake.sim.libero_scene import LiberoScene
-    from knows_drake.sim.libero_setup import task_bddl_file, task_init_states_file
-    from knows_drake.values import AGENTVIEW, WRIST
-
     key = (libero_suite, name, image_size)
     if key not in _SCENES:
         for old in _SCENES.values():
@@ -182,9 +192,6 @@ def record_episode(
     obstacle which is not in the scene (knows_drake.policies.deflection, seeded by the
     episode); labels stay the expert's own actions, so the frames show it carrying on after a
     safety filter has pushed it off its path."""
-    from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
-    from knows_drake.sim.libero_setup import task_bddl_file
-
     scene, init_states = task_scene(libero_suite, name, image_size)
     reset_task_scene(scene, init_states, episode, layouts)
     plan = derive_plan(task_bddl_file(libero_suite, name))
@@ -226,15 +233,6 @@ def record_episode(
 def invisible_obstacle_filter(scene, plan, episode: int):
     """The InvisibleObstacleFilter of `episode` in a freshly reset `scene` (its first
     pick-and-place step's object and destination), or None if no obstacle keeps clear."""
-    from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid, libero_filter_config
-    from knows_drake.geometry import Ellipsoid
-    from knows_drake.policies.deflection import (
-        DEFLECTION_SEED,
-        InvisibleObstacleFilter,
-        sample_invisible_obstacle,
-    )
-    from knows_drake.policies.scripted_expert import fixed_targets_from_scene
-
     step = plan.steps[0]
     target = ground_truth_ellipsoid(scene, step.object_name)
     if step.destination.kind == "fixture_region":
@@ -294,13 +292,7 @@ def record_demonstrations(
     again with the same arguments records only the shards it had not finished.
     """
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    import shutil
-
-    from lerobot.datasets.aggregate import aggregate_datasets
-    from tqdm import tqdm
-
-    from knows_drake.policies.scripted_expert import UnsupportedTaskError, derive_plan
-    from knows_drake.sim.libero_setup import task_bddl_file
+    from lerobot.datasets.aggregate import aggregate_datasets  # lazy: lerobot imports torch
 
     if layouts not in LAYOUTS:
         raise ValueError(f"layouts must be one of {LAYOUTS}, got {layouts!r}")
@@ -347,6 +339,7 @@ def record_demonstrations(
         key=lambda job: -max_steps_for(job.libero_suite),
     )
     bar.update(len(jobs) - len(todo))
+
     def finished(job, result) -> None:
         results[job.shard] = result
         bar.update()
@@ -421,10 +414,8 @@ def _job_key(job: _ShardJob) -> list:
 
 def record_shard(job: _ShardJob) -> tuple[int, int]:
     """Renders and writes one shard's episodes as a LeRobotDataset: (episodes kept, frames)."""
-    import shutil
-
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset  # lazy: lerobot imports torch
 
     shutil.rmtree(job.shard, ignore_errors=True)  # unfinished, or from another job
     dataset = None

@@ -295,7 +295,7 @@ def fixed_targets_from_scene(plan: PickPlacePlan, scene) -> dict[str, FixedTarge
     collision geometry under the region's footprint (the stove's burner plate, the cabinet
     top, the table), measured from the live MuJoCo model.
     """
-    import mujoco
+    import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
     env = scene.env.env
     model, data = scene.model, scene.data
@@ -328,7 +328,7 @@ def fixed_targets_from_scene(plan: PickPlacePlan, scene) -> dict[str, FixedTarge
 def fixture_boxes_from_scene(scene) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """World boxes (lo_W, hi_W) of the collision geometry of each BDDL fixture of a
     LiberoScene (the table, part of the arena, is not among them)."""
-    import mujoco
+    import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
     env = scene.env.env
     model, data = scene.model, scene.data

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from knows_drake.sim.libero_setup import ensure_libero_offline
+from knows_drake.sim.object_geometry import collision_geoms, geom_world_points
 from knows_drake.values import (
     ACTION_SIZE,
     CAMERA_NAMES,
@@ -95,6 +96,7 @@ def validate_action(action) -> np.ndarray:
 def _gl_context_class():
     """MuJoCo's GL context for the MUJOCO_GL in force now (mujoco picks it once, at import)."""
     backend = os.environ.get("MUJOCO_GL", "").lower()
+    # lazy: a backend module imports only where its GL library exists
     if backend == "egl":
         from mujoco.egl import GLContext
     elif backend == "osmesa":
@@ -112,7 +114,7 @@ class _OffscreenRenderer:
     """
 
     def __init__(self, model, height: int, width: int, *, fast: bool):
-        import mujoco
+        import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
         self._mujoco = mujoco
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
@@ -224,7 +226,7 @@ class LiberoScene:
     ):
         """`image_size` is (height, width) or one number for square images, for all cameras."""
         ensure_libero_offline()
-        from libero.libero.envs.env_wrapper import ControlEnv
+        from libero.libero.envs.env_wrapper import ControlEnv  # lazy: robosuite, seconds
 
         self._bddl_file = Path(bddl_file)
         if not self._bddl_file.is_file():
@@ -268,7 +270,7 @@ class LiberoScene:
         return tuple(self._model.camera(i).name for i in range(self._model.ncam))
 
     def _index_bodies_and_geoms(self):
-        import mujoco
+        import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
         model, env = self._model, self._env.env
         robot = env.robots[0]
@@ -395,7 +397,7 @@ class LiberoScene:
     def _synchronise(self):
         self._require_episode()
         if self._needs_forward:
-            import mujoco
+            import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
             mujoco.mj_forward(self._model, self._data)
             self._needs_forward = False
@@ -454,7 +456,7 @@ class LiberoScene:
         Call it between steps (e.g. every step for a scripted moving obstacle); the next step's
         physics starts from this pose.
         """
-        import mujoco
+        import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
         self._require_episode()
         if name not in self._free_joint:
@@ -561,7 +563,7 @@ class LiberoScene:
         self._make_normal(name)
 
     def _drive_kinematic(self, name: str, pose_fn: KinematicPoseFn) -> None:
-        import mujoco
+        import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
         def pose_at(step: int) -> Pose | None:
             pose = pose_fn(step)
@@ -661,8 +663,6 @@ class LiberoScene:
         """World-frame points on an instance's geoms (mesh vertices, box corners, samples on
         round primitives), whose convex hull is the instance's geometry: privileged ground truth
         for ellipsoid fits."""
-        from knows_drake.sim.object_geometry import collision_geoms, geom_world_points
-
         self._synchronise()
         geoms = self.geom_ids(instance)
         if collision_only:

@@ -146,7 +146,7 @@ def ensure_libero_offline() -> LiberoPaths:
     if sys.platform.startswith("linux"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless; mujoco reads it once, at import
 
-    import libero.libero as libero_paths  # only now: it reads the config at import
+    import libero.libero as libero_paths  # lazy: it reads the config (set above) at import
 
     if not hasattr(libero_paths, "_assets_path_cache") or not hasattr(
         libero_paths, "get_assets_path"

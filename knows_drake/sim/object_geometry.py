@@ -20,7 +20,7 @@ _CIRCLE = np.column_stack([np.cos(_ANGLES), np.sin(_ANGLES)])
 
 def geom_local_points(geom_type: int, size: np.ndarray, mesh_vertices=None) -> np.ndarray:
     """Points on (or, for round shapes, spanning the hull of) one geom in its own frame."""
-    import mujoco
+    import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
     kind = mujoco.mjtGeom
     if geom_type == kind.mjGEOM_MESH:
