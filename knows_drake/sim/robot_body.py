@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from knows_drake.geometry import Ellipsoid, fit_enclosing_ellipsoid
+from knows_drake.sim.libero_setup import ensure_libero_offline
 from knows_drake.sim.object_geometry import collision_geoms, geom_world_points
 from knows_drake.values import RobotPart, rigid_part
 
@@ -238,7 +239,7 @@ class RobotBodyModel:
         link_shapes: Mapping[str, PartShape] | None = None,
         link_margin: float = ARM_LINK_MARGIN,
     ):
-        import mujoco
+        import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
         self._mujoco = mujoco
         self._model = copy.deepcopy(model)
@@ -338,9 +339,8 @@ def panda_model():
     """The robot alone (robosuite's Panda arm with its Panda gripper, no mount or scene) as an
     MjModel: for tests and benchmarks that need the arm's kinematics without a LIBERO scene. Its
     world frame is the robot's base frame."""
-    from knows_drake.sim.libero_setup import ensure_libero_offline
-
     ensure_libero_offline()
+    # lazy: robosuite takes seconds to import
     from robosuite.models.grippers import gripper_factory
     from robosuite.models.robots import Panda
 
