@@ -25,12 +25,13 @@ import http
 import logging
 import threading
 import time
+import weakref
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from websockets.exceptions import ConnectionClosed
-from websockets.sync.server import serve
+from websockets.sync.server import ServerConnection, serve
 
 from knows_drake.policies.interface import ACTION_SIZE, STATE_SIZE, Observation
 from knows_drake.policies.loading import load_vla, vla_kind
@@ -127,7 +128,8 @@ class PolicyServer:
         self._thread: threading.Thread | None = None
         self._closer: threading.Thread | None = None
         self._stopped = False
-        self._connections: set = set()
+        self._connections: set = set()  # open, served by _handle
+        self._all_connections = weakref.WeakSet()  # from accept on, the handshake included
         self._connections_lock = threading.Lock()
         self._server = serve(
             self._handle,
@@ -136,10 +138,11 @@ class PolicyServer:
             compression=None,
             max_size=self.max_message_bytes,
             # Frames buffered per connection before reading pauses (websockets' default: 16).
-            max_queue=2,
+            max_queue=1,
             open_timeout=open_timeout_s,
-            close_timeout=2.0,
+            close_timeout=1.0,
             process_request=self._process_request,
+            create_connection=self._new_connection,
         )
         self.host, self.port = self._server.socket.getsockname()[:2]
 
@@ -164,11 +167,12 @@ class PolicyServer:
         while self._thread.is_alive():
             self._thread.join(0.5)  # a timed wait, so that Ctrl-C gets through
 
-    def stop(self, grace_s: float = 2.0) -> None:
+    def stop(self, grace_s: float = 1.0) -> None:
         """Stops accepting and closes open connections (code 1001), waiting at most `grace_s`
-        for a connection to close politely (an inference under way finishes first); one still
-        open then (its client is not reading) has its socket shut down, and the wait ends
-        after `grace_s` more. Idempotent; safe right after construction."""
+        for them to close politely; the sockets of those still open then (a client that is not
+        reading, or still in its handshake) are shut down, and the wait ends after `grace_s`
+        more. An inference under way runs to its end; its reply is dropped. Idempotent; safe
+        right after construction."""
         with self._connections_lock:
             first, self._stopped = not self._stopped, True
         if first:
@@ -183,7 +187,7 @@ class PolicyServer:
         self._closer.join(grace_s)
         if self._closer.is_alive():
             with self._connections_lock:
-                stuck = list(self._connections)
+                stuck = list(self._all_connections)
             logger.warning("shutting down %d connection(s) that did not close", len(stuck))
             for connection in stuck:
                 shut_down_socket(connection)
@@ -191,7 +195,7 @@ class PolicyServer:
         if self._thread is not threading.current_thread():
             self._thread.join(grace_s)
         if self._closer.is_alive():
-            logger.warning("a connection still opening holds the server for a few seconds more")
+            logger.warning("the server did not close within %g s", 3 * grace_s)
 
     def __enter__(self) -> PolicyServer:
         return self.start()
@@ -200,6 +204,12 @@ class PolicyServer:
         self.stop()
 
     # one connection (a thread of the websockets server)
+    def _new_connection(self, *args, **kwargs) -> ServerConnection:
+        connection = ServerConnection(*args, **kwargs)
+        with self._connections_lock:
+            self._all_connections.add(connection)  # so that stop() can reach a handshake
+        return connection
+
     def _process_request(self, connection, request):
         if request.path == "/healthz":  # as openpi's server
             return connection.respond(http.HTTPStatus.OK, "OK\n")
