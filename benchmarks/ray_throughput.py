@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     print(f"{total} episodes ({arguments.cells}, {arguments.methods}, {arguments.policy}), "
           f"{len(jobs)} jobs, {os.cpu_count()} CPUs", file=sys.stderr)  # fmt: skip
 
-    import ray
+    import ray  # lazy: Ray is optional (the ray extra)
 
     lines = [
         "| workers | process ep/s | Ray ep/s | Ray / process | Ray start s "

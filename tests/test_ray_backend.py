@@ -218,9 +218,16 @@ def _rows(path: Path) -> dict[str, dict]:
 
 @pytest.fixture(scope="module")
 def process_rows(tmp_path_factory):
-    """The process pool's rows of the episodes (one in-process worker)."""
-    path = tmp_path_factory.mktemp("process") / "rows.jsonl"
-    _run_command(path, "--workers", "1")
+    """The process pool's rows of the episodes (one in-process worker), run once per session
+    even when pytest-xdist spreads this module over several workers."""
+    from filelock import FileLock  # lazy: installed with Ray, which this module may skip without
+
+    path = tmp_path_factory.getbasetemp().parent / "ray_backend_process_rows.jsonl"
+    with FileLock(f"{path}.lock"):
+        if not path.exists():
+            partial = tmp_path_factory.mktemp("process") / "rows.jsonl"
+            _run_command(partial, "--workers", "1")
+            partial.replace(path)
     rows = _rows(path)
     assert sorted(rows) == ["spatial/0/II/0", "spatial/0/II/6"]
     assert not any(row["error"] for row in rows.values())
@@ -356,3 +363,38 @@ def test_two_node_cluster_survives_a_killed_worker_with_every_row_once(
     assert _rows(path) == process_rows
     assert "failed=0, retried=1" in err
     assert len(list(pids.iterdir())) >= 2  # the retry ran in another worker process
+
+
+@pytest.mark.slow
+def test_ctrl_c_cancels_the_tasks_and_stops_the_local_cluster(tmp_path):
+    """SIGINT to a run on a local Ray it started, once a task runs: the command ends promptly,
+    writes no row, and leaves no process of its cluster behind."""
+    folder = Path(tempfile.mkdtemp(prefix="kdint", dir="/tmp"))  # Ray's temp root for this run
+    pids = tmp_path / "pids"
+    pids.mkdir()
+    path = tmp_path / "rows.jsonl"
+    process = _run_command(
+        path, "--backend", "ray", "--workers", "1",
+        env={PID_DIR_ENV: str(pids), "RAY_TMPDIR": str(folder)}, wait=False,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 180
+        while not any(pids.iterdir()) and time.monotonic() < deadline:
+            assert process.poll() is None, process.communicate()[1][-3000:]
+            time.sleep(0.2)
+        assert any(folder.iterdir()), "Ray did not use RAY_TMPDIR"
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=60)
+        assert process.returncode != 0 and "KeyboardInterrupt" in err
+        assert not path.exists()
+        deadline = time.monotonic() + 20
+        while _processes_mentioning(str(folder)) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert _processes_mentioning(str(folder)) == [], "Ray processes left running"
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+        for pid in _processes_mentioning(str(folder)):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        shutil.rmtree(folder, ignore_errors=True)
