@@ -18,8 +18,8 @@ collision rules apart; --by-level pools the cells of each level instead (the pap
     python benchmarks/safelibero_sweep.py --backend ray --ray-address auto --workers 0 \
         --cells all:I,all:II --methods no_cbf,naive --results sweep.jsonl   # a Ray cluster
     python benchmarks/safelibero_sweep.py --backend ray --ray-address auto --workers 0 \
-        --policy lerobot/pi05_libero_finetuned --policy-servers 8 --cells all:II \
-        --methods no_cbf --results pi05.jsonl       # pi0.5: 8 servers of one GPU, on the cluster
+        --policy lerobot/pi05_libero_finetuned --policy-servers 8 --image-size 224 \
+        --cells all:II --methods no_cbf --results pi05.jsonl   # pi0.5: 8 one-GPU servers
 """
 
 from __future__ import annotations
@@ -179,7 +179,7 @@ def main(argv=None) -> int:
         finally:
             bar.close()
             if started:
-                import ray
+                import ray  # lazy: Ray is optional (the ray extra)
 
                 ray.shutdown()
     rows = []
