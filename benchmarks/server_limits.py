@@ -41,6 +41,11 @@ import threading
 import time
 
 import numpy as np
+from websockets.exceptions import ConnectionClosed, InvalidHandshake
+from websockets.sync.client import connect
+
+from knows_drake.policies.interface import ActionChunk
+from knows_drake.policies.server import PolicyServer
 
 try:
     from knows_drake.policies.wire import packb, unpackb
@@ -78,8 +83,6 @@ class StubPolicy:
         pass
 
     def infer(self, observation):
-        from knows_drake.policies.interface import ActionChunk
-
         return ActionChunk(np.zeros((self.chunk_length, 7)))
 
     def attention_reader(self, layer=None, head=None, camera="agentview"):
@@ -88,8 +91,6 @@ class StubPolicy:
 
 def serve_stub(image_size: int | None) -> None:
     """Serves StubPolicy on a free port; prints `serving on URI`; stops on SIGINT."""
-    from knows_drake.policies.server import PolicyServer
-
     policy = StubPolicy()
     size = (image_size, image_size) if image_size else None
     try:
@@ -172,9 +173,6 @@ def family_frame(family: str, limit: int, side: int) -> bytes:
 
 
 def client_run(uri: str, frame: bytes, requests: int, read: bool) -> None:
-    from websockets.exceptions import ConnectionClosed, InvalidHandshake
-    from websockets.sync.client import connect
-
     for _ in range(requests):
         try:
             with connect(uri, max_size=None, open_timeout=10) as connection:
@@ -229,8 +227,6 @@ def measure_family(family: str, arguments) -> dict:
         command += ["--image-size", str(arguments.image_size)]
     process, uri = start_server(command)
     try:
-        from websockets.sync.client import connect
-
         with connect(uri, max_size=None) as connection:
             metadata = unpackb(connection.recv(timeout=10))
             side = arguments.image_size or 512
