@@ -4,14 +4,15 @@ the notebooks use them.
 - `EvaluationOptions`: one run (cell, methods, episodes, policy, filter settings);
 - `EpisodeRunner`: the episode protocol over a built diagram;
 - `RunnerCache`, `run_one`, `episode_runner`: policies, scenes and runners reused in a process;
-- `run`, `run_episodes`, `pending_jobs`: episodes over the one worker pool, each finished row
-  appended to the resumable results file.
+- `run`, `run_episodes`, `pending_jobs`: episodes over the one worker pool (processes or Ray),
+  each finished row appended to the resumable results file; `EpisodeProgress`, its bar.
 """
 
 from knows_drake.evaluation.episodes import EpisodeRunner, privileged_targets
 from knows_drake.evaluation.options import POLICIES, EvaluationOptions, episode_list
 from knows_drake.evaluation.runners import (
     EpisodeJob,
+    EpisodeProgress,
     RunnerCache,
     episode_runner,
     missing_attention_unit,
@@ -26,6 +27,7 @@ from knows_drake.evaluation.runners import (
 __all__ = [
     "POLICIES",
     "EpisodeJob",
+    "EpisodeProgress",
     "EpisodeRunner",
     "EvaluationOptions",
     "RunnerCache",
