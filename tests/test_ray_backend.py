@@ -27,6 +27,8 @@ from knows_drake.evaluation.runners import lost_results, route_to_servers
 from knows_drake.run import parse_args
 from knows_drake.workers import PID_DIR_ENV, JobLostError, run_jobs
 
+from .benchmark_scripts import load_script
+
 ray = pytest.importorskip(
     "ray", reason="the Ray backend's tests need Ray: pip install 'ray>=2.40' (the ray extra)"
 )
@@ -64,6 +66,23 @@ def test_run_refuses_bad_backend_flags(argv, capsys):
         parse_args(["--policy", "expert", *argv])
     assert exit_info.value.code == 2
     assert "error:" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--ray-address", "auto"], "need --backend ray"),
+        (["--policy-servers", "2"], "needs --backend ray"),
+        (["--backend", "ray", "--policy-servers", "http://x"], "give N, or ws://"),
+        (["--backend", "ray", "--workers", "0"], "0 only with --ray-address"),
+    ],
+)
+def test_sweep_refuses_bad_backend_flags(argv, message, tmp_path):
+    sweep = load_script("safelibero_sweep.py")
+    with pytest.raises(SystemExit, match=message):
+        sweep.main([*argv, "--results", str(tmp_path / "r.jsonl")])
+    assert sweep.policy_servers("ws://a:1, ws://b:2") == (("ws://a:1", "ws://b:2"), 0)
+    assert sweep.policy_servers("3") == ((), 3)
 
 
 def test_run_jobs_refuses_an_unknown_backend():
