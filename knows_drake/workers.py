@@ -51,7 +51,8 @@ def run_jobs(
     others go on), else the exception ends the call.
 
     `backend="ray"` runs each job as a Ray task (see `run_ray_jobs`) instead, on the cluster
-    at `ray_address` ("auto", "HOST:PORT"; None: a local one of `workers` CPUs)."""
+    at `ray_address` ("auto", "HOST:PORT"; None: a local one of `workers` CPUs); the resources,
+    `max_retries` and `on_retry` are Ray's alone (a process pool's dead worker ends the call)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     if backend == "ray":
