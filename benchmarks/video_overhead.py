@@ -50,7 +50,9 @@ class RenderCounter:
         self.count, self.cpu_s = 0, 0.0
 
 
-def run_pairs(runner, scenario, video_dir, repeats: int, renders: RenderCounter) -> list[dict]:
+def run_pairs(
+    runner, scenario, video_dir, repeats: int, renders: RenderCounter, stride: int = 1
+) -> list[dict]:
     """One dict per alternating pair: wall and CPU time, renders, the video's own CPU time."""
     from knows_drake.visualization import EpisodeVisualization
 
@@ -61,7 +63,7 @@ def run_pairs(runner, scenario, video_dir, repeats: int, renders: RenderCounter)
             renders.reset()
             wall, cpu = time.perf_counter(), time.process_time()
             if with_video:
-                viz = EpisodeVisualization(video_dir=video_dir)
+                viz = EpisodeVisualization(video_dir=video_dir, video_options={"stride": stride})
                 result = viz.run(runner, scenario)  # finish() flushes the encoder: counted
                 if viz.errors:
                     raise RuntimeError(f"the video failed: {viz.errors}")
@@ -97,6 +99,9 @@ def main(argv=None) -> int:
     parser.add_argument("--episode", type=int, default=0)
     parser.add_argument("--steps", type=int, help="cut the episode to this many steps")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--stride", type=int, default=1, help="a video frame every STRIDE steps (EpisodeVideo)"
+    )
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from knows_drake.evaluation import EvaluationOptions, episode_runner, scenarios_for
@@ -120,13 +125,14 @@ def main(argv=None) -> int:
             EpisodeVisualization(video_dir=video_dir).run(
                 runner, dataclasses.replace(scenario, max_steps=3)
             )
-            pairs = run_pairs(runner, scenario, video_dir, args.repeats, renders)
+            pairs = run_pairs(runner, scenario, video_dir, args.repeats, renders, args.stride)
             for pair in pairs:
                 print(setting, {k: round(v, 3) for k, v in pair.items()}, flush=True)
             rows.append((policy, method, pairs))
     print()
     print(f"{args.suite}/{args.task} level {args.level} episode {args.episode}, {args.repeats} "
-          f"alternating pairs (fastest of each), {os.cpu_count()} CPUs")  # fmt: skip
+          f"alternating pairs (fastest of each), a frame every {args.stride} step(s), "
+          f"{os.cpu_count()} CPUs")  # fmt: skip
     print("| policy | method | steps | wall without (s) | wall with video (s) | wall added | "
           "CPU without (s) | CPU with (s) | CPU added | overlays + encoding ms / frame | "
           "renders added | video's own work / CPU without |")  # fmt: skip

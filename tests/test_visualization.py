@@ -182,6 +182,14 @@ def test_video_writer_round_trip(tmp_path):
     path = video.close()
     assert read_video(path) == (7, 128, 96)
 
+    # A frame every 4 control steps plays at 20 / 4 fps: real time.
+    import av
+
+    video = EpisodeVideo(tmp_path / "s.mp4", NoDiagram(), view_size=64, strip_height=32, stride=4)
+    video.write(np.zeros((video.height, video.width, 3), np.uint8))
+    with av.open(str(video.close())) as container:
+        assert container.streams.video[0].average_rate == 5
+
 
 def test_roles_first_match_wins():
     from knows_drake.visualization.roles import object_roles

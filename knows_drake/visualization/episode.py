@@ -7,8 +7,8 @@ from pathlib import Path
 
 from knows_drake.visualization.scene_geometry import object_points, table_top
 
-# The LIBERO table seen from above its front left edge, facing the robot (W: the robot's base
-# lies towards -x, z up; the table top is at about z = 0.9 m).
+# The LIBERO table seen from above its far corner, facing the robot (W: the robot's base lies
+# towards -x, z up; the table top is at about z = 0.9 m).
 CAMERA_IN_WORLD = (0.5, 0.55, 1.55)
 CAMERA_TARGET = (-0.1, 0.05, 0.95)
 
@@ -24,7 +24,8 @@ class EpisodeVisualization:
     """Watches episodes: `meshcat` (a pydrake Meshcat, or True to start one and print its URL)
     draws each tick live; `html_path` saves each episode's Meshcat recording as one
     self-contained HTML page; `video_dir` writes one MP4 per episode (agent view and wrist,
-    overlays: knows_drake.visualization.video).
+    overlays: knows_drake.visualization.video). `video_options` go to EpisodeVideo,
+    `drawing_options` to MeshcatFilterDrawing.
 
     `html_path` may hold "{stem}" (the episode's episode_stem); without it, every episode
     writes the same file. Use:
@@ -42,7 +43,7 @@ class EpisodeVisualization:
         html_path: Path | str | None = None,
         video_dir: Path | str | None = None,
         video_options: dict | None = None,
-        visualizer_options: dict | None = None,
+        drawing_options: dict | None = None,
     ):
         if meshcat is True or (meshcat is None and html_path is not None):
             from pydrake.geometry import Meshcat
@@ -55,7 +56,7 @@ class EpisodeVisualization:
         self.html_path = None if html_path is None else str(html_path)
         self.video_dir = None if video_dir is None else Path(video_dir)
         self._video_options = dict(video_options or {})
-        self._visualizer_options = dict(visualizer_options or {})
+        self._drawing_options = dict(drawing_options or {})
         self._runner = None
         self._recorder = None
         self._video = None
@@ -73,7 +74,7 @@ class EpisodeVisualization:
             from knows_drake.visualization.meshcat_episode import MeshcatEpisodeRecorder
 
             self._recorder = MeshcatEpisodeRecorder(
-                self.meshcat, runner.diagram, **self._visualizer_options
+                self.meshcat, runner.diagram, **self._drawing_options
             )
         return self
 

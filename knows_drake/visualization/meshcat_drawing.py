@@ -191,8 +191,6 @@ class MeshcatFilterDrawing:
         m.SetProperty(path + "/shaft", "scale", [1.0, 1.0, length], time)
         m.SetTransform(path + "/head", RigidTransform([0, 0, length]), time)
 
-    # ------------------------------------------------------------------ the publisher
-
     # ------------------------------------------------------------------ one tick
 
     def Draw(self, view: FilterView) -> None:
@@ -236,7 +234,11 @@ class MeshcatFilterDrawing:
                 self._meshcat.SetProperty(path, "visible", False, time)
                 continue
             obstacle = by_name[label].ellipsoid
-            n = separating_normal(robot, obstacle)
+            try:
+                n = separating_normal(robot, obstacle)
+            except RuntimeError:  # the SOCP failed: no plane to show this tick
+                self._meshcat.SetProperty(path, "visible", False, time)
+                continue
             p = separating_point(robot, obstacle, n)
             self._meshcat.SetProperty(path, "visible", True, time)
             self._meshcat.SetTransform(

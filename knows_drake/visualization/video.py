@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 import zlib
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -80,6 +81,9 @@ class EpisodeVideo:
         view_size: each view's side in the video (the renders are scaled up to it).
         strip_height: the barrier strip's height in pixels; strip_steps: the steps it spans.
         h_range: the barrier values (m) the strip spans, bottom to top.
+        fps: the control rate; stride: a frame every `stride` steps (the video plays at
+            fps / stride, in real time), for methods that render no camera themselves, where
+            the video's renders are most of its cost. The barrier strip keeps every step.
         crf, preset: libx264's quality and speed.
     """
 
@@ -96,6 +100,7 @@ class EpisodeVideo:
         strip_steps: int = 200,
         h_range: tuple[float, float] = (-0.02, 0.2),
         fps: float = 20.0,
+        stride: int = 1,
         crf: int = 23,
         preset: str = "veryfast",
     ):
@@ -114,6 +119,9 @@ class EpisodeVideo:
         self._stops: list[int] = []
         self._grid = None  # the latest attention grid (held between inferences)
         self.frames = 0
+        if int(stride) < 1:
+            raise ValueError(f"EpisodeVideo: stride must be at least 1, got {stride}")
+        self._stride = int(stride)
         # Process CPU seconds per part: reading the tick (evaluations the diagram shares, and
         # renders no one else asked for), drawing the overlays, encoding.
         self.cpu_s = {"inputs": 0.0, "drawing": 0.0, "encoding": 0.0}
@@ -121,7 +129,9 @@ class EpisodeVideo:
         self.height = self._view + self._strip_height
         self._container = av.open(str(self.path), mode="w")
         self._stream = self._container.add_stream(
-            "libx264", rate=int(round(fps)), options={"crf": str(crf), "preset": preset}
+            "libx264",
+            rate=Fraction(fps).limit_denominator(1000) / self._stride,
+            options={"crf": str(crf), "preset": preset},
         )
         self._stream.width, self._stream.height = self.width, self.height
         self._stream.pix_fmt = "yuv420p"
@@ -192,9 +202,6 @@ class EpisodeVideo:
     def on_step(self, step: int, scene, context) -> None:
         start = time.process_time()
         view = self._probe.read(context)
-        images = {camera: scene.rgb(camera) for camera in self._cameras}
-        drawing = time.process_time()
-        self.cpu_s["inputs"] += drawing - start
         status = view.filter_status
         for label, h in zip(status.obstacle_names, status.barrier_values, strict=False):
             self._history.setdefault(label, []).append((step, float(h)))
@@ -202,6 +209,12 @@ class EpisodeVideo:
             self._stops.append(step)
         if view.attention is not None and view.attention.grid is not None:
             self._grid = view.attention.grid
+        if (step - 1) % self._stride:
+            self.cpu_s["inputs"] += time.process_time() - start
+            return
+        images = {camera: scene.rgb(camera) for camera in self._cameras}
+        drawing = time.process_time()
+        self.cpu_s["inputs"] += drawing - start
         estimate = view.target_estimate
         named_target = estimate.target if estimate is not None else self._task[0]
         ellipsoids = view.ellipsoids()
