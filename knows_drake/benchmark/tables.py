@@ -85,3 +85,37 @@ def level_table(rows: list[dict]) -> str:
             f"{_count(ran, 'success')} | {_count(ran, 'collision')} | {len(group) - len(ran)} |"
         )
     return "\n".join(lines)
+
+
+def contact_part(robot_geom: str | None) -> str | None:
+    """The robot-body part a MuJoCo robot geom belongs to: "hand", "finger1", "finger2",
+    "link0" ... "link7", or the geom's own name for anything else (the mount)."""
+    if not robot_geom:
+        return None
+    name = robot_geom.removeprefix("gripper0_").removeprefix("robot0_")
+    for part in ("hand", "finger1", "finger2", *(f"link{i}" for i in range(8))):
+        if name.startswith(part):
+            return part
+    return robot_geom
+
+
+def contact_parts_table(rows: list[dict]) -> str:
+    """Per level, method and policy (with its robot body): how many episodes had a robot-object
+    contact, and which part touched first (`first_contact_robot_geom`; rows from before the
+    field count as "unrecorded")."""
+    lines = [
+        "| level | method | policy | episodes | contacts | first contact by part |",
+        "|---|---|---|---|---|---|",
+    ]
+
+    def level_method(r):
+        return r["level"], r["method"], policy_label(r)
+
+    for (level, method, policy), _group, ran in _grouped(rows, level_method):
+        touched = [r for r in ran if r["collision_contact"]]
+        parts = defaultdict(int)
+        for r in touched:
+            parts[contact_part(r.get("first_contact_robot_geom")) or "unrecorded"] += 1
+        by_part = ", ".join(f"{part} {count}" for part, count in sorted(parts.items())) or "-"
+        lines.append(f"| {level} | {method} | {policy} | {len(ran)} | {len(touched)} | {by_part} |")
+    return "\n".join(lines)
