@@ -525,11 +525,12 @@ values = st.recursive(
 
 @st.composite
 def near_observations(draw):
-    """Valid observations, one or more fields replaced by something else."""
+    """Valid observations with any state, and up to two fields replaced by anything."""
     obs = observation(draw(st.integers(0, 3)))
     frame = request(obs)
     frame["observation/state"] = np.array(
-        draw(st.lists(st.floats(width=32), min_size=8, max_size=8)), np.float32
+        draw(st.lists(st.floats(-3, 3, width=32) | st.floats(width=32), min_size=8, max_size=8)),
+        np.float32,
     )
     for key in draw(st.lists(st.sampled_from(sorted(frame) + ["control"]), max_size=2)):
         frame[key] = draw(values | st.just(np.zeros((SIZE, SIZE, 3), np.float32)))
@@ -537,7 +538,8 @@ def near_observations(draw):
 
 
 frames = (
-    values.map(lambda value: msgpack.packb(value, use_bin_type=True))
+    st.just(packb({"control": "reset"}))
+    | values.map(lambda value: msgpack.packb(value, use_bin_type=True))
     | near_observations()
     | st.binary(max_size=200)
     | st.text(max_size=50)
