@@ -241,7 +241,11 @@ def process_rows(tmp_path_factory):
     even when pytest-xdist spreads this module over several workers."""
     from filelock import FileLock  # lazy: installed with Ray, which this module may skip without
 
-    path = tmp_path_factory.getbasetemp().parent / "ray_backend_process_rows.jsonl"
+    # Under xdist the workers' base folders share a parent of this session's own.
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent
+    path = shared / "ray_backend_process_rows.jsonl"
     with FileLock(f"{path}.lock"):
         if not path.exists():
             partial = tmp_path_factory.mktemp("process") / "rows.jsonl"
