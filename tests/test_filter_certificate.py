@@ -6,6 +6,7 @@ R1-R5 are the reproducers of the filter's known failures; the property suite aft
 scenes of each hard family.
 """
 
+import time
 
 import numpy as np
 import pytest
@@ -23,17 +24,21 @@ from knows_drake.kinematic import (
 from .ellipsoid_oracle import intersects
 
 
-def run_closed_loop(qp, p_WE, R_WE, obstacles, nominal, steps, normals=None):
+def run_closed_loop(qp, p_WE, R_WE, obstacles, nominal, steps, normals=None, cpu_times=None):
     """Filters `nominal` (an action, or a function of (p_WE, R_WE)) for `steps` steps, moving the
     end effector exactly by each filtered action and each obstacle by its velocity. Returns the
-    indices of the steps after which the oracle finds an intersection, and the results."""
+    indices of the steps after which the oracle finds an intersection, and the results. The
+    filter's CPU time per step is appended to `cpu_times`."""
+    cpu_times = [] if cpu_times is None else cpu_times
     normals = dict(normals or {})
     p_WE, R_WE = np.asarray(p_WE, dtype=float), np.asarray(R_WE, dtype=float)
     dt = qp.config.time_step
     hits, results = [], []
     for step in range(steps):
         action = nominal(p_WE, R_WE) if callable(nominal) else nominal
+        start = time.thread_time()
         result = qp.filter(action, p_WE, R_WE, obstacles, normals)
+        cpu_times.append(time.thread_time() - start)
         normals = result.normals
         results.append(result)
         p_WE, R_WE = apply_delta_action(p_WE, R_WE, result.action, qp.config.scaling)
@@ -136,35 +141,40 @@ def cluster_obstacles(rng, scene, count, robot, spread=0.25, clearance=0.03):
 @pytest.mark.parametrize("config", [CbfQpConfig(), libero_filter_config()], ids=["round", "libero"])
 def test_r5_fifty_obstacles_stay_real_time(config):
     qp = CbfQp(config)
+    qp.filter(
+        np.zeros(7), np.zeros(3), np.eye(3), [Obstacle("o", Ellipsoid.sphere([1, 0, 0], 0.1))]
+    )
     rng = np.random.default_rng(1)
-    times, fallbacks, hits = [], 0, []
+    cpu_times, hits, results = [], [], []
     for _ in range(3):
         scene = random_reach_scene(rng)
         robot = qp.end_effector_ellipsoid(scene.p_WE0, np.eye(3))
         if intersects(robot, scene.obstacle.ellipsoid):
             continue
         obstacles = cluster_obstacles(rng, scene, 50, robot)
-        step_hits, results = run_closed_loop(
+        step_hits, step_results = run_closed_loop(
             qp,
             scene.p_WE0,
             np.eye(3),
             obstacles,
             lambda p, R, goal=scene.p_WG: goal_reaching_action(p, goal),
             60,
+            cpu_times=cpu_times,
         )
         hits += step_hits
-        for r in results:
-            times.append(r.status.solve_time_s)
-            fallbacks += r.status.solved and r.status.solver != qp.solver_name
-    times_ms = np.array(times) * 1e3
+        results += step_results
+    # The first solver tried for a program of this size must succeed: no iteration limits.
+    fallbacks = sum(bool(getattr(r.status, "solver_failures", ())) for r in results)
+    cpu_ms = np.array(cpu_times) * 1e3
     print(
-        f"\n50 obstacles: median {np.median(times_ms):.2f} ms, p99 "
-        f"{np.percentile(times_ms, 99):.2f} ms, max {times_ms.max():.1f} ms, "
-        f"{fallbacks} fallback solves"
+        f"\n50 obstacles, CPU time per step: median {np.median(cpu_ms):.2f} ms, p99 "
+        f"{np.percentile(cpu_ms, 99):.2f} ms, max {cpu_ms.max():.1f} ms; "
+        f"{sum(r.status.emergency_stop for r in results)} emergency stops"
     )
     assert hits == []
     assert fallbacks == 0
-    assert np.median(times_ms) <= 5.0
-    # benchmarks/qp_latency.py measures p99 <= 5 ms; a shared test machine gets slack here.
-    assert np.percentile(times_ms, 99) <= 10.0
-    assert times_ms.max() <= 50.0  # never a control period, not even when 50 obstacles appear
+    # CPU rather than wall time: the test machine is shared. benchmarks/qp_latency.py measures
+    # wall time per step on its own.
+    assert np.median(cpu_ms) <= 5.0
+    assert np.percentile(cpu_ms, 99) <= 6.0
+    assert cpu_ms.max() <= 50.0  # never a control period, not even when 50 obstacles appear

@@ -207,3 +207,177 @@ def fill_program(
         lower_rows[j] = lower[j]
     for k in range(6):
         linear_cost[k] = -hessian_head[k] * x_nominal[k]
+
+
+# --- the exact certificate ---------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _subtract_support(Q, n, g, H):
+    """Subtracts the support s = sqrt(n' Q n), its gradient Q n / s and its Hessian
+    Q / s - (Q n)(Q n)' / s^3 from h's, g and H; returns s."""
+    q0 = Q[0, 0] * n[0] + Q[0, 1] * n[1] + Q[0, 2] * n[2]
+    q1 = Q[1, 0] * n[0] + Q[1, 1] * n[1] + Q[1, 2] * n[2]
+    q2 = Q[2, 0] * n[0] + Q[2, 1] * n[1] + Q[2, 2] * n[2]
+    s = max(np.sqrt(max(n[0] * q0 + n[1] * q1 + n[2] * q2, 0.0)), 1e-12)
+    g[0] -= q0 / s
+    g[1] -= q1 / s
+    g[2] -= q2 / s
+    s3 = s * s * s
+    for k in range(3):
+        qk = q0 if k == 0 else (q1 if k == 1 else q2)
+        H[k, 0] -= Q[k, 0] / s - qk * q0 / s3
+        H[k, 1] -= Q[k, 1] / s - qk * q1 / s3
+        H[k, 2] -= Q[k, 2] / s - qk * q2 / s3
+    return s
+
+
+@njit(cache=True)
+def _barrier_and_derivatives(n, d, Q_R, Q_O, g, H):
+    """h(n) = n . d - sqrt(n' Q_R n) - sqrt(n' Q_O n) for a unit n; fills its gradient g and
+    Hessian H (in R^3, before restricting to the sphere)."""
+    for k in range(3):
+        g[k] = d[k]
+        for i in range(3):
+            H[k, i] = 0.0
+    f = n[0] * d[0] + n[1] * d[1] + n[2] * d[2]
+    f -= _subtract_support(Q_R, n, g, H)
+    f -= _subtract_support(Q_O, n, g, H)
+    return f
+
+
+@njit(cache=True)
+def _support(Q, n):
+    q0 = Q[0, 0] * n[0] + Q[0, 1] * n[1] + Q[0, 2] * n[2]
+    q1 = Q[1, 0] * n[0] + Q[1, 1] * n[1] + Q[1, 2] * n[2]
+    q2 = Q[2, 0] * n[0] + Q[2, 1] * n[1] + Q[2, 2] * n[2]
+    return max(np.sqrt(max(n[0] * q0 + n[1] * q1 + n[2] * q2, 0.0)), 1e-12)
+
+
+@njit(cache=True)
+def _barrier_only(n, d, Q_R, Q_O):
+    return n[0] * d[0] + n[1] * d[1] + n[2] * d[2] - _support(Q_R, n) - _support(Q_O, n)
+
+
+@njit(cache=True)
+def _unit_into(a0, a1, a2, out):
+    """out = a / |a| (scaled first, so that no square overflows); False for a zero or
+    non-finite a."""
+    s = max(abs(a0), abs(a1), abs(a2))
+    if not (s > 0.0 and s < np.inf):
+        return False
+    a0, a1, a2 = a0 / s, a1 / s, a2 / s
+    norm = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    out[0], out[1], out[2] = a0 / norm, a1 / norm, a2 / norm
+    return True
+
+
+@njit(cache=True)
+def best_normal(start, d, Q_R, Q_O, target, max_iterations, n):
+    """Ascends h over unit normals from `start` (Newton's method on the sphere with a
+    backtracking line search); writes the normal into n and returns h(n).
+
+    Every iterate is a unit normal, so the h returned is a valid lower bound of max h, the
+    signed distance between the ellipsoids (translational penetration depth when negative),
+    whether or not the ascent converged. Stops early once h >= target.
+    """
+    g, H = np.empty(3), np.empty((3, 3))
+    trial = np.empty(3)
+    if not _unit_into(start[0], start[1], start[2], n) and not _unit_into(d[0], d[1], d[2], n):
+        n[0], n[1], n[2] = 0.0, 0.0, 1.0
+    f = _barrier_and_derivatives(n, d, Q_R, Q_O, g, H)
+    for _ in range(max_iterations):
+        if f >= target:
+            break
+        # An orthonormal basis (t1, t2) of the tangent plane at n.
+        k = 0
+        if abs(n[1]) < abs(n[k]):
+            k = 1
+        if abs(n[2]) < abs(n[k]):
+            k = 2
+        e = np.zeros(3)
+        e[k] = 1.0
+        t1 = np.empty(3)
+        t1[0] = n[1] * e[2] - n[2] * e[1]
+        t1[1] = n[2] * e[0] - n[0] * e[2]
+        t1[2] = n[0] * e[1] - n[1] * e[0]
+        t1 /= np.sqrt(t1[0] ** 2 + t1[1] ** 2 + t1[2] ** 2)
+        t2 = np.empty(3)
+        t2[0] = n[1] * t1[2] - n[2] * t1[1]
+        t2[1] = n[2] * t1[0] - n[0] * t1[2]
+        t2[2] = n[0] * t1[1] - n[1] * t1[0]
+        r1 = t1[0] * g[0] + t1[1] * g[1] + t1[2] * g[2]
+        r2 = t2[0] * g[0] + t2[1] * g[1] + t2[2] * g[2]
+        gradient_norm = np.sqrt(r1 * r1 + r2 * r2)
+        if gradient_norm < 1e-13:
+            break
+        # M = -(Riemannian Hessian) = -P (H - f I) P on the tangent plane; positive definite
+        # where h > 0 (H is negative semidefinite), shifted where it is not.
+        Ht1 = H @ t1
+        Ht2 = H @ t2
+        m11 = -(t1 @ Ht1) + f
+        m22 = -(t2 @ Ht2) + f
+        m12 = -(t1 @ Ht2)
+        half_trace, half_gap = 0.5 * (m11 + m22), 0.5 * (m11 - m22)
+        smallest = half_trace - np.sqrt(half_gap * half_gap + m12 * m12)
+        floor = 1e-3 * gradient_norm + 1e-12
+        if smallest < floor:
+            m11 += floor - smallest
+            m22 += floor - smallest
+        det = m11 * m22 - m12 * m12
+        s1 = (m22 * r1 - m12 * r2) / det
+        s2 = (m11 * r2 - m12 * r1) / det
+        length = np.sqrt(s1 * s1 + s2 * s2)
+        if length > 0.5:  # at most ~0.5 rad per iteration
+            s1 *= 0.5 / length
+            s2 *= 0.5 / length
+        slope = r1 * s1 + r2 * s2
+        alpha, accepted, f_trial = 1.0, False, f
+        for _ in range(40):
+            if not _unit_into(
+                n[0] + alpha * (s1 * t1[0] + s2 * t2[0]),
+                n[1] + alpha * (s1 * t1[1] + s2 * t2[1]),
+                n[2] + alpha * (s1 * t1[2] + s2 * t2[2]),
+                trial,
+            ):
+                break
+            f_trial = _barrier_only(trial, d, Q_R, Q_O)
+            if f_trial > f + 1e-4 * alpha * slope:
+                accepted = True
+                break
+            alpha *= 0.5
+        if not accepted:
+            if f_trial > f:  # no sufficient increase, but still an increase: keep it
+                n[0], n[1], n[2] = trial[0], trial[1], trial[2]
+                f = _barrier_and_derivatives(n, d, Q_R, Q_O, g, H)
+            break
+        n[0], n[1], n[2] = trial[0], trial[1], trial[2]
+        f = _barrier_and_derivatives(n, d, Q_R, Q_O, g, H)
+    return f
+
+
+@njit(cache=True)
+def best_normals(c_R, Q_R, centers, shapes, starts, targets, max_iterations, multistart, n, h):
+    """best_normal for every obstacle j (obstacle centre centers[j], shape shapes[j]), from
+    starts[j] until h >= targets[j]. With `multistart`, an obstacle whose ascent ends below
+    zero (overlapping, or a poor start) is also ascended from c_R - c_O and the six axis
+    directions, keeping the best. Fills n (m, 3) and h (m,)."""
+    d = np.empty(3)
+    candidate = np.empty(3)
+    start = np.empty(3)
+    for j in range(centers.shape[0]):
+        for k in range(3):
+            d[k] = c_R[k] - centers[j, k]
+        h[j] = best_normal(starts[j], d, Q_R, shapes[j], targets[j], max_iterations, n[j])
+        if multistart and h[j] < 0.0 and h[j] < targets[j]:
+            for s in range(7):
+                for k in range(3):
+                    start[k] = d[k] if s == 0 else 0.0
+                if s > 0:
+                    start[(s - 1) // 2] = 1.0 if s % 2 == 1 else -1.0
+                value = best_normal(start, d, Q_R, shapes[j], targets[j], max_iterations, candidate)
+                if value > h[j]:
+                    h[j] = value
+                    for k in range(3):
+                        n[j, k] = candidate[k]
+    return h

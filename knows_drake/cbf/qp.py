@@ -1,29 +1,50 @@
-"""The CBF-QP safety filter (KNOWS appendix A), framework-free.
+"""The CBF-QP safety filter (KNOWS appendix A), framework-free, with an exact certificate.
 
-Each control step solves
+For each obstacle j the barrier is the separating-hyperplane value
 
-    min   |dc - dc_nom|^2 + W |dtheta - dtheta_nom|^2
-          + sum_j (rho |dn_j|^2 - kappa grad_n h_j . dn_j)
-    s.t.  grad_c h_j . dc + grad_theta h_j . dtheta + grad_n h_j . dn_j >= -gamma h_j + n_j . v_j dt
-          n_j . dn_j = 0, |dc|_inf <= 0.05 m, |dtheta|_inf <= 0.5 rad, |dn_j|_inf <= epsilon
+    h_j(n) = n . (c_R - c_O) - sqrt(n' Q_R n) - sqrt(n' Q_O n),    |n| = 1,
 
-over the end-effector translation dc, rotation dtheta (world frame, about the end-effector frame
-origin) and one virtual-normal increment dn_j per obstacle. The rows are the first-order form of
-the discrete-time condition h_{k+1} - h_k >= -gamma h_k for the separating-hyperplane barrier
-h_j = h(n_j) between the end-effector ellipsoid and obstacle j; the last term accounts for the
-obstacle's own motion v_j over one step. Each normal starts, when its obstacle is first seen, at
-the best separating hyperplane's and persists between steps (renormalised after each solve), so
-the hyperplane turns as the arm slides around an obstacle; the small reward
-kappa for raising h keeps each normal near the best separating direction.
+whose maximum over n is the signed distance between the end-effector ellipsoid R and obstacle j
+(the translational penetration depth when negative). Any unit n gives a lower bound of it, so
+h_j(n) > 0 for some n proves the two disjoint. Each control step:
 
-One MathematicalProgram is built per obstacle count, the first time that count is seen; after that
-only its coefficients change from step to step. Anything that goes wrong (non-finite input,
-degenerate ellipsoid, infeasible or failed solve, a solution that violates a row) yields an
-emergency stop with the reason in the status, never an exception.
+1. Refines every obstacle's normal to the best separating one at the current pose (Newton's
+   method on the sphere, warm-started from the carried normal; compiled), giving H_j = h_j -
+   margin, exact to the ascent's convergence and a lower bound whatever it reaches.
+2. Certifies a candidate step (dc, dtheta) exactly: at the predicted next pose (p + dc,
+   exp(dtheta) R) against each obstacle's predicted position (c_O + v dt), an ascent from the
+   current normal must reach h_next - margin >= (1 - gamma) H_j, or >= H_j where H_j < 0 (inside
+   the margin: the overlap may not deepen). For static obstacles zero motion always passes.
+3. Returns the nominal action if it is certified; otherwise solves
+
+       min |dc - dc_nom|^2 + W |dtheta - dtheta_nom|^2
+       s.t. n_j . dc + grad_theta h_j . dtheta >= -gamma max(H_j, 0) + n_j . v_j dt,
+
+   with the rotation kept within `max_added_rotation` of what the policy asked for (a trust
+   region: the rotation rows are first order, and for the long, offset gripper they overstate
+   the gain several times), and certifies its solution.
+4. If that fails, holds the rotation (the QP's, the policy's, then none) and re-solves for the
+   translation alone with each normal refined at the rotated pose and then fixed. With rotation
+   and normals fixed, h_next is linear in dc, so these rows are exact, not linearised: a
+   solution satisfies the certificate by construction (and is checked like any other).
+5. Only when none of these is certified does it stop (zero motion): with static obstacles that
+   cannot happen, with moving ones it means no step within the action box keeps clear.
+
+Why this design: checking and repairing a step costs microseconds, while the linearised rows
+with free normal increments (the earlier formulation) were cheap but unsound for flat and
+elongated shapes (h is concave in n). The normals are therefore no longer QP variables: with
+each normal at its maximiser, the first-order gain of a normal increment is zero. The QP has six
+variables; rows that cannot bind anywhere in the action box are dropped before it is solved.
+
+One MathematicalProgram is built per row count, the first time that count is seen; after that
+only its coefficients change from step to step. Anything that goes wrong (non-finite or
+implausible input, degenerate ellipsoid, a failed solve, no certified step) yields an emergency
+stop with the reason in the status, never an exception. Corrupt carried normals are dropped.
 """
 
 # No `from __future__ import annotations` here: pydrake's YAML loader reads the dataclass
 # field types, which must stay real types rather than strings.
+import contextlib
 import logging
 import math
 import time
@@ -35,7 +56,7 @@ from pydrake.solvers import MathematicalProgram, SolverInterface, SolverOptions
 
 from knows_drake.cbf import _kernels
 from knows_drake.cbf.actions import ACTION_SIZE, OscActionScaling, emergency_stop_action
-from knows_drake.cbf.barrier import initial_normal, separating_normal
+from knows_drake.cbf.barrier import max_barrier
 from knows_drake.cbf.solvers import make_solver
 from knows_drake.geometry import Ellipsoid
 
@@ -53,23 +74,23 @@ class CbfQpConfig:
 
     # Discrete-time class-K rate: h may shrink by at most this fraction of itself per step.
     gamma: float = 0.2
-    # epsilon: bound on each component of a normal's increment per step. The rows are first
-    # order in dn and h is concave in n, so larger steps overstate the gain: 0.1 let a thin
-    # ellipsoid's barrier fall ~4 mm below its linear prediction in one step; 0.05 kept 1000
-    # random scenes collision-free within the 5 mm margin (tests/test_closed_loop_kinematic.py).
+    # epsilon, rho and kappa belonged to the linearised virtual-normal increments; the normals are
+    # now refined exactly each step (see the module docstring). Kept so that older YAML loads.
     normal_step_bound: float = 0.05
+    normal_regularization: float = 1e-2
+    normal_ascent_weight: float = 0.02
     # W: weight of rotation deviation relative to translation [m^2 / rad^2].
     rotation_weight: float = 0.01
-    # rho: cost on normal increments, so the QP has a unique minimiser and stays well scaled
-    # (1e-2: a full normal step of 0.1 per component costs as much as 1.7 cm of deviation).
-    normal_regularization: float = 1e-2
-    # kappa: reward for normal increments that raise h (a term -kappa grad_n h . dn). Without it
-    # a normal only turns when its row is tight, so h(n) lags far behind the true separation and
-    # the filter brakes needlessly. The reward never changes the action when the nominal is
-    # safe: raising h only loosens the rows. 0 turns it off.
-    normal_ascent_weight: float = 0.02
-    # Required clearance between the hyperplane and each ellipsoid's surface (h - margin) [m]; it
-    # absorbs the first-order error of the rows (h is concave in n) and the solver's tolerance.
+    # Rotation the filter may add per step and axis beyond what the policy asked for [rad]: the
+    # QP may scale the policy's rotation down to zero, and exceed it by at most this much. The
+    # rotation rows are first order (for the LIBERO gripper they overstate the gain ~3x), so a
+    # trust region keeps the QP's proposals near where its rows hold. 0 forbids added rotation.
+    max_added_rotation: float = 0.1
+    # Newton iterations of each normal's ascent per certificate (a few suffice when warm).
+    normal_iterations: int = 30
+    # Required clearance between the hyperplane and each ellipsoid's surface (h - margin) [m]: the
+    # certificate keeps the ellipsoids this far apart (the controller's tracking error, not the
+    # rows' linearisation, is what it must absorb now).
     safety_margin: float = 0.005
     # End-effector ellipsoid: semi-axes in the end-effector frame E and its centre p_EC.
     ee_semi_axes: list[float] = field(default_factory=lambda: [0.05, 0.05, 0.07])
@@ -83,23 +104,26 @@ class CbfQpConfig:
     # Solver tried once more when the first one fails (iteration limit, numerical trouble,
     # infeasibility); "" for none. Only if it fails too does the filter stop.
     fallback_solver: str = "clarabel"
-    # A solution violating any row or bound by more than this is rejected (emergency stop).
+    # Above this many binding rows the fallback solver (an interior-point method, whose
+    # iteration count barely grows with the rows) is tried first: ADMM (OSQP) needed thousands
+    # of iterations, up to its limit, on some 50-obstacle steps. -1: always the configured order.
+    interior_point_above_rows: int = 8
+    # A QP solution violating any row or bound by more than this is rejected (then the held-
+    # rotation re-solves are tried, then the emergency stop).
     constraint_tolerance: float = 1e-6
     # Account for each obstacle's estimated velocity over one control step.
     use_obstacle_velocity: bool = True
     time_step: float = 0.05
-    # If the nominal action already satisfies every row with dn = 0, it is the QP's unique
-    # minimiser; return it without calling the solver.
+    # If the nominal action passes the exact certificate, return it without calling the solver
+    # (False: always solve the QP, as an ablation).
     skip_solve_when_nominal_safe: bool = True
     # Obstacles smaller than this in any semi-axis are treated as corrupt input [m].
     min_semi_axis: float = 1e-4
-    # Where an obstacle's virtual normal starts when the filter first sees it: "separating", the
-    # normal of the best separating hyperplane (max of h over unit normals, a small SOCP, about
-    # 0.1 ms once per obstacle; c_R - c_O where that gives a larger h, as for intersecting
-    # ellipsoids), or "centre", along c_R - c_O. The centre direction can make
-    # separated ellipsoids look intersecting: on SafeLIBERO object/1 and object/3 level I
-    # (episodes 30..39) it started h below zero in 19 of 20 episodes where the best normal gives
-    # h > 0 in 19, and the filter pushed the arm away for its first steps (benchmarks/RESULTS.md).
+    # Where an obstacle's normal's ascent starts when the filter first sees it: "separating", the
+    # best of c_R - c_O and the axis directions, with the best separating hyperplane's SOCP
+    # (about 0.1 ms) as a backstop where those find no separating plane; or "centre", c_R - c_O
+    # alone. Either is then refined to the maximiser each step, so the choice only matters where
+    # h has several local maxima (overlapping ellipsoids).
     initial_normal: str = "separating"
 
     def __post_init__(self):
@@ -109,6 +133,8 @@ class CbfQpConfig:
             "rotation_weight must be positive": self.rotation_weight > 0.0,
             "normal_regularization must be positive": self.normal_regularization > 0.0,
             "normal_ascent_weight must be non-negative": self.normal_ascent_weight >= 0.0,
+            "max_added_rotation must be non-negative": self.max_added_rotation >= 0.0,
+            "normal_iterations must be positive": self.normal_iterations > 0,
             "safety_margin must be non-negative": self.safety_margin >= 0.0,
             "ee_semi_axes must be three positive numbers": len(self.ee_semi_axes) == 3
             and all(a > 0 for a in self.ee_semi_axes),
@@ -159,16 +185,27 @@ class FilterStatus:
 
     Attributes:
         obstacle_names: the obstacles considered, in input order.
-        barrier_values: h_j - safety_margin [m] at the current state, with the normals used for
-            the rows (negative: that plane no longer certifies the clearance).
+        barrier_values: H_j = h_j - safety_margin [m] at the current state, with each normal at
+            its best separating direction (negative: closer than the margin, or overlapping).
         active_obstacles: names whose row is tight at the solution.
         emergency_stop: whether the output is the emergency-stop action.
         reason: why it stopped ('' otherwise).
-        solved: whether the solver was called (False when the nominal action was already safe).
+        solved: whether a QP was solved (False when the nominal action was certified as is).
         solver: the name of the solver that produced the action (the fallback's if it did).
         solve_time_s: wall time of the whole filter step.
-        max_violation: largest row or bound violation of the returned solution.
+        max_violation: largest row or bound violation of the returned QP solution.
         intervention: |safe - nominal| in physical units (metres and radians together).
+        certificate: how the returned step was certified: "nominal" (the policy's own action),
+            "qp", "held_rotation" (translation re-solved with the rotation held and the
+            normals fixed), or "" (none: an emergency stop or no obstacles).
+        predicted_barrier_values: h_j - safety_margin [m] at the predicted next pose and obstacle
+            positions, certified lower bounds (empty after an emergency stop).
+        added_rotation: rotation in the returned step that the policy did not ask for [rad]:
+            |dtheta - s dtheta_nom| with s in [0, 1] the best scaling of the policy's rotation
+            (so braking the policy's own rotation adds none).
+        certificate_time_s: wall time spent refining normals and certifying steps.
+        solver_failures: failures of solvers in this step that another solver then made up for
+            (e.g. an iteration limit before the fallback solved it).
     """
 
     obstacle_names: tuple[str, ...] = ()
@@ -181,18 +218,28 @@ class FilterStatus:
     solve_time_s: float = 0.0
     max_violation: float = 0.0
     intervention: float = 0.0
+    certificate: str = ""
+    predicted_barrier_values: tuple[float, ...] = ()
+    added_rotation: float = 0.0
+    certificate_time_s: float = 0.0
+    solver_failures: tuple[str, ...] = ()
 
     @property
     def min_barrier(self) -> float:
         return min(self.barrier_values, default=float("inf"))
+
+    @property
+    def min_predicted_barrier(self) -> float:
+        return min(self.predicted_barrier_values, default=float("inf"))
 
 
 @dataclass(frozen=True)
 class FilterResult:
     """The filtered action, the normals for the next step and what happened.
 
-    `decision` is the QP's solution (dc [m], dtheta [rad], then dn_j for each obstacle in input
-    order), or None after an emergency stop.
+    `decision` is the certified step (dc [m], dtheta [rad]) followed, for each obstacle in input
+    order, by the change from the normal used for its row to the one handed back (the latter is
+    refined at the predicted next pose); None after an emergency stop.
     """
 
     action: np.ndarray
@@ -206,46 +253,66 @@ class _InvalidInputError(Exception):
 
 
 class _Program:
-    """The QP's MathematicalProgram for a fixed number m of obstacles."""
+    """A QP over `num_vars` action variables with `num_rows` rows, built once and updated."""
 
-    def __init__(
-        self,
-        num_obstacles: int,
-        hessian_diagonal_head: np.ndarray,
-        rho: float,
-        action_bound: np.ndarray,
-        normal_step_bound: float,
-    ):
-        m = num_obstacles
-        self.num_vars = _ACTION_DOFS + 3 * m
+    def __init__(self, num_vars: int, num_rows: int):
         self.prog = MathematicalProgram()
-        self.x = self.prog.NewContinuousVariables(self.num_vars, "x")
-        diagonal = np.concatenate([hessian_diagonal_head, np.full(3 * m, 2.0 * rho)])
-        self.hessian = np.diag(diagonal)
+        self.x = self.prog.NewContinuousVariables(num_vars, "x")
         self.cost = self.prog.AddQuadraticCost(
-            self.hessian, np.zeros(self.num_vars), 0.0, self.x, is_convex=True
+            np.eye(num_vars), np.zeros(num_vars), 0.0, self.x, is_convex=True
         )
-        # One dense block of 2m rows over the whole decision vector (dense, so it stays an
-        # updatable LinearConstraint): the m CBF rows, then m tangency rows n_j . dn_j = 0, the
-        # first-order form of |n_j| = 1. Without those a radial dn_j would "raise" h (which is
-        # homogeneous in n) in the linearisation, though renormalising undoes it.
-        self.A = np.zeros((2 * m, self.num_vars))
-        self.lower = np.zeros(2 * m)
-        self.upper = np.concatenate([np.full(m, np.inf), np.zeros(m)])
+        # One dense block over the whole decision vector (dense, so it stays an updatable
+        # LinearConstraint).
+        self.A = np.zeros((num_rows, num_vars))
+        self.lower = np.zeros(num_rows)
+        self.upper = np.full(num_rows, np.inf)
         self.rows = self.prog.AddLinearConstraint(self.A, self.lower, self.upper, self.x)
-        # The box is the same every step: the action limits, then epsilon for the normals.
-        self.upper_bound = np.concatenate([action_bound, np.full(3 * m, normal_step_bound)])
-        self.box = self.prog.AddBoundingBoxConstraint(-self.upper_bound, self.upper_bound, self.x)
-        self.initial_guess = np.zeros(self.num_vars)
-        self.linear_cost = np.zeros(self.num_vars)
+        self.box = self.prog.AddBoundingBoxConstraint(-np.ones(num_vars), np.ones(num_vars), self.x)
 
 
-def _first_normal(robot: Ellipsoid, obstacle: Obstacle) -> np.ndarray:
-    try:
-        return separating_normal(robot, obstacle.ellipsoid)
-    except RuntimeError as error:
-        logger.warning("obstacle %r: %s; its normal starts along c_R - c_O", obstacle.name, error)
-        return initial_normal(robot, obstacle.ellipsoid)
+def _sanitised_normals(normals) -> dict[str, np.ndarray]:
+    """The carried normals that are usable, as unit vectors; corrupt ones (wrong shape, not
+    finite, zero) are dropped with a warning so that their obstacles start afresh."""
+    if not normals:
+        return {}
+    names = list(normals)
+    stacked = np.full((len(names), 3), np.nan)
+    for k, name in enumerate(names):
+        with contextlib.suppress(TypeError, ValueError):  # wrong shape or type: stays NaN
+            stacked[k] = normals[name]
+    with np.errstate(invalid="ignore", over="ignore"):
+        scale = np.abs(stacked).max(axis=1)
+        usable = (scale > 0.0) & (scale < np.inf)
+        # Scaled first, so that no square overflows or underflows.
+        scaled = stacked[usable] / scale[usable, np.newaxis]
+    unit = scaled / np.sqrt(np.einsum("ij,ij->i", scaled, scaled))[:, np.newaxis]
+    for k in np.flatnonzero(~usable):
+        logger.warning("CBF-QP: dropping the corrupt carried normal of %r", names[k])
+    return dict(zip((n for n, ok in zip(names, usable, strict=True) if ok), unit, strict=True))
+
+
+def _added_rotation(dtheta, dtheta_nominal) -> float:
+    """|dtheta - s dtheta_nominal| with s in [0, 1] the best scaling of the policy's rotation."""
+    nominal_sq = float(dtheta_nominal @ dtheta_nominal)
+    s = 0.0 if nominal_sq < 1e-18 else min(max(float(dtheta @ dtheta_nominal) / nominal_sq, 0), 1)
+    return float(np.linalg.norm(dtheta - s * dtheta_nominal))
+
+
+def _rotation_matrix(rotation_vector) -> np.ndarray:
+    """exp([w]x), the same rotation the kinematic model applies (knows_drake.kinematic)."""
+    angle = math.sqrt(float(rotation_vector @ rotation_vector))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = rotation_vector / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
+
+
+# Inputs beyond this magnitude [m, m/s] are corrupt (a workcell is metres across); it keeps every
+# square in the arithmetic far from overflow.
+_MAX_MAGNITUDE = 1e4
+# Rows are tightened by this much [m] so that a solver's residual cannot fail the certificate.
+_ROW_TIGHTENING = 1e-6
 
 
 class CbfQp:
@@ -273,14 +340,16 @@ class CbfQp:
         self._p_EC = np.asarray(cfg.p_EC, dtype=float)
         self._hessian_head = np.array([2.0] * 3 + [2.0 * cfg.rotation_weight] * 3)
         self._action_bound = np.array([cfg.max_translation] * 3 + [cfg.max_rotation] * 3)
-        # One program per number of obstacles, each built the first time that count is seen
-        # and afterwards only updated: a changing obstacle count never rebuilds per step.
-        self._programs: dict[int, _Program] = {}
+        # One program per (variables, rows), each built the first time that size is seen and
+        # afterwards only updated: a changing obstacle count never rebuilds per step.
+        self._programs: dict[tuple[int, int], _Program] = {}
+        self._identity2 = {k: 2.0 * np.eye(k) for k in (3, 6)}
+        self._step_solver_failures: list[str] = []
 
     @property
     def program_sizes(self) -> tuple[int, ...]:
-        """The obstacle counts for which a program has been built so far."""
-        return tuple(sorted(self._programs))
+        """The row counts for which a full-step program has been built so far."""
+        return tuple(sorted(rows for variables, rows in self._programs if variables == 6))
 
     def end_effector_ellipsoid(self, p_WE, R_WE, ee_shape=None) -> Ellipsoid:
         """The end-effector ellipsoid in W: the configured one, or `ee_shape`'s."""
@@ -303,7 +372,12 @@ class CbfQp:
         if ee_shape is None:
             return self._ee_semi_axes, self._p_EC
         shape = np.asarray(ee_shape, dtype=float).reshape(-1)
-        if shape.shape != (6,) or not np.all(np.isfinite(shape)) or np.any(shape[:3] <= 0):
+        if (
+            shape.shape != (6,)
+            or not np.all(np.isfinite(shape))
+            or np.any(shape[:3] <= 0)
+            or np.any(np.abs(shape) > _MAX_MAGNITUDE)
+        ):
             raise _InvalidInputError(
                 f"end-effector shape must be 3 positive semi-axes and p_EC, got {shape.tolist()}"
             )
@@ -318,19 +392,19 @@ class CbfQp:
         normals: Mapping[str, np.ndarray] | None = None,
         ee_shape=None,
     ) -> FilterResult:
-        """Returns the admissible action closest to `nominal_action`.
+        """Returns the certified action closest to `nominal_action`.
 
         Args:
             nominal_action: the policy's normalised 7-D action.
             p_WE, R_WE: the end-effector frame's position and orientation in W.
             obstacles: the obstacles to avoid (possibly none).
-            normals: virtual normals from the previous step, by obstacle name; obstacles without
-                one start as `config.initial_normal` says.
+            normals: normals from the previous step, by obstacle name (warm starts; corrupt
+                ones are dropped); obstacles without one start as `config.initial_normal` says.
             ee_shape: this step's end-effector ellipsoid [a_x, a_y, a_z, p_EC] in E, if not the
                 configured one (knows_drake.perception.end_effector_shape).
         """
         start = time.perf_counter()
-        normals = dict(normals or {})
+        normals = _sanitised_normals(normals)
         try:
             return self._filter(nominal_action, p_WE, R_WE, obstacles, normals, start, ee_shape)
         except _InvalidInputError as error:
@@ -387,11 +461,77 @@ class CbfQp:
                     f"(semi-axes {packed[index, 3:6]})",
                 }[problem]
             )
+        if np.abs(p_WE).max() > _MAX_MAGNITUDE:
+            raise _InvalidInputError(f"end-effector position {p_WE} is implausibly far")
+        if m and np.abs(packed[:, 0:9]).max() > _MAX_MAGNITUDE:
+            j = int(np.argmax(np.abs(packed[:, 0:9]).max(axis=1)))
+            raise _InvalidInputError(
+                f"obstacle {names[j]!r} has an implausible centre, size or velocity"
+            )
         centers, velocities = packed[:, 0:3], packed[:, 6:9]
         shapes = packed[:, 9:18].reshape(m, 3, 3)
         # Normalised actions beyond [-1, 1] are clipped by the controller anyway.
         nominal = np.minimum(np.maximum(nominal, -1.0), 1.0)  # np.clip is slow on small arrays
         return nominal, p_WE, R_WE, names, centers, shapes, velocities
+
+    def _first_normals(self, c_R, R_WE, semi_axes, Q_R, obstacles, starts, fresh):
+        """Starts for obstacles seen for the first time (rows of `starts` where `fresh`)."""
+        cfg = self.config
+        m = len(obstacles)
+        centers = np.array([o.ellipsoid.center for o in obstacles]).reshape(m, 3)
+        shapes = np.array([o.ellipsoid.shape_matrix for o in obstacles]).reshape(m, 3, 3)
+        index = np.flatnonzero(fresh)
+        sub_n, sub_h = np.empty((len(index), 3)), np.empty(len(index))
+        sub_starts = np.array(c_R - centers[index]).reshape(len(index), 3)
+        _kernels.best_normals(
+            c_R,
+            Q_R,
+            np.ascontiguousarray(centers[index]),
+            np.ascontiguousarray(shapes[index]),
+            sub_starts,
+            np.full(len(index), np.inf),
+            cfg.normal_iterations,
+            cfg.initial_normal == "separating",
+            sub_n,
+            sub_h,
+        )
+        for k, j in enumerate(index):
+            starts[j] = sub_n[k]
+            if cfg.initial_normal == "separating" and sub_h[k] < 0.0:
+                # No separating plane found by ascent: ask the SOCP whether one exists.
+                robot = self._robot_ellipsoid(c_R, R_WE, semi_axes, Q_R)
+                try:
+                    h_best, n_best = max_barrier(robot, obstacles[j].ellipsoid)
+                except RuntimeError as error:
+                    logger.warning("obstacle %r: %s", obstacles[j].name, error)
+                    continue
+                if h_best > sub_h[k]:
+                    starts[j] = n_best
+
+    def _certify(self, step, c_R_now_offset, R_WE, semi_axes, p_EC, p_WE, geometry):
+        """The exact certificate of one step (dc, dtheta): (passed, h_next - margin, normals at
+        the next pose)."""
+        cfg = self.config
+        centers_next, shapes, n_now, targets = geometry
+        R_next = _rotation_matrix(step[_ROTATION]) @ R_WE
+        c_R_next = p_WE + step[_TRANSLATION] + R_next @ p_EC
+        Q_R_next = (R_next * semi_axes**2) @ R_next.T
+        m = len(targets)
+        n_next, h_next = np.empty((m, 3)), np.empty(m)
+        _kernels.best_normals(
+            c_R_next,
+            Q_R_next,
+            centers_next,
+            shapes,
+            n_now,
+            targets + cfg.safety_margin,
+            cfg.normal_iterations,
+            False,
+            n_next,
+            h_next,
+        )
+        H_next = h_next - cfg.safety_margin
+        return bool(np.all(H_next >= targets)), H_next, n_next
 
     def _filter(
         self, nominal_action, p_WE, R_WE, obstacles, normals, start, ee_shape=None
@@ -406,19 +546,78 @@ class CbfQp:
         c_R = p_WE + lever_arm
         Q_R = (R_WE * ee_semi_axes**2) @ R_WE.T
         m = len(names)
+        self._step_solver_failures = []
+        if m == 0:
+            status = FilterStatus(solver=self.solver_name, solve_time_s=time.perf_counter() - start)
+            return FilterResult(nominal, normals, status, x_nominal.copy())
+        certify_start = time.perf_counter()
 
-        # Rows for every obstacle, from the remembered normals (a missing one starts as
-        # cfg.initial_normal says; the kernel's own fallback is c_R - c_O);
-        # `evaluate_barriers` is the numpy reference of this compiled kernel.
-        remembered = np.array([normals.get(name, _NO_NORMAL) for name in names]).reshape(m, 3)
-        if cfg.initial_normal == "separating":
-            first_sight = ~(np.linalg.norm(remembered, axis=1) > 1e-9)  # also NaN rows
-            if first_sight.any():
-                robot = self._robot_ellipsoid(c_R, R_WE, ee_semi_axes, Q_R)
-                for j in np.flatnonzero(first_sight):
-                    remembered[j] = _first_normal(robot, obstacles[j])
-        n, grad_normal = np.empty((m, 3)), np.empty((m, 3))
-        h, lower, row_action = np.empty(m), np.empty(m), np.empty((m, _ACTION_DOFS))
+        # 1. Each normal at its best separating direction now, warm-started from the carried one.
+        starts = np.array([normals.get(name, _NO_NORMAL) for name in names]).reshape(m, 3)
+        fresh = ~np.isfinite(starts).all(axis=1)
+        if fresh.any():
+            self._first_normals(c_R, R_WE, ee_semi_axes, Q_R, obstacles, starts, fresh)
+        n_now, h_now = np.empty((m, 3)), np.empty(m)
+        _kernels.best_normals(
+            c_R,
+            Q_R,
+            centers,
+            shapes,
+            starts,
+            np.full(m, np.inf),
+            cfg.normal_iterations,
+            True,
+            n_now,
+            h_now,
+        )
+        H_now = h_now - cfg.safety_margin
+        # What the next pose must certify: the discrete CBF condition where H >= 0, and no
+        # deepening where it is not (zero motion passes both for static obstacles).
+        targets = np.where(H_now >= 0.0, (1.0 - cfg.gamma) * H_now, H_now) - 1e-12
+        dt = cfg.time_step if cfg.use_obstacle_velocity else 0.0
+        centers_next = centers + velocities * dt
+        geometry = (centers_next, shapes, n_now, targets)
+        certify_time = time.perf_counter() - certify_start
+
+        def certify(step):
+            nonlocal certify_time
+            t0 = time.perf_counter()
+            verdict = self._certify(step, None, R_WE, ee_semi_axes, p_EC, p_WE, geometry)
+            certify_time += time.perf_counter() - t0
+            return verdict
+
+        base = dict(obstacle_names=names, barrier_values=tuple(H_now.tolist()))
+
+        def certified(step, normalised, certificate, H_next, n_next, **fields):
+            new_normals = dict(normals)
+            new_normals.update(zip(names, n_next, strict=True))
+            action = nominal.copy()  # keeps the gripper command
+            action[:_ACTION_DOFS] = normalised
+            status = FilterStatus(
+                **base,
+                solver=fields.pop("solver", self.solver_name),
+                solve_time_s=time.perf_counter() - start,
+                intervention=math.dist(step, x_nominal),
+                certificate=certificate,
+                predicted_barrier_values=tuple(H_next.tolist()),
+                added_rotation=_added_rotation(step[_ROTATION], x_nominal[_ROTATION]),
+                certificate_time_s=certify_time,
+                solver_failures=tuple(self._step_solver_failures),
+                **fields,
+            )
+            decision = np.concatenate([step, (n_next - n_now).reshape(-1)])
+            return FilterResult(action, new_normals, status, decision)
+
+        # 2. The policy's own action, if it is certified.
+        if cfg.skip_solve_when_nominal_safe:
+            ok, H_next, n_next = certify(x_nominal)
+            if ok:
+                return certified(x_nominal, nominal[:_ACTION_DOFS], "nominal", H_next, n_next)
+
+        # 3. The QP over the whole step, its solution certified.
+        rows = np.empty((m, _ACTION_DOFS))
+        scratch_n, scratch_h = np.empty((m, 3)), np.empty(m)
+        grad_normal, lower = np.empty((m, 3)), np.empty(m)
         finite = _kernels.cbf_rows(
             c_R,
             Q_R,
@@ -426,131 +625,190 @@ class CbfQp:
             centers,
             shapes,
             velocities,
-            remembered,
+            n_now,
             cfg.gamma,
             cfg.safety_margin,
             cfg.time_step,
             cfg.use_obstacle_velocity,
-            n,
-            h,
-            row_action,
+            scratch_n,
+            scratch_h,
+            rows,
             grad_normal,
             lower,
         )
         if not finite:
             raise _InvalidInputError("non-finite CBF coefficients (check obstacle and pose inputs)")
-
-        h_values = tuple(h.tolist())
-        if cfg.skip_solve_when_nominal_safe and _kernels.nominal_is_safe(
-            row_action, x_nominal, lower
-        ):
-            # The QP's minimiser is then separable: the nominal action, and for each normal the
-            # maximiser of kappa grad_n h . dn - rho |dn|^2 on its tangent plane (here scaled
-            # into the box rather than solved exactly when the box binds).
-            gain = cfg.normal_ascent_weight / (2.0 * cfg.normal_regularization)
-            increments = _kernels.tangent_ascent_steps(n, grad_normal, gain, cfg.normal_step_bound)
-            new_normals = dict(normals)
-            new_normals.update(zip(names, _kernels.renormalised(n, increments), strict=True))
-            status = FilterStatus(
-                obstacle_names=names,
-                barrier_values=h_values,
-                solver=self.solver_name,
-                solve_time_s=time.perf_counter() - start,
-            )
-            action = nominal  # exactly the (clipped) nominal, not a rescaled copy
-            decision = np.concatenate([x_nominal, increments.reshape(-1)])
-            return FilterResult(action, new_normals, status, decision)
-
-        status_fields = dict(obstacle_names=names, barrier_values=h_values, solved=True)
-        x, row_slack, max_violation, failure = self._solve(
-            x_nominal, row_action, n, grad_normal, lower
+        # Inside the margin the row asks for no deepening rather than recovery.
+        lower = np.where(H_now >= 0.0, lower, lower + cfg.gamma * H_now) + _ROW_TIGHTENING
+        rotation_lo = np.maximum(
+            -cfg.max_rotation, np.minimum(0.0, x_nominal[_ROTATION]) - cfg.max_added_rotation
         )
-        if failure:
-            return self._emergency_stop(
-                nominal, normals, failure, start, max_violation=max_violation, **status_fields
-            )
+        rotation_hi = np.minimum(
+            cfg.max_rotation, np.maximum(0.0, x_nominal[_ROTATION]) + cfg.max_added_rotation
+        )
+        box_lo = np.concatenate([np.full(3, -cfg.max_translation), rotation_lo])
+        box_hi = np.concatenate([np.full(3, cfg.max_translation), rotation_hi])
+        failures = []
+        x, slack, violation, failure = self._solve(
+            self._hessian_head, x_nominal, rows, lower, box_lo, box_hi
+        )
+        held_rotations = []
+        if not failure:
+            ok, H_next, n_next = certify(x)
+            if ok:
+                return certified(
+                    x,
+                    x / self._action_bound,
+                    "qp",
+                    H_next,
+                    n_next,
+                    solved=True,
+                    solver=self._last_solver_name,
+                    max_violation=violation,
+                    active_obstacles=tuple(
+                        name for name, s in zip(names, slack, strict=True) if s < 1e-6
+                    ),
+                )
+            failures.append(f"QP step not certified (min h_next - margin {H_next.min():.2e})")
+            held_rotations.append(x[_ROTATION])
+        else:
+            failures.append(failure)
 
+        # 4. The rotation held (the QP's, the policy's, none), the translation re-solved with
+        # exact rows: with R_next and the normals fixed, h_next(n) = h_rot(n) + n . dc.
+        held_rotations += [x_nominal[_ROTATION], np.zeros(3)]
+        tried = []
+        for rotation in held_rotations:
+            if any(np.array_equal(rotation, other) for other in tried):
+                continue
+            tried.append(rotation)
+            step = self._translation_step(
+                rotation, x_nominal, p_WE, R_WE, ee_semi_axes, p_EC, geometry, certify_start
+            )
+            if step is None:
+                continue
+            dc, slack, violation, name = step
+            full = np.concatenate([dc, rotation])
+            ok, H_next, n_next = certify(full)
+            if ok:
+                return certified(
+                    full,
+                    full / self._action_bound,
+                    "held_rotation",
+                    H_next,
+                    n_next,
+                    solved=True,
+                    solver=name,
+                    max_violation=violation,
+                    active_obstacles=tuple(
+                        name for name, s in zip(names, slack, strict=True) if s < 1e-6
+                    ),
+                )
+        failures.append("no certified step with the rotation held")
         new_normals = dict(normals)
-        moved = _kernels.renormalised(n, x[_ACTION_DOFS:].reshape(m, 3))
-        new_normals.update(zip(names, moved, strict=True))
-        status = FilterStatus(
-            **status_fields,
-            active_obstacles=tuple(
-                name for name, s in zip(names, row_slack, strict=True) if s < 1e-6
-            ),
-            solver=self._last_solver_name,
-            solve_time_s=time.perf_counter() - start,
-            max_violation=max_violation,
-            intervention=math.dist(x[:_ACTION_DOFS], x_nominal),
+        new_normals.update(zip(names, n_now, strict=True))
+        return self._emergency_stop(
+            nominal,
+            new_normals,
+            "; ".join(failures),
+            start,
+            solved=True,
+            certificate_time_s=certify_time,
+            **base,
         )
-        action = nominal.copy()  # keeps the gripper command
-        action[:_ACTION_DOFS] = x[:_ACTION_DOFS] / self._action_bound
-        return FilterResult(action, new_normals, status, x)
 
-    def _program_for(self, num_obstacles: int) -> _Program:
-        program = self._programs.get(num_obstacles)
+    def _translation_step(self, rotation, x_nominal, p_WE, R_WE, semi_axes, p_EC, geometry, t0):
+        """The translation closest to the nominal whose rows are exact for the held rotation:
+        (dc, row slack, violation, solver name), or None when infeasible or failed."""
+        cfg = self.config
+        centers_next, shapes, n_now, targets = geometry
+        R_next = _rotation_matrix(rotation) @ R_WE
+        c_R_rot = p_WE + R_next @ p_EC  # the next centre for dc = 0
+        Q_R_next = (R_next * semi_axes**2) @ R_next.T
+        m = len(targets)
+        n_rot, h_rot = np.empty((m, 3)), np.empty(m)
+        _kernels.best_normals(
+            c_R_rot,
+            Q_R_next,
+            centers_next,
+            shapes,
+            n_now,
+            np.full(m, np.inf),
+            cfg.normal_iterations,
+            False,
+            n_rot,
+            h_rot,
+        )
+        # n . dc >= margin + target - h_rot(n): exact in dc for this n.
+        lower = cfg.safety_margin + targets - h_rot + _ROW_TIGHTENING
+        bound = np.full(3, cfg.max_translation)
+        solution = self._solve(
+            np.full(3, 2.0), x_nominal[_TRANSLATION], n_rot, lower, -bound, bound
+        )
+        dc, slack, violation, failure = solution
+        if failure:
+            return None
+        return dc, slack, violation, self._last_solver_name
+
+    def _program_for(self, num_vars: int, num_rows: int) -> _Program:
+        program = self._programs.get((num_vars, num_rows))
         if program is None:
-            program = _Program(
-                num_obstacles,
-                self._hessian_head,
-                self.config.normal_regularization,
-                self._action_bound,
-                self.config.normal_step_bound,
-            )
-            self._programs[num_obstacles] = program
+            program = _Program(num_vars, num_rows)
+            self._programs[(num_vars, num_rows)] = program
         return program
 
-    def _solve(self, x_nominal, row_action, n, grad_normal, lower):
-        """Updates the program's coefficients and solves.
+    def _solve(self, hessian_diagonal, x_nominal, rows, lower, box_lo, box_hi):
+        """min sum_k H_kk / 2 (x_k - x_nominal_k)^2 s.t. rows x >= lower, box_lo <= x <= box_hi.
 
-        Returns (x, row slack, max violation, failure reason or '').
+        Rows that hold everywhere in the box are dropped before solving (they cannot bind).
+        Returns (x, slack of every row, max violation, failure reason or '').
         """
         cfg = self.config
-        m = len(lower)
-        program = self._program_for(m)
-
-        A = program.A
-        _kernels.fill_program(
-            A,
-            program.linear_cost,
-            program.lower,
-            row_action,
-            grad_normal,
-            n,
-            lower,
-            x_nominal,
-            self._hessian_head,
-            cfg.normal_ascent_weight,
-        )
+        # The smallest value each row takes over the box.
+        row_minimum = np.minimum(rows * box_lo, rows * box_hi).sum(axis=1)
+        binding = np.flatnonzero(row_minimum < lower)
+        x_free = np.minimum(np.maximum(x_nominal, box_lo), box_hi)
+        if len(binding) == 0:
+            return x_free, rows @ x_free - lower, 0.0, ""
+        A, b = np.ascontiguousarray(rows[binding]), lower[binding]
+        if not (np.isfinite(A).all() and np.isfinite(b).all()):
+            # A NaN in a Drake solver's coefficients raises SystemExit: never send one.
+            return None, None, 0.0, "non-finite QP coefficients"
+        num_vars = len(x_nominal)
+        program = self._program_for(num_vars, len(binding))
+        # Solved in y = x / D with D = (H / 2)^(-1/2), so that the cost is |y - y_nominal|^2:
+        # an identity Hessian keeps ADMM (OSQP) from crawling along the cheap rotation.
+        D = 1.0 / np.sqrt(0.5 * hessian_diagonal)
+        y_nominal = x_nominal / D
         program.cost.evaluator().UpdateCoefficients(
-            program.hessian, program.linear_cost, 0.0, is_convex=True
+            self._identity2[num_vars], -2.0 * y_nominal, 0.0, is_convex=True
         )
-        program.rows.evaluator().UpdateCoefficients(A, program.lower, program.upper)
-        upper = program.upper_bound
-        program.initial_guess[:_ACTION_DOFS] = x_nominal
+        program.rows.evaluator().UpdateCoefficients(A * D, b, program.upper)
+        program.box.evaluator().set_bounds(box_lo / D, box_hi / D)
         attempts = [(self.solver, self.solver_options, self.solver_name)]
         if self._fallback is not None:
             attempts.append(self._fallback)
+            if 0 <= cfg.interior_point_above_rows < len(binding):
+                attempts.reverse()
         failures = []
         for solver, options, name in attempts:
-            result = solver.Solve(program.prog, program.initial_guess, options)
+            result = solver.Solve(program.prog, x_free / D, options)
             if not result.is_success():
                 failures.append(f"{result.get_solution_result().name} ({name})")
                 continue
-            x = result.get_x_val()  # program.x is the program's whole decision vector, in order
+            x = result.get_x_val() * D
             if not np.isfinite(x.sum()):
                 failures.append(f"non-finite solution ({name})")
                 continue
-            row_slack, max_violation = _kernels.check_solution(A, x, lower, upper, m)
-            if max_violation > cfg.constraint_tolerance:
-                failures.append(
-                    f"solution violates its constraints by {max_violation:.2e} ({name})"
-                )
+            x = np.minimum(np.maximum(x, box_lo), box_hi)
+            slack = rows @ x - lower
+            violation = max(0.0, float(-slack.min()))
+            if violation > cfg.constraint_tolerance:
+                failures.append(f"solution violates its constraints by {violation:.2e} ({name})")
                 continue
             if failures:
-                logger.info(
-                    "CBF-QP: %s failed (%s); %s solved it", self.solver_name, failures[0], name
-                )
+                logger.info("CBF-QP: %s; %s solved it", failures[0], name)
+                self._step_solver_failures += failures
             self._last_solver_name = name
-            return x, row_slack, max_violation, ""  # check_solution clipped x into the box
+            return x, slack, violation, ""
         return None, None, 0.0, "QP " + "; ".join(failures)
