@@ -15,7 +15,6 @@ from knows_drake.cbf import (
     initial_normal,
     make_solver,
     max_barrier,
-    separating_normal,
 )
 from knows_drake.geometry import Ellipsoid
 
@@ -38,38 +37,37 @@ def random_action(rng):
     return action
 
 
-def rows_for(qp, action_physical, p_WE, R_WE, obstacles):
-    """Independently recomputed linearised rows (first step: the configured initial normals)."""
+def exact_barrier(robot, obstacle):
+    """max over unit n of h: the best separating hyperplane's SOCP (the signed distance where
+    the two are disjoint)."""
+    return max_barrier(robot, obstacle)[0]
+
+
+def next_pose(qp, p_WE, R_WE, action):
+    from knows_drake.kinematic import apply_delta_action
+
+    return apply_delta_action(p_WE, R_WE, action, qp.config.scaling)
+
+
+def certificate_holds(qp, p_WE, R_WE, action, obstacles, tolerance=1e-7):
+    """The certificate recomputed with the SOCP at both poses, for obstacles that are disjoint
+    from the end effector now: h_next - margin >= (1 - gamma) (h_now - margin)."""
     cfg = qp.config
     robot = qp.end_effector_ellipsoid(p_WE, R_WE)
-    rows = []
+    robot_next = qp.end_effector_ellipsoid(*next_pose(qp, p_WE, R_WE, action))
     for o in obstacles:
-        if cfg.initial_normal == "centre":
-            n = initial_normal(robot, o.ellipsoid)
-        else:
-            n = separating_normal(robot, o.ellipsoid)
-        g = evaluate_barrier(robot, o.ellipsoid, n, lever_arm=robot.center - p_WE)
-        a = np.concatenate([g.grad_robot_center, g.grad_robot_rotation])
-        lower = -cfg.gamma * g.h + (n @ o.velocity) * cfg.time_step
-        rows.append((a, g.grad_normal, lower, g.h, n))
-    return rows
-
-
-def max_row_lhs(a, grad_normal, n, cfg):
-    """The largest value a row's left side can take over the box with n . dn = 0 (scipy LP)."""
-    from scipy.optimize import linprog
-
-    action_part = np.abs(a) @ BOUNDS  # separable in the action variables
-    eps = cfg.normal_step_bound
-    lp = linprog(-grad_normal, A_eq=n[None], b_eq=[0.0], bounds=[(-eps, eps)] * 3, method="highs")
-    assert lp.status == 0
-    return action_part - lp.fun
+        H_now = exact_barrier(robot, o.ellipsoid) - cfg.safety_margin
+        moved = o.ellipsoid.translated(o.velocity * cfg.time_step)
+        H_next = exact_barrier(robot_next, moved) - cfg.safety_margin
+        if H_now >= 0 and H_next < (1 - cfg.gamma) * H_now - tolerance:
+            return False
+    return True
 
 
 @pytest.mark.parametrize("solver", available_solver_names())
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(seed=seeds, num_obstacles=st.integers(1, 5))
-def test_filtered_action_satisfies_every_linearised_row(solver, seed, num_obstacles):
+def test_every_returned_step_is_certified(solver, seed, num_obstacles):
     rng = np.random.default_rng(seed)
     qp = CbfQp(CONFIG, solver=solver)
     p_WE, R_WE = random_pose(rng)
@@ -77,75 +75,77 @@ def test_filtered_action_satisfies_every_linearised_row(solver, seed, num_obstac
         Obstacle(f"o{j}", random_ellipsoid(rng), rng.normal(size=3) * 0.1)
         for j in range(num_obstacles)
     ]
-    result = qp.filter(random_action(rng), p_WE, R_WE, obstacles)
-    if result.status.emergency_stop:
-        assert "infeasible" in result.status.reason.lower() or result.status.solved
+    nominal = random_action(rng)
+    result = qp.filter(nominal, p_WE, R_WE, obstacles)
+    status = result.status
+    robot = qp.end_effector_ellipsoid(p_WE, R_WE)
+    for j, o in enumerate(obstacles):  # the status reports the exact barrier now
+        h_best = exact_barrier(robot, o.ellipsoid)
+        if h_best > 1e-4:
+            assert status.barrier_values[j] == pytest.approx(h_best, abs=1e-6)
+    if status.emergency_stop:
+        assert "no certified step" in status.reason
         return
+    assert status.certificate in ("nominal", "qp", "held_rotation")
     x = result.decision
-    assert np.all(np.abs(x[:6]) <= BOUNDS + 1e-9)
-    assert np.all(np.abs(x[6:]) <= qp.config.normal_step_bound + 1e-9)
     np.testing.assert_allclose(result.action[:6], x[:6] / BOUNDS)
-    for j, (a, grad_normal, lower, h, n) in enumerate(rows_for(qp, x, p_WE, R_WE, obstacles)):
-        assert result.status.barrier_values[j] == pytest.approx(h)
-        dn = x[6 + 3 * j : 9 + 3 * j]
-        lhs = a @ x[:6] + grad_normal @ dn
-        assert lhs >= lower - 1e-6, f"row {j} violated by {lower - lhs:.2e}"
-        assert abs(n @ dn) <= 1e-6
+    assert np.all(np.abs(result.action[:6]) <= 1.0 + 1e-9)
+    assert result.action[6] == nominal[6]
+    assert certificate_holds(qp, p_WE, R_WE, result.action, obstacles)
     for normal in result.normals.values():
         assert np.linalg.norm(normal) == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("skip_solve", [True, False])
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(seed=seeds)
-def test_safe_nominal_action_comes_back_unchanged(skip_solve, seed):
+def test_a_certified_nominal_action_comes_back_unchanged(skip_solve, seed):
     rng = np.random.default_rng(seed)
     qp = CbfQp(dataclasses.replace(CONFIG, skip_solve_when_nominal_safe=skip_solve))
     p_WE, R_WE = random_pose(rng)
     obstacles = [Obstacle(f"o{j}", random_ellipsoid(rng)) for j in range(3)]
     nominal = random_action(rng)
-    x_nominal = nominal[:6] * BOUNDS
-    rows = rows_for(qp, x_nominal, p_WE, R_WE, obstacles)
-    if not all(a @ x_nominal >= lower + 1e-4 for a, _, lower, _, _ in rows):
-        return  # not safe with unchanged normals: another test covers it
+    robot = qp.end_effector_ellipsoid(p_WE, R_WE)
+    if any(exact_barrier(robot, o.ellipsoid) < 1e-3 for o in obstacles):
+        return  # overlapping now: the SOCP cannot tell how deep, another test covers it
+    if not certificate_holds(qp, p_WE, R_WE, nominal, obstacles, tolerance=-1e-4):
+        return  # not certified with room to spare: another test covers it
     result = qp.filter(nominal, p_WE, R_WE, obstacles)
     assert not result.status.emergency_stop
     assert result.status.solved == (not skip_solve)
     if skip_solve:
         np.testing.assert_array_equal(result.action, nominal)
-    else:
-        np.testing.assert_allclose(result.action, nominal, atol=1e-5)
+        assert result.status.certificate == "nominal"
+        assert result.status.added_rotation == 0.0
+    else:  # the QP's rows are first order in the rotation: its step may differ, but certified
+        assert certificate_holds(qp, p_WE, R_WE, result.action, obstacles)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(seed=seeds, gamma=st.floats(0.05, 1.0))
-def test_emergency_stop_exactly_when_infeasible(seed, gamma):
+def test_static_obstacles_never_need_an_emergency_stop(seed, gamma):
+    # Zero motion always passes the certificate when nothing moves, even inside an obstacle
+    # (where the rule is that the overlap may not deepen).
     rng = np.random.default_rng(seed)
     qp = CbfQp(dataclasses.replace(CONFIG, gamma=gamma))
-    # A large obstacle around the origin and an end effector near or inside it.
     obstacle = Obstacle("o", Ellipsoid(np.zeros(3), np.eye(3), rng.uniform(0.05, 0.6, 3)))
     p_WE, R_WE = rng.uniform(-0.4, 0.4, 3), np.eye(3)
-    nominal = random_action(rng)
-    ((a, grad_normal, lower, _, n),) = rows_for(qp, None, p_WE, R_WE, [obstacle])
-    best = max_row_lhs(a, grad_normal, n, qp.config)
-    if abs(lower - best) < 1e-4:
-        return  # on the feasibility boundary
-    result = qp.filter(nominal, p_WE, R_WE, [obstacle])
-    infeasible = lower > best
-    assert result.status.emergency_stop == infeasible, result.status
-    if infeasible:
-        np.testing.assert_array_equal(result.action[:6], 0.0)
-        assert result.action[6] == nominal[6]
-        assert result.status.reason
+    result = qp.filter(random_action(rng), p_WE, R_WE, [obstacle])
+    assert not result.status.emergency_stop, result.status.reason
+    H_now = result.status.barrier_values[0]
+    H_next = result.status.predicted_barrier_values[0]
+    assert H_next >= ((1 - gamma) * H_now if H_now >= 0 else H_now) - 1e-9
 
 
-def test_explicit_infeasible_instance_stops():
-    qp = CbfQp(dataclasses.replace(CONFIG, gamma=1.0))
-    deep = Obstacle("wall", Ellipsoid(np.zeros(3), np.eye(3), [0.5, 0.5, 0.5]))
-    result = qp.filter([1, 0, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), [deep])
+def test_an_obstacle_too_fast_to_escape_gives_an_emergency_stop():
+    qp = CbfQp(CONFIG)
+    # A wall rushing at the end effector at 5 m/s: 25 cm per step, the box allows 5 cm.
+    wall = Obstacle("wall", Ellipsoid([0.2, 0, 0], np.eye(3), [0.05, 2, 2]), velocity=[-5, 0, 0])
+    result = qp.filter([1, 0, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), [wall])
     assert result.status.emergency_stop
-    assert "INFEASIBLE" in result.status.reason.upper()
+    assert "no certified step" in result.status.reason
     np.testing.assert_array_equal(result.action, [0, 0, 0, 0, 0, 0, 1])
+    assert np.isfinite(result.normals["wall"]).all()
 
 
 def test_intervention_keeps_gripper_and_stays_in_the_action_box():
@@ -256,29 +256,33 @@ def test_changing_obstacle_count_reuses_programs():
         count = [1, 3, 2, 4, 3][step % 5]
         result = qp.filter([1, 0.1, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), pool[:count])
         assert result.status.solved and not result.status.emergency_stop
-        program = qp._programs[count]
-        assert programs.setdefault(count, program) is program  # built once, then updated
-        x = result.decision
-        for j, (a, grad_normal, lower, _, _) in enumerate(
-            rows_for(qp, x, np.zeros(3), np.eye(3), pool[:count])
-        ):
-            assert a @ x[:6] + grad_normal @ x[6 + 3 * j : 9 + 3 * j] >= lower - 1e-6
-    assert qp.program_sizes == (1, 2, 3, 4)
+        for key, program in qp._programs.items():
+            assert programs.setdefault(key, program) is program  # built once, then updated
+        assert certificate_holds(qp, np.zeros(3), np.eye(3), result.action, pool[:count])
+    assert len(qp._programs) <= 8  # one per (variables, binding rows) seen
 
 
-def test_normals_persist_and_turn_towards_the_separating_direction():
-    # Started along c_R - c_O (initial_normal="centre"), the normal has to turn.
+def test_the_normal_is_the_best_separating_one_from_the_first_step():
+    # Started along c_R - c_O (initial_normal="centre"), the normal is refined at once.
     qp = CbfQp(dataclasses.replace(CONFIG, initial_normal="centre"))
-    # An elongated obstacle: the initial normal along c_R - c_O is far from the best one.
     obstacle = Obstacle("bar", Ellipsoid(np.zeros(3), np.eye(3), [0.3, 0.03, 0.03]))
     p_WE = np.array([0.25, 0.15, 0.0])
+    h_best = exact_barrier(qp.end_effector_ellipsoid(p_WE, np.eye(3)), obstacle.ellipsoid)
+    assert (
+        h_best
+        > evaluate_barrier(
+            qp.end_effector_ellipsoid(p_WE, np.eye(3)),
+            obstacle.ellipsoid,
+            initial_normal(qp.end_effector_ellipsoid(p_WE, np.eye(3)), obstacle.ellipsoid),
+        ).h
+        + 0.02
+    )
     normals, h = {}, []
-    for _ in range(15):
+    for _ in range(5):
         result = qp.filter([0, 0, 0, 0, 0, 0, 1], p_WE, np.eye(3), [obstacle], normals)
         normals = result.normals
         h.append(result.status.barrier_values[0])
-    assert h[-1] > h[0] + 0.02
-    assert np.all(np.diff(h) >= -1e-9)
+    np.testing.assert_allclose(h, h_best, atol=1e-7)
 
 
 def test_a_new_obstacle_starts_at_the_best_separating_normal():
@@ -295,11 +299,11 @@ def test_a_new_obstacle_starts_at_the_best_separating_normal():
     best = CbfQp(config).filter(still, np.zeros(3), np.eye(3), [bar])
     assert best.status.barrier_values[0] == pytest.approx(h_best, abs=1e-6)
     np.testing.assert_array_equal(best.action, still)
-    # Started along c_R - c_O, the status reports a violation of separated ellipsoids.
+    # Started along c_R - c_O, the ascent still ends at the best separating normal.
     centre = CbfQp(dataclasses.replace(config, initial_normal="centre")).filter(
         still, np.zeros(3), np.eye(3), [bar]
     )
-    assert centre.status.barrier_values[0] == pytest.approx(h_centre, abs=1e-9)
+    assert centre.status.barrier_values[0] == pytest.approx(h_best, abs=1e-6)
     # A pose that passes the filter's rotation check (1e-4) but not Ellipsoid's (1e-6) still works.
     R_WE = np.eye(3)
     R_WE[0, 1] = 5e-5

@@ -70,7 +70,7 @@ def test_status_port_reports_barriers_and_emergency_stops():
 
 
 def test_normals_live_in_the_context_and_persist_between_updates():
-    # Started along c_R - c_O, so that the stored normal has somewhere to turn.
+    # Started along c_R - c_O: the ascent turns it to the best separating normal at once.
     cbf_filter = CbfQpFilter(CbfQpConfig(initial_normal="centre"))
     context = cbf_filter.CreateDefaultContext()
     bar = Obstacle("bar", Ellipsoid(np.zeros(3), np.eye(3), [0.3, 0.03, 0.03]))
@@ -82,7 +82,10 @@ def test_normals_live_in_the_context_and_persist_between_updates():
         h.append(cbf_filter.GetOutputPort("status").Eval(context).barrier_values[0])
         state = cbf_filter.EvalUniquePeriodicDiscreteUpdate(context)
         context.SetDiscreteState(state)
-    assert h[-1] > h[0] + 0.02  # the stored normal turned towards the separating direction
+    # The first step already refines the normal to the best separating one; the Context keeps it.
+    np.testing.assert_allclose(h, h[0], atol=1e-9)
+    stored = context.get_discrete_state(0).value().reshape(-1, 4)
+    assert stored[0, 0] > 0 and np.linalg.norm(stored[0, 1:]) == pytest.approx(1.0)
     fresh = cbf_filter.CreateDefaultContext()
     for name in ("nominal_action", "X_WE", "obstacles"):
         cbf_filter.GetInputPort(name).FixValue(fresh, cbf_filter.GetInputPort(name).Eval(context))
