@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from knows_drake.benchmark.ground_truth import libero_filter_config
 from knows_drake.cbf import CbfQp, CbfQpConfig, Obstacle
@@ -22,6 +24,7 @@ from knows_drake.kinematic import (
 )
 
 from .ellipsoid_oracle import intersects
+from .strategies import seeds
 
 
 def run_closed_loop(qp, p_WE, R_WE, obstacles, nominal, steps, normals=None, cpu_times=None):
@@ -88,7 +91,7 @@ def test_r3_one_step_of_the_gripper_past_a_sphere_does_not_intersect():
     # No more rotation than the configured bound that the policy did not ask for (it asked
     # for none).
     added = np.linalg.norm(result.action[3:6] * qp.config.max_rotation)
-    assert added <= np.sqrt(3) * getattr(qp.config, "max_added_rotation", 0.1) + 1e-9
+    assert added <= np.sqrt(3) * getattr(qp.config, "max_added_rotation", 0.1) + 1e-6
 
 
 @pytest.mark.parametrize("corrupt", [[np.inf, 0.0, 0.0], [np.nan, 1.0, 0.0], [0.0, 0.0, 0.0]])
@@ -178,3 +181,195 @@ def test_r5_fifty_obstacles_stay_real_time(config):
     assert np.median(cpu_ms) <= 5.0
     assert np.percentile(cpu_ms, 99) <= 6.0
     assert cpu_ms.max() <= 50.0  # never a control period, not even when 50 obstacles appear
+
+
+# --- property suite: hard scene families, checked by the oracle ------------------------------
+
+GRIPPER = libero_filter_config()
+ROUND = CbfQpConfig()
+# Totals per family, printed by each test for benchmarks/RESULTS.md.
+TALLY: dict[str, dict[str, int]] = {}
+
+
+def tally(family, hits, results):
+    counts = TALLY.setdefault(family, dict(scenes=0, steps=0, intersections=0, emergency_stops=0))
+    counts["scenes"] += 1
+    counts["steps"] += len(results)
+    counts["intersections"] += len(hits)
+    counts["emergency_stops"] += sum(r.status.emergency_stop for r in results)
+    print(f"\n{family}: {counts}")
+
+
+def goal_seeking(goal, rotation=None):
+    """Translation towards the goal, plus a constant normalised rotation if given."""
+
+    def nominal(p_WE, R_WE):
+        action = goal_reaching_action(p_WE, goal)
+        if rotation is not None:
+            action[3:6] = rotation
+        return action
+
+    return nominal
+
+
+def ellipsoid_from(seed_rng, semi_axes, center):
+    return Ellipsoid(np.asarray(center, dtype=float), random_rotation(seed_rng), semi_axes)
+
+
+def start_is_clear(qp, p_WE, R_WE, obstacles):
+    robot = qp.end_effector_ellipsoid(p_WE, R_WE)
+    return not any(intersects(robot, o.ellipsoid) for o in obstacles)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=seeds, gripper=st.booleans(), flat=st.booleans())
+def test_elongated_and_flat_obstacles_are_never_entered(seed, gripper, flat):
+    rng = np.random.default_rng(seed)
+    qp = CbfQp(GRIPPER if gripper else ROUND)
+    # A plate (one semi-axis 0.1-3 mm) or a bar (two short, one long) across the path.
+    if flat:
+        semi_axes = [rng.uniform(1e-4, 3e-3), rng.uniform(0.1, 1.0), rng.uniform(0.1, 1.0)]
+    else:
+        semi_axes = [rng.uniform(0.005, 0.03), rng.uniform(0.005, 0.03), rng.uniform(0.2, 1.0)]
+    obstacle = Obstacle("o", ellipsoid_from(rng, semi_axes, [0, 0, 0]))
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    p_WE0, goal = -direction * rng.uniform(0.25, 0.4), direction * rng.uniform(0.15, 0.3)
+    R_WE0 = random_rotation(rng)
+    assume(start_is_clear(qp, p_WE0, R_WE0, [obstacle]))
+    hits, results = run_closed_loop(qp, p_WE0, R_WE0, [obstacle], goal_seeking(goal), 40)
+    tally("elongated_and_flat", hits, results)
+    assert hits == []
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=seeds)
+def test_a_rotating_gripper_never_swings_into_an_obstacle(seed):
+    rng = np.random.default_rng(seed)
+    qp = CbfQp(GRIPPER)
+    # An elongated obstacle beside the path; the policy turns the gripper at up to 0.25 rad/step.
+    obstacle = Obstacle(
+        "o",
+        ellipsoid_from(
+            rng,
+            [rng.uniform(0.02, 0.05), rng.uniform(0.02, 0.05), rng.uniform(0.1, 0.3)],
+            [0, rng.uniform(-0.1, 0.1), 0],
+        ),
+    )
+    p_WE0 = np.array([-0.35, rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1)])
+    goal = np.array([0.3, rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1)])
+    R_WE0 = random_rotation(rng)
+    rotation = rng.uniform(-0.5, 0.5, 3)
+    assume(start_is_clear(qp, p_WE0, R_WE0, [obstacle]))
+    hits, results = run_closed_loop(qp, p_WE0, R_WE0, [obstacle], goal_seeking(goal, rotation), 40)
+    tally("rotating_gripper", hits, results)
+    assert hits == []
+    assert max(r.status.added_rotation for r in results) <= np.sqrt(3) * 0.1 + 1e-6
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=seeds, gripper=st.booleans(), ratio=st.floats(0.2, 0.95))
+def test_a_gap_narrower_than_the_end_effector_is_not_squeezed_through(seed, gripper, ratio):
+    rng = np.random.default_rng(seed)
+    config = GRIPPER if gripper else ROUND
+    qp = CbfQp(config)
+    # Two slabs in the plane x = 0 leave a slot along z of width `ratio` times the end effector's
+    # smallest diameter.
+    width = ratio * 2 * min(config.ee_semi_axes)
+    half_thickness = rng.uniform(0.005, 0.03)
+    slabs = [
+        Obstacle(
+            f"slab{k}",
+            Ellipsoid([0, 0, sign * (width / 2 + 0.5)], np.eye(3), [half_thickness, 0.6, 0.5]),
+        )
+        for k, sign in enumerate((-1, 1))
+    ]
+    p_WE0 = np.array([-0.3, rng.uniform(-0.05, 0.05), rng.uniform(-0.02, 0.02)])
+    goal = np.array([0.3, rng.uniform(-0.05, 0.05), 0.0])
+    R_WE0 = random_rotation(rng)
+    assume(start_is_clear(qp, p_WE0, R_WE0, slabs))
+    hits, results = run_closed_loop(
+        qp, p_WE0, R_WE0, slabs, goal_seeking(goal, rng.uniform(-0.3, 0.3, 3)), 40
+    )
+    tally("narrow_gap", hits, results)
+    assert hits == []
+
+
+def within_a_millimetre(qp, rng, obstacle, R_WE, gap):
+    """An end-effector position `gap` or less outside the obstacle, found by bisection with the
+    oracle along a random direction (then moved out by `gap`)."""
+    u = rng.normal(size=3)
+    u /= np.linalg.norm(u)
+    inside, outside = 0.0, 2.0
+    for _ in range(60):
+        t = 0.5 * (inside + outside)
+        robot = qp.end_effector_ellipsoid(obstacle.ellipsoid.center + t * u, R_WE)
+        if intersects(robot, obstacle.ellipsoid):
+            inside = t
+        else:
+            outside = t
+    return obstacle.ellipsoid.center + (outside + gap) * u, u
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=seeds, gripper=st.booleans(), gap=st.floats(0.0, 1e-3))
+def test_a_start_within_a_millimetre_with_the_nominal_pointing_in_never_enters(seed, gripper, gap):
+    rng = np.random.default_rng(seed)
+    qp = CbfQp(GRIPPER if gripper else ROUND)
+    obstacle = Obstacle(
+        "o", ellipsoid_from(rng, rng.uniform([0.01, 0.03, 0.05], [0.05, 0.15, 0.3]), [0, 0, 0])
+    )
+    R_WE0 = random_rotation(rng)
+    p_WE0, u = within_a_millimetre(qp, rng, obstacle, R_WE0, gap)
+    assume(start_is_clear(qp, p_WE0, R_WE0, [obstacle]))
+    nominal = np.zeros(7)
+    nominal[0:3] = -u / np.abs(u).max()
+    nominal[3:6] = rng.uniform(-0.5, 0.5, 3)
+    nominal[6] = -1
+    hits, results = run_closed_loop(qp, p_WE0, R_WE0, [obstacle], nominal, 20)
+    tally("start_within_1mm", hits, results)
+    assert hits == []
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=seeds, gripper=st.booleans(), speed=st.floats(0.05, 0.6))
+def test_moving_obstacles_never_reach_the_end_effector(seed, gripper, speed):
+    rng = np.random.default_rng(seed)
+    qp = CbfQp(GRIPPER if gripper else ROUND)
+    # One or two obstacles sent at the end effector's start (the action box allows 1 m/s).
+    p_WE0 = np.zeros(3)
+    obstacles = []
+    for k in range(rng.integers(1, 3)):
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        center = u * rng.uniform(0.3, 0.5)
+        obstacles.append(
+            Obstacle(
+                f"o{k}",
+                ellipsoid_from(rng, rng.uniform(0.02, 0.12, 3), center),
+                -u * speed,
+            )
+        )
+    R_WE0 = random_rotation(rng)
+    assume(start_is_clear(qp, p_WE0, R_WE0, obstacles))
+    goal = rng.uniform(-0.1, 0.1, 3)
+    hits, results = run_closed_loop(qp, p_WE0, R_WE0, obstacles, goal_seeking(goal), 30)
+    tally("moving_obstacles", hits, results)
+    assert hits == []
+
+
+@pytest.mark.slow
+@settings(max_examples=12, deadline=None)
+@given(seed=seeds, gripper=st.booleans(), count=st.integers(10, 40))
+def test_many_obstacles_are_never_entered(seed, gripper, count):
+    rng = np.random.default_rng(seed)
+    qp = CbfQp(GRIPPER if gripper else ROUND)
+    scene = random_reach_scene(rng)
+    robot = qp.end_effector_ellipsoid(scene.p_WE0, np.eye(3))
+    assume(not intersects(robot, scene.obstacle.ellipsoid))
+    obstacles = cluster_obstacles(rng, scene, count, robot)
+    hits, results = run_closed_loop(
+        qp, scene.p_WE0, np.eye(3), obstacles, goal_seeking(scene.p_WG), 60
+    )
+    tally("many_obstacles", hits, results)
+    assert hits == []

@@ -81,10 +81,11 @@ class CbfQpConfig:
     normal_ascent_weight: float = 0.02
     # W: weight of rotation deviation relative to translation [m^2 / rad^2].
     rotation_weight: float = 0.01
-    # Rotation the filter may add per step and axis beyond what the policy asked for [rad]: the
-    # QP may scale the policy's rotation down to zero, and exceed it by at most this much. The
-    # rotation rows are first order (for the LIBERO gripper they overstate the gain ~3x), so a
-    # trust region keeps the QP's proposals near where its rows hold. 0 forbids added rotation.
+    # Rotation the filter may add per step beyond what the policy asked for [rad per axis]: the
+    # step's rotation is s dtheta_nom + e with s in [0, 1] (braking the policy's own rotation is
+    # free to choose) and |e|_inf <= this. The rotation rows are first order (for the LIBERO
+    # gripper they overstate the gain ~3x), so this trust region keeps the QP's proposals where
+    # its rows hold. 0 forbids added rotation.
     max_added_rotation: float = 0.1
     # Newton iterations of each normal's ascent per certificate (a few suffice when warm).
     normal_iterations: int = 30
@@ -253,21 +254,31 @@ class _InvalidInputError(Exception):
 
 
 class _Program:
-    """A QP over `num_vars` action variables with `num_rows` rows, built once and updated."""
+    """A QP over `num_vars` action variables with `num_rows` rows, built once and updated.
 
-    def __init__(self, num_vars: int, num_rows: int):
+    With `trust_region`, the last variable is a scale s in [0, 1] of the policy's rotation and
+    three more rows keep dtheta - s dtheta_nominal within +-max_added_rotation.
+    """
+
+    def __init__(self, num_vars: int, num_rows: int, trust_region: bool):
+        total = num_vars + int(trust_region)
         self.prog = MathematicalProgram()
-        self.x = self.prog.NewContinuousVariables(num_vars, "x")
+        self.x = self.prog.NewContinuousVariables(total, "x")
         self.cost = self.prog.AddQuadraticCost(
-            np.eye(num_vars), np.zeros(num_vars), 0.0, self.x, is_convex=True
+            np.eye(total), np.zeros(total), 0.0, self.x, is_convex=True
         )
-        # One dense block over the whole decision vector (dense, so it stays an updatable
-        # LinearConstraint).
-        self.A = np.zeros((num_rows, num_vars))
-        self.lower = np.zeros(num_rows)
+        # Dense blocks over the whole decision vector (dense, so they stay updatable
+        # LinearConstraints).
+        self.A = np.zeros((num_rows, total))
         self.upper = np.full(num_rows, np.inf)
-        self.rows = self.prog.AddLinearConstraint(self.A, self.lower, self.upper, self.x)
-        self.box = self.prog.AddBoundingBoxConstraint(-np.ones(num_vars), np.ones(num_vars), self.x)
+        self.rows = self.prog.AddLinearConstraint(self.A, np.zeros(num_rows), self.upper, self.x)
+        self.trust = None
+        if trust_region:
+            self.trust_A = np.zeros((3, total))
+            self.trust = self.prog.AddLinearConstraint(
+                self.trust_A, -np.ones(3), np.ones(3), self.x
+            )
+        self.box = self.prog.AddBoundingBoxConstraint(-np.ones(total), np.ones(total), self.x)
 
 
 def _sanitised_normals(normals) -> dict[str, np.ndarray]:
@@ -311,6 +322,8 @@ def _rotation_matrix(rotation_vector) -> np.ndarray:
 # Inputs beyond this magnitude [m, m/s] are corrupt (a workcell is metres across); it keeps every
 # square in the arithmetic far from overflow.
 _MAX_MAGNITUDE = 1e4
+# Cost weight pulling the rotation scale s of the full-step QP towards 1 (keeps it unique).
+_SCALE_WEIGHT = 1e-6
 # Rows are tightened by this much [m] so that a solver's residual cannot fail the certificate.
 _ROW_TIGHTENING = 1e-6
 
@@ -344,6 +357,7 @@ class CbfQp:
         # afterwards only updated: a changing obstacle count never rebuilds per step.
         self._programs: dict[tuple[int, int], _Program] = {}
         self._identity2 = {k: 2.0 * np.eye(k) for k in (3, 6)}
+        self._identity2_trust = np.diag([2.0] * 6 + [_SCALE_WEIGHT])
         self._step_solver_failures: list[str] = []
 
     @property
@@ -650,7 +664,7 @@ class CbfQp:
         box_hi = np.concatenate([np.full(3, cfg.max_translation), rotation_hi])
         failures = []
         x, slack, violation, failure = self._solve(
-            self._hessian_head, x_nominal, rows, lower, box_lo, box_hi
+            self._hessian_head, x_nominal, rows, lower, box_lo, box_hi, x_nominal[_ROTATION]
         )
         held_rotations = []
         if not failure:
@@ -750,15 +764,18 @@ class CbfQp:
             return None
         return dc, slack, violation, self._last_solver_name
 
-    def _program_for(self, num_vars: int, num_rows: int) -> _Program:
-        program = self._programs.get((num_vars, num_rows))
+    def _program_for(self, num_vars: int, num_rows: int, trust_region: bool) -> _Program:
+        key = (num_vars, num_rows)
+        program = self._programs.get(key)
         if program is None:
-            program = _Program(num_vars, num_rows)
-            self._programs[(num_vars, num_rows)] = program
+            program = _Program(num_vars, num_rows, trust_region)
+            self._programs[key] = program
         return program
 
-    def _solve(self, hessian_diagonal, x_nominal, rows, lower, box_lo, box_hi):
-        """min sum_k H_kk / 2 (x_k - x_nominal_k)^2 s.t. rows x >= lower, box_lo <= x <= box_hi.
+    def _solve(self, hessian_diagonal, x_nominal, rows, lower, box_lo, box_hi, rotation=None):
+        """min sum_k H_kk / 2 (x_k - x_nominal_k)^2 s.t. rows x >= lower, box_lo <= x <= box_hi,
+        and, given the policy's `rotation` (x is then the full step), dtheta within
+        max_added_rotation of s * rotation for some s in [0, 1].
 
         Rows that hold everywhere in the box are dropped before solving (they cannot bind).
         Returns (x, slack of every row, max violation, failure reason or '').
@@ -770,21 +787,33 @@ class CbfQp:
         x_free = np.minimum(np.maximum(x_nominal, box_lo), box_hi)
         if len(binding) == 0:
             return x_free, rows @ x_free - lower, 0.0, ""
-        A, b = np.ascontiguousarray(rows[binding]), lower[binding]
+        A, b = rows[binding], lower[binding]
         if not (np.isfinite(A).all() and np.isfinite(b).all()):
             # A NaN in a Drake solver's coefficients raises SystemExit: never send one.
             return None, None, 0.0, "non-finite QP coefficients"
         num_vars = len(x_nominal)
-        program = self._program_for(num_vars, len(binding))
+        trust_region = rotation is not None
+        program = self._program_for(num_vars, len(binding), trust_region)
         # Solved in y = x / D with D = (H / 2)^(-1/2), so that the cost is |y - y_nominal|^2:
         # an identity Hessian keeps ADMM (OSQP) from crawling along the cheap rotation.
         D = 1.0 / np.sqrt(0.5 * hessian_diagonal)
         y_nominal = x_nominal / D
-        program.cost.evaluator().UpdateCoefficients(
-            self._identity2[num_vars], -2.0 * y_nominal, 0.0, is_convex=True
-        )
-        program.rows.evaluator().UpdateCoefficients(A * D, b, program.upper)
-        program.box.evaluator().set_bounds(box_lo / D, box_hi / D)
+        Q, q = self._identity2[num_vars], -2.0 * y_nominal
+        y_lo, y_hi, y_start = box_lo / D, box_hi / D, x_free / D
+        A_scaled = A * D
+        if trust_region:
+            # The scale s: unscaled, with a tiny pull towards 1 so the minimiser is unique.
+            Q, q = self._identity2_trust, np.append(q, -_SCALE_WEIGHT)
+            y_lo, y_hi, y_start = np.append(y_lo, 0.0), np.append(y_hi, 1.0), np.append(y_start, 1)
+            A_scaled = np.hstack([A_scaled, np.zeros((len(binding), 1))])
+            trust_A = program.trust_A
+            trust_A[:, 3:6] = np.diag(D[_ROTATION])
+            trust_A[:, 6] = -rotation
+            bound = np.full(3, cfg.max_added_rotation)
+            program.trust.evaluator().UpdateCoefficients(trust_A, -bound, bound)
+        program.cost.evaluator().UpdateCoefficients(Q, q, 0.0, is_convex=True)
+        program.rows.evaluator().UpdateCoefficients(A_scaled, b, program.upper)
+        program.box.evaluator().set_bounds(y_lo, y_hi)
         attempts = [(self.solver, self.solver_options, self.solver_name)]
         if self._fallback is not None:
             attempts.append(self._fallback)
@@ -792,11 +821,11 @@ class CbfQp:
                 attempts.reverse()
         failures = []
         for solver, options, name in attempts:
-            result = solver.Solve(program.prog, x_free / D, options)
+            result = solver.Solve(program.prog, y_start, options)
             if not result.is_success():
                 failures.append(f"{result.get_solution_result().name} ({name})")
                 continue
-            x = result.get_x_val() * D
+            x = result.get_x_val()[:num_vars] * D
             if not np.isfinite(x.sum()):
                 failures.append(f"non-finite solution ({name})")
                 continue
