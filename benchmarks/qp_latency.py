@@ -1,121 +1,222 @@
-"""Per-step latency of the CBF-QP filter for 1, 2, 5 and 10 obstacles and each QP solver.
+"""Per-step latency of the CBF-QP filter at 1, 10 and 50 obstacles, before and after a change.
 
-The states are those of closed-loop rollouts (goal-reaching point end effector through a cluster
-of obstacle ellipsoids), so the filter sees the mix of free and constrained steps a controller
-sees. "all" covers every step; "solved" only the steps where the nominal action was unsafe and the
-QP was solved. Times are for the whole filter step (validation, barriers, coefficient updates,
-solve, checks), measured by the filter itself. Paper (KNOWS, OSQP, RTX PRO 6000 host): 11.4 ms.
+The states are those of closed-loop rollouts (goal-reaching end effector through a cluster of
+obstacle ellipsoids, moved exactly by each filtered action), so the filter sees the mix of free
+and constrained steps a controller sees. Two end effectors: "point" (a 2 cm sphere) and
+"gripper" (LIBERO's Panda gripper ellipsoid, libero_filter_config()). "dense" clusters pack the
+obstacles around the path (as tests/test_filter_certificate.py's R5 does); "sparse" ones scatter
+them over a 70 cm cube. Times are for the whole filter step: wall time as the filter measures it
+(status.solve_time_s) and this thread's CPU time around the call (robust to other processes on
+a shared machine). Paper (KNOWS, OSQP, RTX PRO 6000 host): 11.4 ms.
 
-    .venv/bin/python benchmarks/qp_latency.py [--episodes 20] [--solvers osqp,clarabel,scs]
+`--baseline PATH` measures the same scenes with the package found at PATH (e.g. a worktree of
+an earlier commit) in a subprocess, so that the "before" rows come from the same run:
+
+    .venv/bin/python benchmarks/qp_latency.py --baseline /work/baseline
 """
 
 import argparse
 import json
+import os
 import platform
+import subprocess
+import sys
 import time
 
 import numpy as np
 
-from knows_drake.cbf import CbfQp, CbfQpConfig, Obstacle, available_solver_names
+from knows_drake.benchmark.ground_truth import libero_filter_config
+from knows_drake.cbf import CbfQp, CbfQpConfig, Obstacle
 from knows_drake.geometry import Ellipsoid
-from knows_drake.kinematic import random_reach_scene, random_rotation, rollout_goal_reaching
+from knows_drake.kinematic import (
+    apply_delta_action,
+    goal_reaching_action,
+    random_reach_scene,
+    random_rotation,
+)
 
 PAPER_OSQP_MS = 11.4
-TARGET_MS = 0.5  # 10 obstacles, OSQP, 2-core development CPU
+TARGET_P99_MS = 5.0  # 50 obstacles
 
 
-def cluster_scene(rng, num_obstacles):
-    """A reach scene whose path crosses the first obstacle, with the others scattered near it."""
-    scene = random_reach_scene(rng)
+def configs():
+    return {"point": CbfQpConfig(ee_semi_axes=[0.02] * 3), "gripper": libero_filter_config()}
+
+
+def cluster_scene(rng, qp, num_obstacles, dense):
+    """A reach scene whose path crosses the first obstacle, with the others scattered near it
+    (none overlapping the end effector's start ellipsoid or within 3 cm of the goal)."""
+    while True:
+        scene = random_reach_scene(rng)
+        robot = qp.end_effector_ellipsoid(scene.p_WE0, np.eye(3))
+        if not _overlaps(robot, scene.obstacle.ellipsoid):
+            break
     obstacles = [scene.obstacle]
+    spread = 0.25 if dense else 0.35
     while len(obstacles) < num_obstacles:
-        center = rng.uniform(-0.35, 0.35, 3)
-        candidate = Ellipsoid(center, random_rotation(rng), rng.uniform(0.02, 0.06, 3))
-        if not candidate.inflated(0.05).contains(np.vstack([scene.p_WE0, scene.p_WG])).any():
+        candidate = Ellipsoid(
+            rng.uniform(-spread, spread, 3), random_rotation(rng), rng.uniform(0.02, 0.06, 3)
+        )
+        if candidate.inflated(0.03).contains(scene.p_WG).any():
+            continue
+        if not _overlaps(robot.inflated(0.01), candidate):
             obstacles.append(Obstacle(f"o{len(obstacles)}", candidate))
     return scene, obstacles
 
 
-def measure(solver, num_obstacles, episodes, steps, seed):
-    qp = CbfQp(CbfQpConfig(ee_semi_axes=[0.02] * 3), solver=solver)
-    rng = np.random.default_rng(seed)
-    all_times, solved_times, stops = [], [], 0
-    for _ in range(episodes):
-        scene, obstacles = cluster_scene(rng, num_obstacles)
-        rollout = rollout_goal_reaching(
-            qp, p_WE0=scene.p_WE0, p_WG=scene.p_WG, obstacles=obstacles, steps=steps
+def _overlaps(a, b) -> bool:
+    """Gilitschenski and Hanebeck's separating function on a grid (a scene filter only)."""
+    if np.linalg.norm(a.center - b.center) > a.semi_axes.max() + b.semi_axes.max():
+        return False
+    v = b.center - a.center
+    return (
+        min(
+            1.0 - v @ np.linalg.solve(a.shape_matrix / (1 - s) + b.shape_matrix / s, v)
+            for s in np.linspace(0.01, 0.99, 99)
         )
-        for status in rollout.statuses[: rollout.simulated_steps]:
-            all_times.append(status.solve_time_s)
-            if status.solved:
-                solved_times.append(status.solve_time_s)
+        >= 0.0
+    )
+
+
+def measure(config_name, solver, num_obstacles, dense, episodes, steps, seed):
+    qp = CbfQp(configs()[config_name], solver=solver)
+    rng = np.random.default_rng(seed)
+    wall, cpu, solved, stops, certificates = [], [], 0, 0, {}
+    for episode in range(-1, episodes):  # episode -1 warms up (kernels, solver libraries)
+        if episode == 0:
+            wall, cpu, solved, stops, certificates = [], [], 0, 0, {}
+        scene, obstacles = cluster_scene(rng, qp, num_obstacles, dense)
+        p_WE, R_WE, normals = scene.p_WE0, np.eye(3), {}
+        for _ in range(steps):
+            nominal = goal_reaching_action(p_WE, scene.p_WG)
+            start = time.thread_time()
+            result = qp.filter(nominal, p_WE, R_WE, obstacles, normals)
+            cpu.append(time.thread_time() - start)
+            status = result.status
+            wall.append(status.solve_time_s)
+            solved += status.solved
             stops += status.emergency_stop
-    return np.array(all_times) * 1e3, np.array(solved_times) * 1e3, stops
+            kind = getattr(status, "certificate", "n/a") or (
+                "stop" if status.emergency_stop else ""
+            )
+            certificates[kind] = certificates.get(kind, 0) + 1
+            normals = result.normals
+            p_next, R_WE = apply_delta_action(p_WE, R_WE, result.action, qp.config.scaling)
+            at_rest = np.array_equal(p_next, p_WE) and not status.solved
+            p_WE = p_next
+            if at_rest or np.linalg.norm(p_WE - scene.p_WG) < 1e-3:
+                break
+    wall_ms, cpu_ms = np.array(wall) * 1e3, np.array(cpu) * 1e3
+    return dict(
+        config=config_name,
+        scenes="dense" if dense else "sparse",
+        obstacles=num_obstacles,
+        solver=solver,
+        steps=len(wall_ms),
+        solved_share=solved / len(wall_ms),
+        median_ms=float(np.median(wall_ms)),
+        p99_ms=float(np.percentile(wall_ms, 99)),
+        max_ms=float(wall_ms.max()),
+        cpu_median_ms=float(np.median(cpu_ms)),
+        cpu_p99_ms=float(np.percentile(cpu_ms, 99)),
+        emergency_stops=int(stops),
+        certificates=certificates,
+    )
+
+
+def run_rows(args):
+    rows = []
+    for dense in (True, False) if args.scenes == "both" else (args.scenes == "dense",):
+        for config_name in args.configs.split(","):
+            for num_obstacles in (int(m) for m in args.obstacles.split(",")):
+                for solver in args.solvers.split(","):
+                    rows.append(
+                        measure(
+                            config_name,
+                            solver,
+                            num_obstacles,
+                            dense,
+                            args.episodes,
+                            args.steps,
+                            seed=num_obstacles,
+                        )
+                    )
+                    if args.worker:
+                        print(json.dumps(rows[-1]), flush=True)
+                    else:
+                        print_row("after", rows[-1])
+    return rows
+
+
+HEADER = (
+    f"{'code':>6} {'EE':>8} {'scenes':>6} {'obst':>5} {'solver':>8} {'steps':>6} {'solved':>7} "
+    f"{'med ms':>7} {'p99 ms':>7} {'max ms':>7} {'cpu med':>8} {'cpu p99':>8} {'stops':>6}"
+)
+
+
+def print_row(code, r):
+    print(
+        f"{code:>6} {r['config']:>8} {r['scenes']:>6} {r['obstacles']:>5} {r['solver']:>8} "
+        f"{r['steps']:>6} {r['solved_share']:>7.0%} {r['median_ms']:>7.2f} {r['p99_ms']:>7.2f} "
+        f"{r['max_ms']:>7.1f} {r['cpu_median_ms']:>8.2f} {r['cpu_p99_ms']:>8.2f} "
+        f"{r['emergency_stops']:>6}",
+        flush=True,
+    )
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--steps", type=int, default=120)
-    parser.add_argument("--obstacles", default="1,2,5,10")
-    parser.add_argument("--solvers", default=",".join(available_solver_names()))
+    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=80)
+    parser.add_argument("--obstacles", default="1,10,50")
+    parser.add_argument("--solvers", default="osqp")
+    parser.add_argument("--configs", default="point,gripper")
+    parser.add_argument("--scenes", choices=("dense", "sparse", "both"), default="both")
+    parser.add_argument("--baseline", help="also measure the package at this path (before)")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--json", help="also write the rows to this JSON file")
     args = parser.parse_args(argv)
 
+    if args.worker:
+        run_rows(args)
+        return
     print(
         f"CBF-QP filter latency per control step ({platform.processor() or 'cpu'}, "
-        f"{args.episodes} rollouts x up to {args.steps} steps per row)"
+        f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; {args.episodes} rollouts x "
+        f"up to {args.steps} steps per row)"
     )
-    header = (
-        f"{'obstacles':>9} {'solver':>9} {'steps':>6} {'solved':>7} "
-        f"{'median ms':>10} {'p95 ms':>8} {'solved med':>11} {'solved p95':>11} {'e-stops':>8}"
-    )
-    print(header)
-    print("-" * len(header))
-    rows = []
-    for num_obstacles in (int(m) for m in args.obstacles.split(",")):
-        for solver in args.solvers.split(","):
-            start = time.perf_counter()
-            all_ms, solved_ms, stops = measure(
-                solver, num_obstacles, args.episodes, args.steps, seed=num_obstacles
-            )
-            row = dict(
-                obstacles=num_obstacles,
-                solver=solver,
-                steps=len(all_ms),
-                solved_share=len(solved_ms) / len(all_ms),
-                median_ms=float(np.median(all_ms)),
-                p95_ms=float(np.percentile(all_ms, 95)),
-                solved_median_ms=float(np.median(solved_ms)) if len(solved_ms) else float("nan"),
-                solved_p95_ms=float(np.percentile(solved_ms, 95))
-                if len(solved_ms)
-                else float("nan"),
-                emergency_stops=int(stops),
-                wall_s=time.perf_counter() - start,
-            )
-            rows.append(row)
-            print(
-                f"{num_obstacles:>9} {solver:>9} {row['steps']:>6} {row['solved_share']:>7.0%} "
-                f"{row['median_ms']:>10.3f} {row['p95_ms']:>8.3f} "
-                f"{row['solved_median_ms']:>11.3f} {row['solved_p95_ms']:>11.3f} "
-                f"{row['emergency_stops']:>8}",
-                flush=True,
-            )
-    print(
-        f"{'paper':>9} {'osqp':>9} {'':>6} {'':>7} {PAPER_OSQP_MS:>10.1f}   (KNOWS Table 2, "
-        f"safety QP per step)"
-    )
-    osqp10 = [r for r in rows if r["solver"] == "osqp" and r["obstacles"] == 10]
-    if osqp10:
-        r = osqp10[0]
+    print(HEADER)
+    print("-" * len(HEADER))
+    before = []
+    if args.baseline:
+        worker_args = [
+            f"--{name}={getattr(args, name)}"
+            for name in ("episodes", "steps", "obstacles", "solvers", "configs", "scenes")
+        ]
+        env = dict(os.environ, PYTHONPATH=args.baseline)
+        process = subprocess.run(
+            [sys.executable, os.path.abspath(__file__), "--worker", *worker_args],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=args.baseline,
+        )
+        for line in process.stdout.splitlines():
+            if line.startswith("{"):
+                before.append(json.loads(line))
+                print_row("before", before[-1])
+    after = run_rows(args)
+    worst = [r for r in after if r["obstacles"] == 50]
+    if worst:
         print(
-            f"target: < {TARGET_MS} ms for 10 obstacles with OSQP; measured median "
-            f"{r['median_ms']:.3f} ms (all steps), {r['solved_median_ms']:.3f} ms (solved steps); "
-            f"{PAPER_OSQP_MS / r['solved_median_ms']:.0f}x below the paper's {PAPER_OSQP_MS} ms"
+            f"target: p99 <= {TARGET_P99_MS} ms per step at 50 obstacles; measured p99 "
+            + ", ".join(f"{r['config']}/{r['scenes']} {r['p99_ms']:.2f} ms" for r in worst)
+            + f" (wall); paper {PAPER_OSQP_MS} ms"
         )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(rows, f, indent=2)
+            json.dump(dict(before=before, after=after), f, indent=2)
 
 
 if __name__ == "__main__":

@@ -220,7 +220,7 @@ def test_obstacle_rejects_bad_construction():
         Obstacle("o", "not an ellipsoid")
 
 
-def test_failed_solve_falls_back_then_gives_an_emergency_stop():
+def test_a_failed_solve_falls_back_to_the_other_solver_then_to_the_held_rotation():
     obstacle = Obstacle("box", Ellipsoid.sphere([0.15, 0, 0], 0.05))
     nominal = [1, 0.2, 0, 0, 0, 0, 1]
     starved = {"max_iter": 1}
@@ -232,8 +232,10 @@ def test_failed_solve_falls_back_then_gives_an_emergency_stop():
     stopped = CbfQp(no_fallback, solver="osqp", solver_options=starved).filter(
         nominal, np.zeros(3), np.eye(3), [obstacle]
     )
-    assert stopped.status.emergency_stop
-    assert "IterationLimit (osqp)" in stopped.status.reason
+    # The full-step QP failed; the held-rotation re-solve (exact, not OSQP) still gives a step.
+    assert not stopped.status.emergency_stop
+    assert stopped.status.certificate == "held_rotation" and stopped.action[0] < 1.0
+    assert "IterationLimit (osqp)" in " ".join(stopped.status.solver_failures)
 
 
 def test_remembered_nan_normal_is_replaced_not_sent_to_the_solver():

@@ -381,3 +381,98 @@ def best_normals(c_R, Q_R, centers, shapes, starts, targets, max_iterations, mul
                     for k in range(3):
                         n[j, k] = candidate[k]
     return h
+
+
+PROJECTION_SOLVED, PROJECTION_INFEASIBLE, PROJECTION_FAILED = 0, 1, 2
+
+
+@njit(cache=True)
+def projection_qp(x0, C, d, x):
+    """min |x - x0|^2 subject to C x >= d, by Goldfarb and Idnani's dual active-set method (the
+    Hessian is the identity, so the primal step is a projection onto the active rows' null
+    space). Exact up to rounding and finite for the few variables of the filter's re-solves.
+
+    Writes x; returns PROJECTION_SOLVED, PROJECTION_INFEASIBLE (a row that no step along the
+    active rows' null space can satisfy and no active row can be released for), or
+    PROJECTION_FAILED (iteration limit: numerical trouble).
+    """
+    n, k = x0.shape[0], C.shape[0]
+    for i in range(n):
+        x[i] = x0[i]
+    active = np.empty(n, dtype=np.int64)
+    u = np.zeros(n)
+    na = 0
+    r = np.zeros(n)
+    z = np.empty(n)
+    for _ in range(20 * (k + n)):
+        # The most violated row, if any.
+        p, worst = -1, -1e-12
+        for i in range(k):
+            s = -d[i]
+            for j in range(n):
+                s += C[i, j] * x[j]
+            if s < worst:
+                p, worst = i, s
+        if p < 0:
+            return PROJECTION_SOLVED
+        u_p = 0.0
+        norm_p = 0.0
+        for j in range(n):
+            norm_p += C[p, j] * C[p, j]
+        added = False
+        for _ in range(4 * n + 4):
+            # Dual direction r = (N N^T)^-1 N n_p, primal direction z = n_p - N^T r.
+            for j in range(n):
+                z[j] = C[p, j]
+            if na > 0:
+                G = np.empty((na, na))
+                b = np.empty(na)
+                for a in range(na):
+                    b[a] = 0.0
+                    for j in range(n):
+                        b[a] += C[active[a], j] * C[p, j]
+                    for c in range(na):
+                        g = 0.0
+                        for j in range(n):
+                            g += C[active[a], j] * C[active[c], j]
+                        G[a, c] = g
+                solution = np.linalg.solve(G, b)
+                for a in range(na):
+                    r[a] = solution[a]
+                    for j in range(n):
+                        z[j] -= solution[a] * C[active[a], j]
+            z_norm2 = 0.0
+            for j in range(n):
+                z_norm2 += z[j] * z[j]
+            # The largest dual step before an active row's multiplier reaches zero.
+            t1, drop = np.inf, -1
+            for a in range(na):
+                if r[a] > 1e-14 and u[a] / r[a] < t1:
+                    t1, drop = u[a] / r[a], a
+            s_p = -d[p]
+            for j in range(n):
+                s_p += C[p, j] * x[j]
+            t2 = -s_p / z_norm2 if z_norm2 > 1e-14 * norm_p else np.inf
+            t = min(t1, t2)
+            if t == np.inf:
+                return PROJECTION_INFEASIBLE
+            if t2 < np.inf:
+                for j in range(n):
+                    x[j] += t * z[j]
+            for a in range(na):
+                u[a] -= t * r[a]
+            u_p += t
+            if t2 <= t1:  # row p becomes active
+                active[na] = p
+                u[na] = u_p
+                na += 1
+                added = True
+                break
+            # Release the active row whose multiplier reached zero, then step again.
+            for a in range(drop, na - 1):
+                active[a] = active[a + 1]
+                u[a] = u[a + 1]
+            na -= 1
+        if not added:
+            return PROJECTION_FAILED
+    return PROJECTION_FAILED

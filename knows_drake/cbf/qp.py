@@ -52,7 +52,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.solvers import MathematicalProgram, SolverInterface, SolverOptions
+from pydrake.solvers import MathematicalProgram, SolutionResult, SolverInterface, SolverOptions
 
 from knows_drake.cbf import _kernels
 from knows_drake.cbf.actions import ACTION_SIZE, OscActionScaling, emergency_stop_action
@@ -205,8 +205,9 @@ class FilterStatus:
             |dtheta - s dtheta_nom| with s in [0, 1] the best scaling of the policy's rotation
             (so braking the policy's own rotation adds none).
         certificate_time_s: wall time spent refining normals and certifying steps.
-        solver_failures: failures of solvers in this step that another solver then made up for
-            (e.g. an iteration limit before the fallback solved it).
+        solver_failures: failures in this step that a later attempt made up for: a solver's
+            (e.g. an iteration limit before the fallback solved it), or why the full-step QP's
+            solution was not taken when the rotation was then held.
     """
 
     obstacle_names: tuple[str, ...] = ()
@@ -322,6 +323,8 @@ def _rotation_matrix(rotation_vector) -> np.ndarray:
 # Inputs beyond this magnitude [m, m/s] are corrupt (a workcell is metres across); it keeps every
 # square in the arithmetic far from overflow.
 _MAX_MAGNITUDE = 1e4
+# Infeasibility, which OSQP and Clarabel report only with a certificate: final for that QP.
+_INFEASIBLE = (SolutionResult.kInfeasibleConstraints, SolutionResult.kDualInfeasible)
 # Cost weight pulling the rotation scale s of the full-step QP towards 1 (keeps it unique).
 _SCALE_WEIGHT = 1e-6
 # Rows are tightened by this much [m] so that a solver's residual cannot fail the certificate.
@@ -358,6 +361,7 @@ class CbfQp:
         self._programs: dict[tuple[int, int], _Program] = {}
         self._identity2 = {k: 2.0 * np.eye(k) for k in (3, 6)}
         self._identity2_trust = np.diag([2.0] * 6 + [_SCALE_WEIGHT])
+        self._box_rows = np.vstack([np.eye(3), -np.eye(3)])  # |dc|_inf <= max_translation
         self._step_solver_failures: list[str] = []
 
     @property
@@ -705,6 +709,7 @@ class CbfQp:
             full = np.concatenate([dc, rotation])
             ok, H_next, n_next = certify(full)
             if ok:
+                self._step_solver_failures += failures  # why the full step was not taken
                 return certified(
                     full,
                     full / self._action_bound,
@@ -756,10 +761,24 @@ class CbfQp:
         # n . dc >= margin + target - h_rot(n): exact in dc for this n.
         lower = cfg.safety_margin + targets - h_rot + _ROW_TIGHTENING
         bound = np.full(3, cfg.max_translation)
-        solution = self._solve(
-            np.full(3, 2.0), x_nominal[_TRANSLATION], n_rot, lower, -bound, bound
+        dc_nominal = x_nominal[_TRANSLATION]
+        if not (np.isfinite(n_rot).all() and np.isfinite(lower).all()):
+            return None
+        # Three variables and an identity Hessian: an exact dual active-set method takes
+        # microseconds where OSQP and Clarabel took milliseconds on the nearly infeasible ones.
+        C = np.concatenate([n_rot, self._box_rows])
+        d = np.concatenate([lower, -bound, -bound])
+        dc = np.empty(3)
+        outcome = _kernels.projection_qp(dc_nominal, C, d, dc)
+        if outcome == _kernels.PROJECTION_INFEASIBLE:
+            return None
+        if outcome == _kernels.PROJECTION_SOLVED:
+            slack = n_rot @ dc - lower
+            return dc, slack, max(0.0, float(-slack.min())), "active_set"
+        self._step_solver_failures.append("iteration limit (active_set)")
+        dc, slack, violation, failure = self._solve(
+            np.full(3, 2.0), dc_nominal, n_rot, lower, -bound, bound
         )
-        dc, slack, violation, failure = solution
         if failure:
             return None
         return dc, slack, violation, self._last_solver_name
@@ -817,13 +836,15 @@ class CbfQp:
         attempts = [(self.solver, self.solver_options, self.solver_name)]
         if self._fallback is not None:
             attempts.append(self._fallback)
-            if 0 <= cfg.interior_point_above_rows < len(binding):
+            if trust_region and 0 <= cfg.interior_point_above_rows < len(binding):
                 attempts.reverse()
         failures = []
         for solver, options, name in attempts:
             result = solver.Solve(program.prog, y_start, options)
             if not result.is_success():
                 failures.append(f"{result.get_solution_result().name} ({name})")
+                if result.get_solution_result() in _INFEASIBLE:
+                    break  # both solvers certify infeasibility; a second opinion cost ~3 ms
                 continue
             x = result.get_x_val()[:num_vars] * D
             if not np.isfinite(x.sum()):

@@ -35,11 +35,17 @@ _DEFAULT_OPTIONS = {
         # Adapt rho every 25 iterations instead of OSQP's timing-based default, which makes the
         # iterates machine-dependent and stalled some of our instances at the iteration limit.
         "adaptive_rho_interval": 25,
-        "max_iter": 20000,
+        # An iteration budget: a step's QP has at most seven variables, and OSQP converges on
+        # it in tens to hundreds of iterations; the 20,000 before took ~20 ms to fail on the
+        # hard instances that Clarabel then solved (or proved infeasible) in under a millisecond.
+        "max_iter": 4000,
         "verbose": 0,
     },
     "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000},
-    "clarabel": {},
+    # Clarabel converges on the filter's QPs in 7-15 iterations; on some infeasible ones it ran
+    # to its default limit (200, ~3 ms) without a certificate, where OSQP then proved
+    # infeasibility at once. 50 bounds that time.
+    "clarabel": {"max_iter": 50},
     "mosek": {},
     "gurobi": {},
 }
