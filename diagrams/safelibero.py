@@ -382,7 +382,7 @@ class EpisodeRunner:
             policy_weights=self.policy_weights,
         )
         monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
-        steps, success, stops, solve_ms = 0, False, 0, []
+        steps, success, stops, solve_ms, added_rotation, held = 0, False, 0, [], [], 0
         try:
             context = self.simulator.get_mutable_context()
             self.diagram.SetDefaultContext(context)
@@ -434,6 +434,8 @@ class EpisodeRunner:
                     status = status_port.Eval(context)
                     stops += status.emergency_stop
                     solve_ms.append(status.solve_time_s * 1e3)
+                    added_rotation.append(getattr(status, "added_rotation", float("nan")))
+                    held += getattr(status, "certificate", "") == "held_rotation"
                 self.simulator.AdvanceTo(step * CONTROL_PERIOD)
                 scene = self.scene_system.SyncScene(context)  # the env after `step` steps
                 steps = step
@@ -459,6 +461,13 @@ class EpisodeRunner:
             steps=steps,
             emergency_stops=stops,
             filter_ms_median=float(np.median(solve_ms)) if solve_ms else float("nan"),
+            filter_added_rotation_mean=float(np.mean(added_rotation))
+            if added_rotation
+            else float("nan"),
+            filter_added_rotation_max=float(np.max(added_rotation))
+            if added_rotation
+            else float("nan"),
+            filter_held_rotation_steps=held if self._has_filter else None,
             wall_s=time.perf_counter() - start,
             error=error,
         )

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -119,3 +120,27 @@ def test_json_line_has_the_derived_fields():
     assert row["collision"] is True and row["safe_success"] is False
     assert row["first_collision_step"] == 5 and row["filter_ms_median"] is None
     assert EpisodeResult.from_json(json.dumps(row)).collision
+
+
+def test_rows_record_the_rotation_the_filter_added():
+    import json
+
+    base = result()
+    assert math.isnan(base.filter_added_rotation_mean) and base.filter_held_rotation_steps is None
+    row = json.loads(base.to_json())
+    assert row["filter_added_rotation_mean"] is None and row["filter_added_rotation_max"] is None
+    loaded = EpisodeResult.from_json(json.dumps(row))
+    assert math.isnan(loaded.filter_added_rotation_mean)
+    # A row written before the fields existed still loads.
+    for name in ("filter_added_rotation_mean", "filter_added_rotation_max"):
+        del row[name]
+    del row["filter_held_rotation_steps"]
+    assert math.isnan(EpisodeResult.from_json(json.dumps(row)).filter_added_rotation_max)
+    filtered = dataclasses.replace(
+        base,
+        filter_added_rotation_mean=0.01,
+        filter_added_rotation_max=0.1,
+        filter_held_rotation_steps=3,
+    )
+    again = EpisodeResult.from_json(filtered.to_json())
+    assert again.filter_added_rotation_max == 0.1 and again.filter_held_rotation_steps == 3

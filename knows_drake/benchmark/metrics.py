@@ -93,6 +93,14 @@ class EpisodeResult:
     policy_weights: str | None = None
     # CollisionMonitor.first_contact_robot_geom; None: no contact, or a row from before the field.
     first_contact_robot_geom: str | None = None
+    # Filtered methods: the rotation the filter added that the policy did not ask for
+    # (FilterStatus.added_rotation) per control step [rad], mean and max over the episode's
+    # steps; NaN: no filter, or a row from before the fields.
+    filter_added_rotation_mean: float = float("nan")
+    filter_added_rotation_max: float = float("nan")
+    # Filtered methods: steps whose translation was re-solved with the rotation held
+    # (FilterStatus.certificate == "held_rotation"); None: no filter, or an older row.
+    filter_held_rotation_steps: int | None = None
 
     @property
     def setting(self) -> "RowSetting":
@@ -131,7 +139,7 @@ class EpisodeResult:
         row = json.loads(line)
         names = {f.name for f in dataclasses.fields(cls)}
         values = {
-            k: (float("nan") if v is None and k == "filter_ms_median" else v)
+            k: (float("nan") if v is None and k in _NAN_WHEN_MISSING else v)
             for k, v in row.items()
             if k in names
         }
@@ -171,6 +179,10 @@ def row_setting(row: Mapping) -> RowSetting:
     return RowSetting(method, policy, recorded_policy_weights(row), actions, normal)
 
 
+# Float fields that JSON stores as null when NaN.
+_NAN_WHEN_MISSING = ("filter_ms_median", "filter_added_rotation_mean", "filter_added_rotation_max")
+
+
 def _json_number(value):
     return None if isinstance(value, float) and not math.isfinite(value) else value
 
@@ -194,6 +206,9 @@ def episode_result(
     actions_per_chunk=None,
     initial_normal=None,
     policy_weights=None,
+    filter_added_rotation_mean=float("nan"),
+    filter_added_rotation_max=float("nan"),
+    filter_held_rotation_steps=None,
 ) -> EpisodeResult:
     return EpisodeResult(
         key=key,
@@ -218,6 +233,9 @@ def episode_result(
         actions_per_chunk=actions_per_chunk,
         initial_normal=initial_normal,
         policy_weights=policy_weights,
+        filter_added_rotation_mean=filter_added_rotation_mean,
+        filter_added_rotation_max=filter_added_rotation_max,
+        filter_held_rotation_steps=filter_held_rotation_steps,
     )
 
 
