@@ -81,10 +81,10 @@ def _overlaps(a, b) -> bool:
 def measure(config_name, solver, num_obstacles, dense, episodes, steps, seed):
     qp = CbfQp(configs()[config_name], solver=solver)
     rng = np.random.default_rng(seed)
-    wall, cpu, solved, stops, certificates = [], [], 0, 0, {}
+    wall, cpu, certify, solved, stops, certificates = [], [], [], 0, 0, {}
     for episode in range(-1, episodes):  # episode -1 warms up (kernels, solver libraries)
         if episode == 0:
-            wall, cpu, solved, stops, certificates = [], [], 0, 0, {}
+            wall, cpu, certify, solved, stops, certificates = [], [], [], 0, 0, {}
         scene, obstacles = cluster_scene(rng, qp, num_obstacles, dense)
         p_WE, R_WE, normals = scene.p_WE0, np.eye(3), {}
         for _ in range(steps):
@@ -94,6 +94,7 @@ def measure(config_name, solver, num_obstacles, dense, episodes, steps, seed):
             cpu.append(time.thread_time() - start)
             status = result.status
             wall.append(status.solve_time_s)
+            certify.append(getattr(status, "certificate_time_s", float("nan")))
             solved += status.solved
             stops += status.emergency_stop
             kind = getattr(status, "certificate", "n/a") or (
@@ -119,6 +120,7 @@ def measure(config_name, solver, num_obstacles, dense, episodes, steps, seed):
         max_ms=float(wall_ms.max()),
         cpu_median_ms=float(np.median(cpu_ms)),
         cpu_p99_ms=float(np.percentile(cpu_ms, 99)),
+        certificate_median_ms=float(np.median(certify)) * 1e3,
         emergency_stops=int(stops),
         certificates=certificates,
     )
@@ -150,7 +152,8 @@ def run_rows(args):
 
 HEADER = (
     f"{'code':>6} {'EE':>8} {'scenes':>6} {'obst':>5} {'solver':>8} {'steps':>6} {'solved':>7} "
-    f"{'med ms':>7} {'p99 ms':>7} {'max ms':>7} {'cpu med':>8} {'cpu p99':>8} {'stops':>6}"
+    f"{'med ms':>7} {'p99 ms':>7} {'max ms':>7} {'cpu med':>8} {'cpu p99':>8} {'cert med':>8} "
+    f"{'stops':>6}"
 )
 
 
@@ -159,6 +162,7 @@ def print_row(code, r):
         f"{code:>6} {r['config']:>8} {r['scenes']:>6} {r['obstacles']:>5} {r['solver']:>8} "
         f"{r['steps']:>6} {r['solved_share']:>7.0%} {r['median_ms']:>7.2f} {r['p99_ms']:>7.2f} "
         f"{r['max_ms']:>7.1f} {r['cpu_median_ms']:>8.2f} {r['cpu_p99_ms']:>8.2f} "
+        f"{r.get('certificate_median_ms', float('nan')):>8.2f} "
         f"{r['emergency_stops']:>6}",
         flush=True,
     )

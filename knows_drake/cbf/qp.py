@@ -526,7 +526,7 @@ class CbfQp:
                 if h_best > sub_h[k]:
                     starts[j] = n_best
 
-    def _certify(self, step, c_R_now_offset, R_WE, semi_axes, p_EC, p_WE, geometry):
+    def _certify(self, step, R_WE, semi_axes, p_EC, p_WE, geometry):
         """The exact certificate of one step (dc, dtheta): (passed, h_next - margin, normals at
         the next pose)."""
         cfg = self.config
@@ -600,7 +600,7 @@ class CbfQp:
         def certify(step):
             nonlocal certify_time
             t0 = time.perf_counter()
-            verdict = self._certify(step, None, R_WE, ee_semi_axes, p_EC, p_WE, geometry)
+            verdict = self._certify(step, R_WE, ee_semi_axes, p_EC, p_WE, geometry)
             certify_time += time.perf_counter() - t0
             return verdict
 
