@@ -20,23 +20,27 @@ h_j(n) > 0 for some n proves the two disjoint. Each control step:
        min |dc - dc_nom|^2 + W |dtheta - dtheta_nom|^2
        s.t. n_j . dc + grad_theta h_j . dtheta >= -gamma max(H_j, 0) + n_j . v_j dt,
 
-   with the rotation kept within `max_added_rotation` of what the policy asked for (a trust
-   region: the rotation rows are first order, and for the long, offset gripper they overstate
-   the gain several times), and certifies its solution.
+   with the step's rotation s dtheta_nom + e, s in [0, 1], |e|_inf <= `max_added_rotation` (a
+   trust region: the rotation rows are first order, and for the long, offset gripper they
+   overstate the gain several times), and certifies its solution.
 4. If that fails, holds the rotation (the QP's, the policy's, then none) and re-solves for the
    translation alone with each normal refined at the rotated pose and then fixed. With rotation
    and normals fixed, h_next is linear in dc, so these rows are exact, not linearised: a
-   solution satisfies the certificate by construction (and is checked like any other).
+   solution satisfies the certificate by construction (and is checked like any other). This
+   three-variable projection is solved exactly by a compiled dual active-set method.
 5. Only when none of these is certified does it stop (zero motion): with static obstacles that
    cannot happen, with moving ones it means no step within the action box keeps clear.
 
-Why this design: checking and repairing a step costs microseconds, while the linearised rows
-with free normal increments (the earlier formulation) were cheap but unsound for flat and
-elongated shapes (h is concave in n). The normals are therefore no longer QP variables: with
-each normal at its maximiser, the first-order gain of a normal increment is zero. The QP has six
-variables; rows that cannot bind anywhere in the action box are dropped before it is solved.
+Why this design: certifying a step and repairing it cost tens of microseconds per obstacle,
+while the linearised rows alone (the earlier formulation, with a free normal increment per
+obstacle in the QP) were unsound for flat and elongated shapes, h being concave in n. Repairing
+by re-solving with exact rows keeps more of the policy's motion than backtracking towards zero
+would. The normals are no longer QP variables: at its maximiser a normal's first-order gain is
+zero. The full-step QP has seven variables (dc, dtheta, s); rows that cannot bind anywhere in the
+action box are dropped, and above `interior_point_above_rows` rows the interior-point solver is
+tried first.
 
-One MathematicalProgram is built per row count, the first time that count is seen; after that
+One MathematicalProgram is built per (variables, rows) size, the first time that count is seen; after that
 only its coefficients change from step to step. Anything that goes wrong (non-finite or
 implausible input, degenerate ellipsoid, a failed solve, no certified step) yields an emergency
 stop with the reason in the status, never an exception. Corrupt carried normals are dropped.
