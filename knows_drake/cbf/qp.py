@@ -40,8 +40,8 @@ zero. The full-step QP has seven variables (dc, dtheta, s); rows that cannot bin
 action box are dropped, and above `interior_point_above_rows` rows the interior-point solver is
 tried first.
 
-One MathematicalProgram is built per (variables, rows) size, the first time that count is seen; after that
-only its coefficients change from step to step. Anything that goes wrong (non-finite or
+One MathematicalProgram is built per (variables, rows) size, the first time that size is seen;
+after that only its coefficients change from step to step. Anything that goes wrong (non-finite or
 implausible input, degenerate ellipsoid, a failed solve, no certified step) yields an emergency
 stop with the reason in the status, never an exception. Corrupt carried normals are dropped.
 """
