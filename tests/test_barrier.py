@@ -146,3 +146,66 @@ def test_compiled_rows_match_the_numpy_reference(seed):
         -gamma * (h_ref - margin) + np.einsum("mi,mi->m", expected_n, velocities) * dt,
         atol=1e-12,
     )
+
+
+@settings(max_examples=150, deadline=None)
+@given(seeds)
+def test_the_compiled_ascent_reaches_the_best_separating_plane(seed):
+    from knows_drake.cbf import _kernels
+
+    rng = np.random.default_rng(seed)
+    robot = random_ellipsoid(rng)
+    # Flat, elongated and large obstacles as well as round ones.
+    obstacle = random_ellipsoid(rng, min_axis=1e-4 if seed % 3 == 0 else 0.02, max_axis=2.0)
+    n, h = np.empty((1, 3)), np.empty(1)
+    _kernels.best_normals(
+        robot.center,
+        robot.shape_matrix,
+        obstacle.center[np.newaxis],
+        obstacle.shape_matrix[np.newaxis],
+        unit(rng.normal(size=(1, 3))),
+        np.array([np.inf]),
+        30,
+        True,
+        n,
+        h,
+    )
+    assert np.linalg.norm(n[0]) == pytest.approx(1.0)
+    # Whatever it reaches is h at a unit normal: a lower bound of the maximum.
+    assert h[0] == pytest.approx(barrier_value(robot, obstacle, n[0]), abs=1e-12)
+    h_star, _ = max_barrier(robot, obstacle)
+    if h_star > 1e-4:  # separated: the SOCP's maximum, reached
+        assert h[0] == pytest.approx(h_star, abs=1e-6)
+        assert h[0] <= h_star + 1e-6
+
+
+@settings(max_examples=150, deadline=None)
+@given(seeds)
+def test_the_projection_qp_matches_clarabel(seed):
+    from pydrake.solvers import ClarabelSolver, MathematicalProgram
+
+    from knows_drake.cbf import _kernels
+
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(1, 40))
+    N = np.array([unit(v) for v in rng.normal(size=(m, 3))])
+    lower = rng.uniform(-0.08, 0.01, m)
+    x0 = rng.uniform(-0.05, 0.05, 3)
+    C = np.vstack([N, np.eye(3), -np.eye(3)])
+    d = np.concatenate([lower, np.full(6, -0.05)])
+    x = np.empty(3)
+    outcome = _kernels.projection_qp(x0, C, d, x)
+    prog = MathematicalProgram()
+    v = prog.NewContinuousVariables(3)
+    prog.AddQuadraticCost(2 * np.eye(3), -2 * x0, 0, v, is_convex=True)
+    prog.AddLinearConstraint(N, lower, np.full(m, np.inf), v)
+    prog.AddBoundingBoxConstraint(-0.05, 0.05, v)
+    reference = ClarabelSolver().Solve(prog)
+    if not reference.is_success():
+        assert outcome == _kernels.PROJECTION_INFEASIBLE
+        return
+    assert outcome == _kernels.PROJECTION_SOLVED
+    assert (C @ x - d).min() >= -1e-10
+    # As close to x0 as the interior-point solution (which may sit just outside the rows).
+    assert np.sum((x - x0) ** 2) <= np.sum((reference.get_x_val() - x0) ** 2) + 1e-8
+    np.testing.assert_allclose(x, reference.get_x_val(), atol=1e-4)
