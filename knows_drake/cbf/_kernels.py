@@ -2,8 +2,10 @@
 
 For the filter's small arrays (a handful of obstacles) each numpy call costs microseconds of
 dispatch, and the step needs about a hundred of them; these loops do the same arithmetic in one
-call each. `knows_drake.cbf.barrier.evaluate_barriers` is the readable numpy reference that the
-tests compare them with.
+call each: input checks, the linearised rows, each normal's ascent to the best separating plane
+(the certificate) and the exact projection of the held-rotation re-solve.
+`knows_drake.cbf.barrier.evaluate_barriers` and `max_barrier` are the readable references that
+the tests compare them with.
 """
 
 import numpy as np
@@ -110,103 +112,6 @@ def cbf_rows(
             finite = finite and np.isfinite(grad_normal[j, k])
         finite = finite and np.isfinite(lower[j])
     return finite
-
-
-@njit(cache=True)
-def nominal_is_safe(row_action, x_nominal, lower):
-    for j in range(row_action.shape[0]):
-        lhs = 0.0
-        for k in range(6):
-            lhs += row_action[j, k] * x_nominal[k]
-        if lhs < lower[j]:
-            return False
-    return True
-
-
-@njit(cache=True)
-def renormalised(n, increments):
-    """(n_j + dn_j) / |n_j + dn_j| per row (n_j where that is degenerate)."""
-    out = np.empty_like(n)
-    for j in range(n.shape[0]):
-        a0, a1, a2 = (
-            n[j, 0] + increments[j, 0],
-            n[j, 1] + increments[j, 1],
-            n[j, 2] + increments[j, 2],
-        )
-        norm = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        if norm > 1e-9:
-            out[j, 0], out[j, 1], out[j, 2] = a0 / norm, a1 / norm, a2 / norm
-        else:
-            out[j, 0], out[j, 1], out[j, 2] = n[j, 0], n[j, 1], n[j, 2]
-    return out
-
-
-@njit(cache=True)
-def tangent_ascent_steps(n, grad_normal, gain, bound):
-    """gain times the tangent part of grad_n h per row, scaled (as a whole) into the box."""
-    out = np.empty_like(n)
-    for j in range(n.shape[0]):
-        radial = (
-            n[j, 0] * grad_normal[j, 0] + n[j, 1] * grad_normal[j, 1] + n[j, 2] * grad_normal[j, 2]
-        )
-        largest = 0.0
-        for k in range(3):
-            out[j, k] = gain * (grad_normal[j, k] - radial * n[j, k])
-            largest = max(largest, abs(out[j, k]))
-        if largest > bound:
-            for k in range(3):
-                out[j, k] *= bound / largest
-    return out
-
-
-@njit(cache=True)
-def check_solution(A, x, lower_rows, upper_box, m):
-    """Row slack of the m CBF rows, and the largest violation of any row, tangency row or bound.
-    Also clips x into the box in place."""
-    slack = np.empty(m)
-    violation = 0.0
-    for i in range(A.shape[0]):
-        value = 0.0
-        for k in range(A.shape[1]):
-            value += A[i, k] * x[k]
-        if i < m:
-            slack[i] = value - lower_rows[i]
-            violation = max(violation, -slack[i])
-        else:
-            violation = max(violation, abs(value))
-    for k in range(x.shape[0]):
-        violation = max(violation, abs(x[k]) - upper_box[k])
-        x[k] = min(max(x[k], -upper_box[k]), upper_box[k])
-    return slack, violation
-
-
-@njit(cache=True)
-def fill_program(
-    A,
-    linear_cost,
-    lower_rows,
-    row_action,
-    grad_normal,
-    n,
-    lower,
-    x_nominal,
-    hessian_head,
-    ascent_weight,
-):
-    """Writes this step's coefficients into the program's arrays: A's m CBF rows (action part
-    and the obstacle's own normal block) and m tangency rows, the CBF rows' lower bounds, and
-    the linear cost (-H x_nominal on the action, -kappa grad_n h on the normals)."""
-    m = row_action.shape[0]
-    for j in range(m):
-        for k in range(6):
-            A[j, k] = row_action[j, k]
-        for k in range(3):
-            A[j, 6 + 3 * j + k] = grad_normal[j, k]
-            A[m + j, 6 + 3 * j + k] = n[j, k]
-            linear_cost[6 + 3 * j + k] = -ascent_weight * grad_normal[j, k]
-        lower_rows[j] = lower[j]
-    for k in range(6):
-        linear_cost[k] = -hessian_head[k] * x_nominal[k]
 
 
 # --- the exact certificate ---------------------------------------------------------------------
