@@ -125,6 +125,27 @@ def test_r4_a_huge_or_tiny_carried_normal_does_not_make_its_row_vacuous(scale):
         assert np.all(np.isfinite(normal)) and np.linalg.norm(normal) == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("case", ["position", "centre", "velocity", "size"])
+def test_r4_overflowing_inputs_give_a_logged_emergency_stop_not_a_vacuous_row(case, caplog):
+    qp = CbfQp(CbfQpConfig())
+    p_WE = np.zeros(3)
+    center, velocity, semi_axes = np.array([0.3, 0, 0]), np.zeros(3), np.full(3, 0.05)
+    if case == "position":
+        p_WE = np.array([1e200, 0, 0])
+    elif case == "centre":
+        center = np.array([0, 1e200, 0])
+    elif case == "velocity":
+        velocity = np.array([0, 0, 1e200])
+    else:
+        semi_axes = np.array([0.05, 1e160, 0.05])
+    obstacle = Obstacle("o", Ellipsoid(center, np.eye(3), semi_axes), velocity)
+    result = qp.filter([1, 0, 0, 0, 0, 0, -1], p_WE, np.eye(3), [obstacle])
+    assert result.status.emergency_stop
+    assert "implausib" in result.status.reason or "not finite" in result.status.reason
+    np.testing.assert_array_equal(result.action[:6], 0.0)
+    assert "emergency stop" in caplog.text
+
+
 def cluster_obstacles(rng, scene, count, robot, spread=0.25, clearance=0.03):
     """The reach scene's obstacle and `count - 1` small ones scattered densely around the path,
     none within `clearance` of the goal or overlapping the end effector's start ellipsoid."""
