@@ -705,7 +705,7 @@ class CbfQp:
                 continue
             tried.append(rotation)
             step = self._translation_step(
-                rotation, x_nominal, p_WE, R_WE, ee_semi_axes, p_EC, geometry, certify_start
+                rotation, x_nominal, p_WE, R_WE, ee_semi_axes, p_EC, geometry
             )
             if step is None:
                 continue
@@ -740,7 +740,7 @@ class CbfQp:
             **base,
         )
 
-    def _translation_step(self, rotation, x_nominal, p_WE, R_WE, semi_axes, p_EC, geometry, t0):
+    def _translation_step(self, rotation, x_nominal, p_WE, R_WE, semi_axes, p_EC, geometry):
         """The translation closest to the nominal whose rows are exact for the held rotation:
         (dc, row slack, violation, solver name), or None when infeasible or failed."""
         cfg = self.config
