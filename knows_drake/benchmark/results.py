@@ -59,11 +59,15 @@ class EpisodeResult:
     policy_weights: str | None = None
     # CollisionMonitor.first_contact_robot_geom; None: no contact, or a row from before the field.
     first_contact_robot_geom: str | None = None
-    # Filtered methods: the rotation the filter added to the policy's steps [rad per step]
-    # (knows_drake.cbf.actions.added_rotation), mean and largest over the episode; NaN: no
+    # Filtered methods: the rotation the filter added that the policy did not ask for
+    # (knows_drake.cbf.actions.added_rotation) per control step [rad], mean and max over the
+    # episode's steps, measured from the two actions so that any filter compares; NaN: no
     # filter, or a row from before the fields.
-    added_rotation_mean_rad: float = float("nan")
-    added_rotation_max_rad: float = float("nan")
+    filter_added_rotation_mean: float = float("nan")
+    filter_added_rotation_max: float = float("nan")
+    # Filtered methods: steps whose translation was re-solved with the rotation held
+    # (FilterStatus.certificate == "held_rotation"); None: no filter, or an older row.
+    filter_held_rotation_steps: int | None = None
     # Filtered methods: the robot body the filter protected (CbfQpConfig.robot_body); None: no
     # filter, or a row from before the field (LEGACY_ROBOT_BODY).
     robot_body: str | None = None
@@ -154,7 +158,7 @@ def recorded_policy_weights(row: Mapping) -> str | None:
 
 
 # Float fields that JSON holds as null when they are NaN.
-_FLOAT_FIELDS = ("filter_ms_median", "added_rotation_mean_rad", "added_rotation_max_rad")
+_FLOAT_FIELDS = ("filter_ms_median", "filter_added_rotation_mean", "filter_added_rotation_max")
 
 
 def _json_number(value):

@@ -84,7 +84,7 @@ class EpisodeRunner:
             policy_weights=self.policy_weights,
         )
         monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
-        steps, success, stops, solve_ms, rotations = 0, False, 0, [], []
+        steps, success, stops, solve_ms, rotations, held = 0, False, 0, [], [], 0
         try:
             context = self.simulator.get_mutable_context()
             self.diagram.SetDefaultContext(context)
@@ -111,6 +111,7 @@ class EpisodeRunner:
                     stops += status.emergency_stop
                     solve_ms.append(status.solve_time_s * 1e3)
                     rotations.append(self._added_rotation(context))
+                    held += getattr(status, "certificate", "") == "held_rotation"
                 self.simulator.AdvanceTo(step * CONTROL_PERIOD)
                 scene = self.scene_system.SyncScene(context)  # the env after `step` steps
                 steps = step
@@ -139,6 +140,7 @@ class EpisodeRunner:
             wall_s=time.perf_counter() - start,
             error=error,
             added_rotations_rad=rotations,
+            held_rotation_steps=held if self.spec.filtered else None,
         )
 
     def _added_rotation(self, context) -> float:
