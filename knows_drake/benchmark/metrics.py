@@ -79,9 +79,11 @@ def episode_result(
     initial_normal=None,
     policy_weights=None,
     added_rotations_rad=(),
+    held_rotation_steps=None,
 ) -> EpisodeResult:
     """The row of one episode; `added_rotations_rad` holds the filter's added rotation of each
-    step (none: no filter)."""
+    step (none: no filter), `held_rotation_steps` how many steps it re-solved with the rotation
+    held (None: no filter)."""
     rotations = np.asarray(added_rotations_rad, dtype=float)
     return EpisodeResult(
         key=key,
@@ -106,8 +108,9 @@ def episode_result(
         actions_per_chunk=actions_per_chunk,
         initial_normal=initial_normal,
         policy_weights=policy_weights,
-        added_rotation_mean_rad=float(rotations.mean()) if rotations.size else float("nan"),
-        added_rotation_max_rad=float(rotations.max()) if rotations.size else float("nan"),
+        filter_added_rotation_mean=float(rotations.mean()) if rotations.size else float("nan"),
+        filter_added_rotation_max=float(rotations.max()) if rotations.size else float("nan"),
+        filter_held_rotation_steps=held_rotation_steps,
     )
 
 

@@ -2,8 +2,10 @@
 
 For the filter's small arrays (a handful of obstacles) each numpy call costs microseconds of
 dispatch, and the step needs about a hundred of them; these loops do the same arithmetic in one
-call each. `knows_drake.cbf.barrier.evaluate_barriers` is the readable numpy reference that the
-tests compare them with.
+call each: input checks, the linearised rows, each normal's ascent to the best separating plane
+(the certificate) and the exact projection of the held-rotation re-solve.
+`knows_drake.cbf.barrier.evaluate_barriers` and `max_barrier` are the readable references that
+the tests compare them with.
 """
 
 import numpy as np
@@ -112,98 +114,270 @@ def cbf_rows(
     return finite
 
 
+# --- the exact certificate ---------------------------------------------------------------------
+
+
 @njit(cache=True)
-def nominal_is_safe(row_action, x_nominal, lower):
-    for j in range(row_action.shape[0]):
-        lhs = 0.0
-        for k in range(6):
-            lhs += row_action[j, k] * x_nominal[k]
-        if lhs < lower[j]:
-            return False
+def _subtract_support(Q, n, g, H):
+    """Subtracts the support s = sqrt(n' Q n), its gradient Q n / s and its Hessian
+    Q / s - (Q n)(Q n)' / s^3 from h's, g and H; returns s."""
+    q0 = Q[0, 0] * n[0] + Q[0, 1] * n[1] + Q[0, 2] * n[2]
+    q1 = Q[1, 0] * n[0] + Q[1, 1] * n[1] + Q[1, 2] * n[2]
+    q2 = Q[2, 0] * n[0] + Q[2, 1] * n[1] + Q[2, 2] * n[2]
+    s = max(np.sqrt(max(n[0] * q0 + n[1] * q1 + n[2] * q2, 0.0)), 1e-12)
+    g[0] -= q0 / s
+    g[1] -= q1 / s
+    g[2] -= q2 / s
+    s3 = s * s * s
+    for k in range(3):
+        qk = q0 if k == 0 else (q1 if k == 1 else q2)
+        H[k, 0] -= Q[k, 0] / s - qk * q0 / s3
+        H[k, 1] -= Q[k, 1] / s - qk * q1 / s3
+        H[k, 2] -= Q[k, 2] / s - qk * q2 / s3
+    return s
+
+
+@njit(cache=True)
+def _barrier_and_derivatives(n, d, Q_R, Q_O, g, H):
+    """h(n) = n . d - sqrt(n' Q_R n) - sqrt(n' Q_O n) for a unit n; fills its gradient g and
+    Hessian H (in R^3, before restricting to the sphere)."""
+    for k in range(3):
+        g[k] = d[k]
+        for i in range(3):
+            H[k, i] = 0.0
+    f = n[0] * d[0] + n[1] * d[1] + n[2] * d[2]
+    f -= _subtract_support(Q_R, n, g, H)
+    f -= _subtract_support(Q_O, n, g, H)
+    return f
+
+
+@njit(cache=True)
+def _support(Q, n):
+    q0 = Q[0, 0] * n[0] + Q[0, 1] * n[1] + Q[0, 2] * n[2]
+    q1 = Q[1, 0] * n[0] + Q[1, 1] * n[1] + Q[1, 2] * n[2]
+    q2 = Q[2, 0] * n[0] + Q[2, 1] * n[1] + Q[2, 2] * n[2]
+    return max(np.sqrt(max(n[0] * q0 + n[1] * q1 + n[2] * q2, 0.0)), 1e-12)
+
+
+@njit(cache=True)
+def _barrier_only(n, d, Q_R, Q_O):
+    return n[0] * d[0] + n[1] * d[1] + n[2] * d[2] - _support(Q_R, n) - _support(Q_O, n)
+
+
+@njit(cache=True)
+def _unit_into(a0, a1, a2, out):
+    """out = a / |a| (scaled first, so that no square overflows); False for a zero or
+    non-finite a."""
+    s = max(abs(a0), abs(a1), abs(a2))
+    if not (s > 0.0 and s < np.inf):
+        return False
+    a0, a1, a2 = a0 / s, a1 / s, a2 / s
+    norm = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    out[0], out[1], out[2] = a0 / norm, a1 / norm, a2 / norm
     return True
 
 
 @njit(cache=True)
-def renormalised(n, increments):
-    """(n_j + dn_j) / |n_j + dn_j| per row (n_j where that is degenerate)."""
-    out = np.empty_like(n)
-    for j in range(n.shape[0]):
-        a0, a1, a2 = (
-            n[j, 0] + increments[j, 0],
-            n[j, 1] + increments[j, 1],
-            n[j, 2] + increments[j, 2],
-        )
-        norm = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        if norm > 1e-9:
-            out[j, 0], out[j, 1], out[j, 2] = a0 / norm, a1 / norm, a2 / norm
-        else:
-            out[j, 0], out[j, 1], out[j, 2] = n[j, 0], n[j, 1], n[j, 2]
-    return out
+def best_normal(start, d, Q_R, Q_O, target, max_iterations, n):
+    """Ascends h over unit normals from `start` (Newton's method on the sphere with a
+    backtracking line search); writes the normal into n and returns h(n).
+
+    Every iterate is a unit normal, so the h returned is a valid lower bound of max h, the
+    signed distance between the ellipsoids (translational penetration depth when negative),
+    whether or not the ascent converged. Stops early once h >= target.
+    """
+    g, H = np.empty(3), np.empty((3, 3))
+    trial = np.empty(3)
+    if not _unit_into(start[0], start[1], start[2], n) and not _unit_into(d[0], d[1], d[2], n):
+        n[0], n[1], n[2] = 0.0, 0.0, 1.0
+    f = _barrier_and_derivatives(n, d, Q_R, Q_O, g, H)
+    for _ in range(max_iterations):
+        if f >= target:
+            break
+        # An orthonormal basis (t1, t2) of the tangent plane at n.
+        k = 0
+        if abs(n[1]) < abs(n[k]):
+            k = 1
+        if abs(n[2]) < abs(n[k]):
+            k = 2
+        e = np.zeros(3)
+        e[k] = 1.0
+        t1 = np.empty(3)
+        t1[0] = n[1] * e[2] - n[2] * e[1]
+        t1[1] = n[2] * e[0] - n[0] * e[2]
+        t1[2] = n[0] * e[1] - n[1] * e[0]
+        t1 /= np.sqrt(t1[0] ** 2 + t1[1] ** 2 + t1[2] ** 2)
+        t2 = np.empty(3)
+        t2[0] = n[1] * t1[2] - n[2] * t1[1]
+        t2[1] = n[2] * t1[0] - n[0] * t1[2]
+        t2[2] = n[0] * t1[1] - n[1] * t1[0]
+        r1 = t1[0] * g[0] + t1[1] * g[1] + t1[2] * g[2]
+        r2 = t2[0] * g[0] + t2[1] * g[1] + t2[2] * g[2]
+        gradient_norm = np.sqrt(r1 * r1 + r2 * r2)
+        if gradient_norm < 1e-13:
+            break
+        # M = -(Riemannian Hessian) = -P (H - f I) P on the tangent plane; positive definite
+        # where h > 0 (H is negative semidefinite), shifted where it is not.
+        Ht1 = H @ t1
+        Ht2 = H @ t2
+        m11 = -(t1 @ Ht1) + f
+        m22 = -(t2 @ Ht2) + f
+        m12 = -(t1 @ Ht2)
+        half_trace, half_gap = 0.5 * (m11 + m22), 0.5 * (m11 - m22)
+        smallest = half_trace - np.sqrt(half_gap * half_gap + m12 * m12)
+        floor = 1e-3 * gradient_norm + 1e-12
+        if smallest < floor:
+            m11 += floor - smallest
+            m22 += floor - smallest
+        det = m11 * m22 - m12 * m12
+        s1 = (m22 * r1 - m12 * r2) / det
+        s2 = (m11 * r2 - m12 * r1) / det
+        length = np.sqrt(s1 * s1 + s2 * s2)
+        if length > 0.5:  # at most ~0.5 rad per iteration
+            s1 *= 0.5 / length
+            s2 *= 0.5 / length
+        slope = r1 * s1 + r2 * s2
+        alpha, accepted, f_trial = 1.0, False, f
+        for _ in range(40):
+            if not _unit_into(
+                n[0] + alpha * (s1 * t1[0] + s2 * t2[0]),
+                n[1] + alpha * (s1 * t1[1] + s2 * t2[1]),
+                n[2] + alpha * (s1 * t1[2] + s2 * t2[2]),
+                trial,
+            ):
+                break
+            f_trial = _barrier_only(trial, d, Q_R, Q_O)
+            if f_trial > f + 1e-4 * alpha * slope:
+                accepted = True
+                break
+            alpha *= 0.5
+        if not accepted:
+            if f_trial > f:  # no sufficient increase, but still an increase: keep it
+                n[0], n[1], n[2] = trial[0], trial[1], trial[2]
+                f = _barrier_and_derivatives(n, d, Q_R, Q_O, g, H)
+            break
+        n[0], n[1], n[2] = trial[0], trial[1], trial[2]
+        f = _barrier_and_derivatives(n, d, Q_R, Q_O, g, H)
+    return f
 
 
 @njit(cache=True)
-def tangent_ascent_steps(n, grad_normal, gain, bound):
-    """gain times the tangent part of grad_n h per row, scaled (as a whole) into the box."""
-    out = np.empty_like(n)
-    for j in range(n.shape[0]):
-        radial = (
-            n[j, 0] * grad_normal[j, 0] + n[j, 1] * grad_normal[j, 1] + n[j, 2] * grad_normal[j, 2]
-        )
-        largest = 0.0
+def best_normals(c_R, Q_R, centers, shapes, starts, targets, max_iterations, multistart, n, h):
+    """best_normal for every obstacle j (obstacle centre centers[j], shape shapes[j]), from
+    starts[j] until h >= targets[j]. With `multistart`, an obstacle whose ascent ends below
+    zero (overlapping, or a poor start) is also ascended from c_R - c_O and the six axis
+    directions, keeping the best. Fills n (m, 3) and h (m,)."""
+    d = np.empty(3)
+    candidate = np.empty(3)
+    start = np.empty(3)
+    for j in range(centers.shape[0]):
         for k in range(3):
-            out[j, k] = gain * (grad_normal[j, k] - radial * n[j, k])
-            largest = max(largest, abs(out[j, k]))
-        if largest > bound:
-            for k in range(3):
-                out[j, k] *= bound / largest
-    return out
+            d[k] = c_R[k] - centers[j, k]
+        h[j] = best_normal(starts[j], d, Q_R, shapes[j], targets[j], max_iterations, n[j])
+        if multistart and h[j] < 0.0 and h[j] < targets[j]:
+            for s in range(7):
+                for k in range(3):
+                    start[k] = d[k] if s == 0 else 0.0
+                if s > 0:
+                    start[(s - 1) // 2] = 1.0 if s % 2 == 1 else -1.0
+                value = best_normal(start, d, Q_R, shapes[j], targets[j], max_iterations, candidate)
+                if value > h[j]:
+                    h[j] = value
+                    for k in range(3):
+                        n[j, k] = candidate[k]
+    return h
+
+
+PROJECTION_SOLVED, PROJECTION_INFEASIBLE, PROJECTION_FAILED = 0, 1, 2
 
 
 @njit(cache=True)
-def check_solution(A, x, lower_rows, upper_box, m):
-    """Row slack of the m CBF rows, and the largest violation of any row, tangency row or bound.
-    Also clips x into the box in place."""
-    slack = np.empty(m)
-    violation = 0.0
-    for i in range(A.shape[0]):
-        value = 0.0
-        for k in range(A.shape[1]):
-            value += A[i, k] * x[k]
-        if i < m:
-            slack[i] = value - lower_rows[i]
-            violation = max(violation, -slack[i])
-        else:
-            violation = max(violation, abs(value))
-    for k in range(x.shape[0]):
-        violation = max(violation, abs(x[k]) - upper_box[k])
-        x[k] = min(max(x[k], -upper_box[k]), upper_box[k])
-    return slack, violation
+def projection_qp(x0, C, d, x):
+    """min |x - x0|^2 subject to C x >= d, by Goldfarb and Idnani's dual active-set method (the
+    Hessian is the identity, so the primal step is a projection onto the active rows' null
+    space). Exact up to rounding and finite for the few variables of the filter's re-solves.
 
-
-@njit(cache=True)
-def fill_program(
-    A,
-    linear_cost,
-    lower_rows,
-    row_action,
-    grad_normal,
-    n,
-    lower,
-    x_nominal,
-    hessian_head,
-    ascent_weight,
-):
-    """Writes this step's coefficients into the program's arrays: A's m CBF rows (action part
-    and the obstacle's own normal block) and m tangency rows, the CBF rows' lower bounds, and
-    the linear cost (-H x_nominal on the action, -kappa grad_n h on the normals)."""
-    m = row_action.shape[0]
-    for j in range(m):
-        for k in range(6):
-            A[j, k] = row_action[j, k]
-        for k in range(3):
-            A[j, 6 + 3 * j + k] = grad_normal[j, k]
-            A[m + j, 6 + 3 * j + k] = n[j, k]
-            linear_cost[6 + 3 * j + k] = -ascent_weight * grad_normal[j, k]
-        lower_rows[j] = lower[j]
-    for k in range(6):
-        linear_cost[k] = -hessian_head[k] * x_nominal[k]
+    Writes x; returns PROJECTION_SOLVED, PROJECTION_INFEASIBLE (a row that no step along the
+    active rows' null space can satisfy and no active row can be released for), or
+    PROJECTION_FAILED (iteration limit: numerical trouble).
+    """
+    n, k = x0.shape[0], C.shape[0]
+    for i in range(n):
+        x[i] = x0[i]
+    active = np.empty(n, dtype=np.int64)
+    u = np.zeros(n)
+    na = 0
+    r = np.zeros(n)
+    z = np.empty(n)
+    for _ in range(20 * (k + n)):
+        # The most violated row, if any.
+        p, worst = -1, -1e-12
+        for i in range(k):
+            s = -d[i]
+            for j in range(n):
+                s += C[i, j] * x[j]
+            if s < worst:
+                p, worst = i, s
+        if p < 0:
+            return PROJECTION_SOLVED
+        u_p = 0.0
+        norm_p = 0.0
+        for j in range(n):
+            norm_p += C[p, j] * C[p, j]
+        added = False
+        for _ in range(4 * n + 4):
+            # Dual direction r = (N N^T)^-1 N n_p, primal direction z = n_p - N^T r.
+            for j in range(n):
+                z[j] = C[p, j]
+            if na > 0:
+                G = np.empty((na, na))
+                b = np.empty(na)
+                for a in range(na):
+                    b[a] = 0.0
+                    for j in range(n):
+                        b[a] += C[active[a], j] * C[p, j]
+                    for c in range(na):
+                        g = 0.0
+                        for j in range(n):
+                            g += C[active[a], j] * C[active[c], j]
+                        G[a, c] = g
+                solution = np.linalg.solve(G, b)
+                for a in range(na):
+                    r[a] = solution[a]
+                    for j in range(n):
+                        z[j] -= solution[a] * C[active[a], j]
+            z_norm2 = 0.0
+            for j in range(n):
+                z_norm2 += z[j] * z[j]
+            # The largest dual step before an active row's multiplier reaches zero.
+            t1, drop = np.inf, -1
+            for a in range(na):
+                if r[a] > 1e-14 and u[a] / r[a] < t1:
+                    t1, drop = u[a] / r[a], a
+            s_p = -d[p]
+            for j in range(n):
+                s_p += C[p, j] * x[j]
+            t2 = -s_p / z_norm2 if z_norm2 > 1e-14 * norm_p else np.inf
+            t = min(t1, t2)
+            if t == np.inf:
+                return PROJECTION_INFEASIBLE
+            if t2 < np.inf:
+                for j in range(n):
+                    x[j] += t * z[j]
+            for a in range(na):
+                u[a] -= t * r[a]
+            u_p += t
+            if t2 <= t1:  # row p becomes active
+                active[na] = p
+                u[na] = u_p
+                na += 1
+                added = True
+                break
+            # Release the active row whose multiplier reached zero, then step again.
+            for a in range(drop, na - 1):
+                active[a] = active[a + 1]
+                u[a] = u[a + 1]
+            na -= 1
+        if not added:
+            return PROJECTION_FAILED
+    return PROJECTION_FAILED
