@@ -316,9 +316,10 @@ def two_node_cluster(tmp_path):
         for starter in reversed(starters):
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(starter.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 5  # for both: `ray start --block` cleans up on SIGTERM
         for starter in starters:
             try:
-                starter.wait(timeout=10)
+                starter.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(starter.pid, signal.SIGKILL)
