@@ -11,7 +11,7 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 
 from knows_drake.attention.target import TargetEstimate
 from knows_drake.cbf import ACTION_SIZE, CbfQpConfig, FilterStatus
-from knows_drake.values import CONTROL_PERIOD
+from knows_drake.values import CONTROL_PERIOD, RobotBody
 from knows_drake.visualization.meshcat_drawing import MeshcatFilterDrawing, separating_point
 from knows_drake.visualization.probe import FilterView, filter_config_of, find_sources
 
@@ -33,6 +33,8 @@ class EpisodeMeshcatVisualizer(LeafSystem):
         target_estimate: the TargetEstimator's TargetEstimate (KNOWS' named target).
         object_poses: the scene's ground-truth object poses (mapping name -> RigidTransform),
             which move the context point clouds of `drawing.SetSceneGeometry`.
+        robot_body: the robot body the filter protects (knows_drake.values.RobotBody), drawn
+            part by part; unconnected, the end-effector ellipsoid alone.
 
     Timing: the publish at t_k reads what the filter reads at t_k (before the updates at t_k),
     so it costs no extra evaluation: Drake's caches serve both. `kwargs` go to
@@ -63,6 +65,9 @@ class EpisodeMeshcatVisualizer(LeafSystem):
             AbstractValue.Make(TargetEstimate(target=None, reason="", obstacles=())),
         )
         self._object_poses = self.DeclareAbstractInputPort("object_poses", AbstractValue.Make({}))
+        self._robot_body = self.DeclareAbstractInputPort(
+            "robot_body", AbstractValue.Make(RobotBody())
+        )
         self.DeclarePeriodicPublishEvent(period, 0.0, self._Publish)
         self.DeclareForcedPublishEvent(self._Publish)
 
@@ -92,6 +97,7 @@ class EpisodeMeshcatVisualizer(LeafSystem):
                 target_estimate=self._value(self._estimate, context),
                 attention=None,
                 object_poses=self._value(self._object_poses, context),
+                robot_body=self._value(self._robot_body, context),
             )
         )
 
@@ -101,7 +107,8 @@ def AddMeshcatVisualizer(
 ) -> EpisodeMeshcatVisualizer:
     """Adds an EpisodeMeshcatVisualizer to a builder holding SafeLIBERO's subsystems ("scene",
     "policy", "cbf_qp_filter", "ellipsoid_tracker", "target_estimator", "tracked_obstacles" or
-    "obstacles", "end_effector_shape": whichever the method has) and connects it to them.
+    "obstacles", "end_effector_shape", "robot_body": whichever the method has) and connects it
+    to them.
     `kwargs` go to EpisodeMeshcatVisualizer (default filter_config: the filter's)."""
     kwargs.setdefault("filter_config", filter_config_of(builder))
     visualizer = builder.AddNamedSystem(name, EpisodeMeshcatVisualizer(meshcat, **kwargs))

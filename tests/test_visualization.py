@@ -97,7 +97,7 @@ def test_meshcat_visualizer_in_a_naive_diagram_draws_each_tick(spatial_level_one
     prefix = visualizer.prefix
     obstacle = scenario.active_obstacle
     for path in (
-        "end_effector/shape/free",
+        "body/end_effector/shape/free",
         f"objects/{obstacle}/shape/obstacle",
         "actions/nominal/shaft/body",
         "actions/filtered/head/cone",
@@ -113,13 +113,13 @@ def test_meshcat_visualizer_in_a_naive_diagram_draws_each_tick(spatial_level_one
     assert not _visible(meshcat, f"{prefix}/objects/{obstacle}/shape/spared")
     scale = _unpack(meshcat._GetPackedProperty(f"{prefix}/objects/{obstacle}/shape", "scale"))
     np.testing.assert_allclose(sorted(scale["value"]), sorted(expected.semi_axes), atol=1e-4)
-    drawn = _unpack(meshcat._GetPackedObject(f"{prefix}/end_effector/shape/free"))
+    drawn = _unpack(meshcat._GetPackedObject(f"{prefix}/body/end_effector/shape/free"))
     assert drawn["object"]["geometries"][0]["type"] == "SphereGeometry"
     # The end-effector ellipsoid is the filter's, where the gripper is after the last step.
     X_WE = scene.X_WE()
     robot = cbf_filter.qp.end_effector_ellipsoid(X_WE.translation, X_WE.rotation)
     np.testing.assert_allclose(
-        _translation(meshcat, f"{prefix}/end_effector"), robot.center, atol=1e-9
+        _translation(meshcat, f"{prefix}/body/end_effector"), robot.center, atol=1e-9
     )
 
     # The recording: one animation frame per control step, inlined into a page with no server.
@@ -255,3 +255,46 @@ def test_wilson_interval_and_table1_figure(tmp_path):
     assert rates["I", "naive"]["SSR"].count == 1 and rates["II", "no_cbf"]["CR"].episodes == 1
     path = table1_figure(rows, tmp_path / "t1.png", title="t")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_drawing_shows_each_robot_part_and_the_nearest_parts_plane():
+    """A robot body of several parts draws each one; an obstacle's plane separates it from
+    the part nearest to it, and only while its barrier is within range."""
+    from pydrake.geometry import Meshcat
+    from pydrake.math import RigidTransform
+
+    from knows_drake.cbf import FilterStatus, Obstacle
+    from knows_drake.values import RobotBody, RobotPart
+    from knows_drake.visualization.meshcat_drawing import MeshcatFilterDrawing
+    from knows_drake.visualization.probe import FilterView
+
+    hand = Ellipsoid.sphere([0.0, 0.0, 0.3], 0.05)
+    finger = Ellipsoid.sphere([0.0, 0.0, 0.2], 0.02)
+    body = RobotBody(parts=(RobotPart("hand", hand, np.eye(6)), RobotPart("finger1", finger,
+                                                                          np.eye(6))))  # fmt: skip
+    mug = Obstacle("mug", Ellipsoid.sphere([0.0, 0.0, 0.1], 0.04))
+    meshcat = Meshcat()
+    drawing = MeshcatFilterDrawing(meshcat)
+
+    def view(time, h):
+        return FilterView(
+            time=time, X_WE=RigidTransform([0.0, 0.0, 0.3]), ee_shape=None,
+            nominal_action=np.array([0, 0, -1.0, 0, 0, 0, -1]),
+            safe_action=np.array([0, 0, -0.2, 0, 0, 0, -1]),
+            filter_status=FilterStatus(obstacle_names=("mug",), barrier_values=(h,),
+                                       active_obstacles=("mug",)),
+            obstacles=(mug,), tracked_objects=(), target_estimate=None, attention=None,
+            robot_body=body,
+        )  # fmt: skip
+
+    drawing.Draw(view(0.0, 0.5))  # far: no plane
+    assert not _visible(meshcat, "/knows/planes/mug")
+    drawing.Draw(view(0.05, 0.04))
+    for part in ("hand", "finger1"):
+        assert _visible(meshcat, f"/knows/body/{part}/shape/free")
+    assert _visible(meshcat, "/knows/planes/mug") and _visible(meshcat, "/knows/planes/mug/active")
+    # Halfway between the finger (bottom at z = 0.18) and the mug (top at z = 0.14).
+    np.testing.assert_allclose(_translation(meshcat, "/knows/planes/mug"), [0, 0, 0.16], atol=1e-4)
+    # The filtered arrow is shorter than the nominal one: the scale of its shaft.
+    shaft = _unpack(meshcat._GetPackedProperty("/knows/actions/filtered/shaft", "scale"))
+    assert shaft["value"][2] == pytest.approx(0.2 * 0.05 * 4.0)

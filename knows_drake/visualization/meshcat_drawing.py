@@ -6,7 +6,8 @@ separating hyperplane of each barrier near its limit, and the nominal and filter
 actions as arrows from the end effector.
 
 Meshcat tree (all under `prefix`, default "/knows"):
-    end_effector/shape/{free,stopped}        R; "stopped" while the filter is in emergency stop
+    body/<part>/shape/{free,stopped}         the robot body the filter protects (its parts, or
+                                              "end_effector": R); "stopped" in emergency stop
     objects/<label>/shape/{target,destination,obstacle,spared}
     planes/<label>/{active,inactive}          a thin square patch on the hyperplane
     actions/{nominal,filtered}/{shaft,head}
@@ -85,7 +86,8 @@ class MeshcatFilterDrawing:
         self._task_objects: tuple[str | None, str | None] = (None, None)
         self._drawn: set[str] = set()  # labels whose Meshcat objects exist
         self._recording_start = None  # first time drawn since Reset (new paths hide before)
-        self._created = False  # the end effector and arrows exist
+        self._created = False  # the arrows exist
+        self._body_parts: set[str] = set()  # robot-body ellipsoids drawn
         self._scene_labels: tuple[str, ...] = ()  # objects drawn as context point clouds
 
     @property
@@ -106,6 +108,7 @@ class MeshcatFilterDrawing:
         self._drawn.clear()
         self._recording_start = None
         self._created = False
+        self._body_parts.clear()
         self._scene_labels = ()
 
     def SetSceneGeometry(
@@ -137,8 +140,6 @@ class MeshcatFilterDrawing:
 
     def _create_static(self) -> None:
         m = self._meshcat
-        for name, color in _EE_COLORS.items():
-            m.SetObject(self._path("end_effector", "shape", name), Sphere(1.0), color)
         for name, color in _ACTION_COLORS.items():
             # A unit arrow along +z: shaft from 0 to 1 (scaled to length L), head placed at L.
             m.SetObject(self._path("actions", name, "shaft", "body"), Cylinder(0.004, 1.0), color)
@@ -202,14 +203,26 @@ class MeshcatFilterDrawing:
             self._recording_start = time
         X_WE, status, obstacles = view.X_WE, view.filter_status, view.obstacles
         estimate = view.target_estimate
-        robot = None
+        robot = None  # the end-effector ellipsoid (the arrows' origin)
+        chosen = "stopped" if status.emergency_stop else "free"
         if X_WE is not None:
             robot = self._qp_shape.end_effector_ellipsoid(
                 X_WE.translation(), X_WE.rotation().matrix(), view.ee_shape
             )
-            self._set_ellipsoid(self._path("end_effector"), robot, time)
-            chosen = "stopped" if status.emergency_stop else "free"
-            self._set_choice(self._path("end_effector", "shape"), _EE_COLORS, chosen, time)
+        # The robot body the filter protects: its parts when it has several, else R.
+        parts = {part.name: part.ellipsoid for part in getattr(view.robot_body, "parts", ())}
+        shown = parts or ({} if robot is None else {"end_effector": robot})
+        for name, ellipsoid in shown.items():
+            path = self._path("body", name)
+            if name not in self._body_parts:
+                for color_name, color in _EE_COLORS.items():
+                    self._meshcat.SetObject(f"{path}/shape/{color_name}", Sphere(1.0), color)
+                self._body_parts.add(name)
+            self._meshcat.SetProperty(path, "visible", True, time)
+            self._set_ellipsoid(path, ellipsoid, time)
+            self._set_choice(f"{path}/shape", _EE_COLORS, chosen, time)
+        for name in self._body_parts - set(shown):
+            self._meshcat.SetProperty(self._path("body", name), "visible", False, time)
 
         ellipsoids = view.ellipsoids()
         named_target = estimate.target if estimate is not None else self._task_objects[0]
@@ -230,16 +243,18 @@ class MeshcatFilterDrawing:
         for label in self._drawn:
             h = barriers.get(label, np.inf)
             path = self._path("planes", label)
-            if robot is None or label not in by_name or not h < self._plane_range:
+            if not shown or label not in by_name or not h < self._plane_range:
                 self._meshcat.SetProperty(path, "visible", False, time)
                 continue
             obstacle = by_name[label].ellipsoid
+            # Against the body's part nearest the obstacle (R itself for one ellipsoid).
+            part = min(shown.values(), key=lambda e: np.linalg.norm(e.center - obstacle.center))
             try:
-                n = separating_normal(robot, obstacle)
+                n = separating_normal(part, obstacle)
             except RuntimeError:  # the SOCP failed: no plane to show this tick
                 self._meshcat.SetProperty(path, "visible", False, time)
                 continue
-            p = separating_point(robot, obstacle, n)
+            p = separating_point(part, obstacle, n)
             self._meshcat.SetProperty(path, "visible", True, time)
             self._meshcat.SetTransform(
                 path, RigidTransform(RotationMatrix.MakeFromOneVector(n, 2), p), time

@@ -21,6 +21,7 @@ SOURCES = {
     "target_estimate": (("target_estimator", "target_estimate"),),
     "attention": (("attention_extractor", "attention"),),
     "object_poses": (("scene", "object_poses"),),
+    "robot_body": (("robot_body", "robot_body"), ("robot_body_source", "robot_body")),
 }
 
 
@@ -55,6 +56,7 @@ class FilterView:
     target_estimate: object  # knows_drake.attention.target.TargetEstimate | None
     attention: object  # an AttentionFrame (its .grid) | None
     object_poses: object = None  # mapping name -> RigidTransform | None
+    robot_body: object = None  # knows_drake.values.RobotBody (its parts) | None
 
     def ellipsoids(self) -> dict[str, Ellipsoid]:
         """Every object ellipsoid of this tick: the tracks, and the filter's obstacles (the
@@ -107,6 +109,7 @@ class DiagramProbe:
             target_estimate=values.get("target_estimate"),
             attention=values.get("attention"),
             object_poses=values.get("object_poses"),
+            robot_body=values.get("robot_body"),
         )
 
     def values(self, root_context) -> dict:
