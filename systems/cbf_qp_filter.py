@@ -11,6 +11,9 @@ from pydrake.solvers import SolverInterface, SolverOptions
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from knows_drake.cbf import ACTION_SIZE, CbfQp, CbfQpConfig, FilterResult, FilterStatus
+from knows_drake.values import RobotBody
+
+MAX_BODY_PARTS = 8  # normal slots per obstacle with a body of parts (the arm has 7, +1 held)
 
 
 class CbfQpFilter(LeafSystem):
@@ -23,14 +26,18 @@ class CbfQpFilter(LeafSystem):
         ee_shape (only with `ee_shape_input=True`; optional to connect): this step's
             end-effector ellipsoid [a_x, a_y, a_z, p_EC] in E (e.g. taller while carrying);
             unconnected, the configured one.
+        robot_body (only where the config's robot_body is "gripper" or "arm"): the body's
+            parts this step (knows_drake.values.RobotBody, e.g. from RobotBodySource); one
+            without parts stops the filter with its reason.
     Output ports:
         safe_action: the filtered 7-D action.
         status: a knows_drake.cbf.FilterStatus (h per obstacle, active rows, e-stop, reason,
             solve time).
 
-    State: the virtual hyperplane normal of each obstacle, by name, updated once per control
-    period, in a discrete state vector of `max_remembered_obstacles` slots [name id, n_x, n_y,
-    n_z] (obstacles beyond that start each step afresh, as `CbfQpConfig.initial_normal` says).
+    State: the virtual hyperplane normal of each obstacle (each (part, obstacle) pair with a
+    body of parts), by name, updated once per control period, in a discrete state vector of
+    `max_remembered_obstacles` slots [name id, n_x, n_y, n_z] (per part with a body of parts;
+    normals beyond that start each step afresh, as `CbfQpConfig.initial_normal` says).
 
     Timing as in knows_drake.systems: safe_action adds no tick of lag, and the update at t_k
     stores the normals of that same solve (one cached solve serves both).
@@ -48,7 +55,8 @@ class CbfQpFilter(LeafSystem):
     ):
         super().__init__()
         self._qp = CbfQp(config, solver=solver, solver_options=solver_options)
-        self._slots = max_remembered_obstacles
+        body_parts = self._qp.config.robot_body != "end_effector"
+        self._slots = max_remembered_obstacles * (MAX_BODY_PARTS if body_parts else 1)
         # Interning table name -> id for the state slots. It only grows and is a pure function of
         # the names seen, so it is shared by all Contexts without being state.
         self._name_ids: dict[str, int] = {}
@@ -58,6 +66,11 @@ class CbfQpFilter(LeafSystem):
         self._obstacles = self.DeclareAbstractInputPort("obstacles", AbstractValue.Make(()))
         self._normals = self.DeclareDiscreteState(np.zeros(4 * self._slots))
         self._ee_shape = self.DeclareVectorInputPort("ee_shape", 6) if ee_shape_input else None
+        self._robot_body = (
+            self.DeclareAbstractInputPort("robot_body", AbstractValue.Make(RobotBody()))
+            if body_parts
+            else None
+        )
 
         empty_result = FilterResult(np.zeros(ACTION_SIZE), {}, FilterStatus())
         self._result = self.DeclareCacheEntry(
@@ -69,6 +82,7 @@ class CbfQpFilter(LeafSystem):
                 self.input_port_ticket(self._obstacles.get_index()),
                 self.discrete_state_ticket(self._normals),
                 *([self._ee_shape.ticket()] if self._ee_shape is not None else []),
+                *([self._robot_body.ticket()] if self._robot_body is not None else []),
             },
         )
         self.DeclareVectorOutputPort(
@@ -103,6 +117,11 @@ class CbfQpFilter(LeafSystem):
                 if self._ee_shape is not None and self._ee_shape.HasValue(context)
                 else None
             ),
+            robot_parts=(
+                self._robot_body.Eval(context)
+                if self._robot_body is not None and self._robot_body.HasValue(context)
+                else None
+            ),
         )
         value.set_value(result)
 
@@ -127,12 +146,9 @@ class CbfQpFilter(LeafSystem):
 
     def _UpdateNormals(self, context, discrete_state):
         result = self._result.Eval(context)
-        # Remember the obstacles of this step first, then older ones while slots remain.
+        # Remember the obstacles of this step first, then older ones while slots remain (keys
+        # are obstacle names, or "part|obstacle" with a body of parts).
         current = set(result.status.obstacle_names)
-        ordered = {
-            name: result.normals[name]
-            for name in result.status.obstacle_names
-            if name in result.normals
-        }
-        ordered.update((k, v) for k, v in result.normals.items() if k not in current)
+        ordered = {k: v for k, v in result.normals.items() if k.rpartition("|")[2] in current}
+        ordered.update((k, v) for k, v in result.normals.items() if k not in ordered)
         discrete_state.set_value(self._normals, self._encode(ordered))

@@ -60,6 +60,11 @@ class RobotBodySource(LeafSystem):
     def body_model(self) -> RobotBodyModel | None:
         return self._model
 
+    @property
+    def carrying(self) -> bool:
+        """Whether a held candidate object becomes a part (`SetCandidates`)."""
+        return self._candidates is not None
+
     def SetCandidates(self, context, labels: Sequence[str]) -> None:
         """The objects that count as held when the gripper closes on them (carrying only)."""
         if self._candidates is None:

@@ -381,3 +381,105 @@ def projection_qp(x0, C, d, x):
         if not added:
             return PROJECTION_FAILED
     return PROJECTION_FAILED
+
+
+@njit(cache=True)
+def part_best_normals(
+    c_parts, Q_parts, centers, shapes, starts, targets, max_iterations, multistart, n, h
+):
+    """best_normals for every (part, obstacle) pair, part p's pairs at rows p * m ... p * m + m
+    - 1 (m obstacles): part p's centre c_parts[p], shape Q_parts[p]."""
+    m = centers.shape[0]
+    d = np.empty(3)
+    candidate = np.empty(3)
+    start = np.empty(3)
+    for p in range(c_parts.shape[0]):
+        Q_R = Q_parts[p]
+        for j in range(m):
+            i = p * m + j
+            for k in range(3):
+                d[k] = c_parts[p, k] - centers[j, k]
+            h[i] = best_normal(starts[i], d, Q_R, shapes[j], targets[i], max_iterations, n[i])
+            if multistart and h[i] < 0.0 and h[i] < targets[i]:
+                for s in range(7):
+                    for k in range(3):
+                        start[k] = d[k] if s == 0 else 0.0
+                    if s > 0:
+                        start[(s - 1) // 2] = 1.0 if s % 2 == 1 else -1.0
+                    value = best_normal(
+                        start, d, Q_R, shapes[j], targets[i], max_iterations, candidate
+                    )
+                    if value > h[i]:
+                        h[i] = value
+                        for k in range(3):
+                            n[i, k] = candidate[k]
+    return h
+
+
+@njit(cache=True)
+def _rodrigues(w0, w1, w2, R):
+    """R = exp([w]x)."""
+    angle = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    if angle < 1e-12:
+        for i in range(3):
+            for k in range(3):
+                R[i, k] = 1.0 if i == k else 0.0
+        return
+    k0, k1, k2 = w0 / angle, w1 / angle, w2 / angle
+    s, c = np.sin(angle), 1.0 - np.cos(angle)
+    R[0, 0] = 1.0 - c * (k1 * k1 + k2 * k2)
+    R[1, 1] = 1.0 - c * (k0 * k0 + k2 * k2)
+    R[2, 2] = 1.0 - c * (k0 * k0 + k1 * k1)
+    R[0, 1] = -s * k2 + c * k0 * k1
+    R[1, 0] = s * k2 + c * k0 * k1
+    R[0, 2] = s * k1 + c * k0 * k2
+    R[2, 0] = -s * k1 + c * k0 * k2
+    R[1, 2] = -s * k0 + c * k1 * k2
+    R[2, 1] = s * k0 + c * k1 * k2
+
+
+@njit(cache=True)
+def moved_parts(step, dc_guess, held, p_WE, R_WE, c, R, a, rigid, p_EC, R_EC, J, c_out, Q_out):
+    """Every part's centre and shape matrix after the end-effector step (dc, dtheta): a rigid
+    part exactly with E, the others by their motion Jacobians J (P, 6, 6). With `held`, the
+    translation is left out of the centres (the step with dc = 0) and a non-rigid part's rotation
+    is taken at (dc_guess, dtheta) instead."""
+    R_step = np.empty((3, 3))
+    _rodrigues(step[3], step[4], step[5], R_step)
+    R_next = R_step @ R_WE
+    R_part = np.empty((3, 3))
+    R_turn = np.empty((3, 3))
+    twist = np.empty(6)
+    x = np.empty(6)
+    for k in range(6):
+        x[k] = step[k]
+    if held:
+        for k in range(3):
+            x[k] = dc_guess[k]
+    for p in range(c.shape[0]):
+        if rigid[p]:
+            offset = R_next @ p_EC[p]
+            for k in range(3):
+                c_out[p, k] = p_WE[k] + offset[k] + (0.0 if held else step[k])
+            R_part[:, :] = R_next @ R_EC[p]
+        else:
+            for r in range(6):
+                total = 0.0
+                for k in range(6):
+                    total += J[p, r, k] * x[k]
+                twist[r] = total
+            for r in range(3):
+                moved = 0.0
+                for k in range(3, 6):
+                    moved += J[p, r, k] * step[k]
+                if not held:
+                    moved = twist[r]
+                c_out[p, r] = c[p, r] + moved
+            _rodrigues(twist[3], twist[4], twist[5], R_turn)
+            R_part[:, :] = R_turn @ R[p]
+        for i in range(3):
+            for k in range(3):
+                total = 0.0
+                for r in range(3):
+                    total += R_part[i, r] * a[p, r] * a[p, r] * R_part[k, r]
+                Q_out[p, i, k] = total

@@ -40,6 +40,13 @@ zero. The full-step QP has seven variables (dc, dtheta, s); rows that cannot bin
 action box are dropped, and above `interior_point_above_rows` rows the interior-point solver is
 tried first.
 
+Robot bodies (`CbfQpConfig.robot_body`): "end_effector" is the one ellipsoid above; "gripper"
+and "arm" are several parts (knows_drake.values.RobotPart, given each step), each with its own
+barrier and normal per obstacle, all rows over the same step (dc, dtheta). A part rigidly attached
+to E moves exactly with E; a part that moves through the arm's joints (an arm link) moves by its
+motion Jacobian, J_PE (dc, dtheta), which the certificate follows as the model of its motion
+(the links' ellipsoids carry a margin for that model's error). R above is then each part in turn.
+
 One MathematicalProgram is built per (variables, rows) size, the first time that size is seen;
 after that only its coefficients change from step to step. Anything that goes wrong (non-finite or
 implausible input, degenerate ellipsoid, a failed solve, no certified step) yields an emergency
@@ -56,7 +63,12 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.solvers import MathematicalProgram, SolutionResult, SolverInterface, SolverOptions
+from pydrake.solvers import (
+    MathematicalProgram,
+    SolutionResult,
+    SolverInterface,
+    SolverOptions,
+)
 
 from knows_drake.cbf import _kernels
 from knows_drake.cbf.actions import (
@@ -68,6 +80,7 @@ from knows_drake.cbf.actions import (
 from knows_drake.cbf.barrier import max_barrier
 from knows_drake.cbf.solvers import make_solver
 from knows_drake.geometry import Ellipsoid
+from knows_drake.values import ROBOT_BODIES, RobotBody, RobotPart
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +88,7 @@ _TRANSLATION = slice(0, 3)
 _ROTATION = slice(3, 6)
 _ACTION_DOFS = 6
 _NO_NORMAL = np.full(3, np.nan)
+_ZERO3 = np.zeros(3)
 
 
 @dataclass
@@ -135,6 +149,10 @@ class CbfQpConfig:
     # alone. Either is then refined to the maximiser each step, so the choice only matters where
     # h has several local maxima (overlapping ellipsoids).
     initial_normal: str = "separating"
+    # The robot body the filter protects: "end_effector" (the ellipsoid above, the paper's),
+    # "gripper" (hand and fingers) or "arm" (gripper and arm links). The latter two come as parts
+    # with each step (`filter(..., robot_parts=...)`), from the robot's state.
+    robot_body: str = "end_effector"
 
     def __post_init__(self):
         checks = {
@@ -154,6 +172,7 @@ class CbfQpConfig:
             "time_step must be positive": self.time_step > 0,
             "initial_normal must be 'separating' or 'centre'": self.initial_normal
             in ("separating", "centre"),
+            f"robot_body must be one of {ROBOT_BODIES}": self.robot_body in ROBOT_BODIES,
         }
         for message, ok in checks.items():
             if not ok:
@@ -217,6 +236,11 @@ class FilterStatus:
         solver_failures: failures in this step that a later attempt made up for: a solver's
             (e.g. an iteration limit before the fallback solved it), or why the full-step QP's
             solution was not taken when the rotation was then held.
+        part_names: the robot body's parts ("end_effector" for the one ellipsoid).
+        barrier_parts: for each obstacle, the part closest to it (barrier_values and
+            predicted_barrier_values are each obstacle's smallest over the parts).
+        active_parts: the part of each active row, aligned with active_obstacles (an obstacle
+            appears once per part whose row is tight).
     """
 
     obstacle_names: tuple[str, ...] = ()
@@ -234,6 +258,9 @@ class FilterStatus:
     added_rotation: float = 0.0
     certificate_time_s: float = 0.0
     solver_failures: tuple[str, ...] = ()
+    part_names: tuple[str, ...] = ()
+    barrier_parts: tuple[str, ...] = ()
+    active_parts: tuple[str, ...] = ()
 
     @property
     def min_barrier(self) -> float:
@@ -248,9 +275,10 @@ class FilterStatus:
 class FilterResult:
     """The filtered action, the normals for the next step and what happened.
 
-    `decision` is the certified step (dc [m], dtheta [rad]) followed, for each obstacle in input
-    order, by the change from the normal used for its row to the one handed back (the latter is
-    refined at the predicted next pose); None after an emergency stop.
+    `decision` is the certified step (dc [m], dtheta [rad]) followed, for each (part, obstacle)
+    pair (parts outer, obstacles in input order), by the change from the normal used for its row
+    to the one handed back (the latter is refined at the predicted next pose); None after an
+    emergency stop. With several parts, `normals` is keyed "part|obstacle".
     """
 
     action: np.ndarray
@@ -297,10 +325,13 @@ def _sanitised_normals(normals) -> dict[str, np.ndarray]:
     if not normals:
         return {}
     names = list(normals)
-    stacked = np.full((len(names), 3), np.nan)
-    for k, name in enumerate(names):
-        with contextlib.suppress(TypeError, ValueError):  # wrong shape or type: stays NaN
-            stacked[k] = normals[name]
+    try:  # one conversion when every entry is a 3-vector (the usual case)
+        stacked = np.array(list(normals.values()), dtype=float).reshape(len(names), 3)
+    except (TypeError, ValueError):
+        stacked = np.full((len(names), 3), np.nan)
+        for k, name in enumerate(names):
+            with contextlib.suppress(TypeError, ValueError):  # wrong shape or type: stays NaN
+                stacked[k] = normals[name]
     with np.errstate(invalid="ignore", over="ignore"):
         scale = np.abs(stacked).max(axis=1)
         usable = (scale > 0.0) & (scale < np.inf)
@@ -331,6 +362,101 @@ _INFEASIBLE = (SolutionResult.kInfeasibleConstraints, SolutionResult.kDualInfeas
 _SCALE_WEIGHT = 1e-6
 # Rows are tightened by this much [m] so that a solver's residual cannot fail the certificate.
 _ROW_TIGHTENING = 1e-6
+
+
+END_EFFECTOR_PART = "end_effector"
+# [m] With several parts, a pair's normal is refined only until h reaches this: beyond it the
+# pair's barrier value is a lower bound of the distance, which is all the rows and the certificate
+# need (at worst that pair's row is more cautious than it had to be).
+FAR_APART = 0.5
+
+
+def normal_key(part: str, obstacle: str) -> str:
+    """The key of a (part, obstacle) pair's normal with several parts."""
+    return f"{part}|{obstacle}"
+
+
+class _Body:
+    """The robot body of one step, stacked: P parts with centres c (P, 3), rotations R, semi-axes
+    a, shape matrices Q; `rigid` parts with their pose in E (p_EC, R_EC), the others with their
+    motion Jacobians J (P, 6, 6)."""
+
+    def __init__(self, names, c, R, a, rigid, p_EC, R_EC, J, keyed):
+        self.names, self.c, self.R, self.a = names, c, R, a
+        self.Q = np.einsum("pik,pk,pjk->pij", R, a**2, R)
+        self.rigid, self.p_EC, self.R_EC = rigid, p_EC, R_EC
+        self.J = np.zeros((len(names), 6, 6)) if J is None else J
+        self.keyed = keyed  # normals keyed by "part|obstacle" (else by obstacle)
+        self.all_rigid = bool(rigid.all())
+        # Each part's centre motion per dc with the rotation held: I for a rigid part.
+        self.translation_maps = np.where(
+            rigid[:, np.newaxis, np.newaxis], np.eye(3), self.J[:, :3, :3]
+        )
+
+    @classmethod
+    def end_effector(cls, p_WE, R_WE, semi_axes, p_EC) -> "_Body":
+        c = (p_WE + R_WE @ p_EC)[np.newaxis]
+        return cls(
+            (END_EFFECTOR_PART,), c, R_WE[np.newaxis], np.asarray(semi_axes)[np.newaxis],
+            np.ones(1, dtype=bool), np.asarray(p_EC)[np.newaxis], np.eye(3)[np.newaxis],
+            None, keyed=False,
+        )  # fmt: skip
+
+    @classmethod
+    def from_parts(cls, parts, p_WE, R_WE) -> "_Body":
+        if isinstance(parts, RobotBody):
+            if parts.invalid_reason:
+                raise _InvalidInputError(parts.invalid_reason)
+            parts = parts.parts
+        parts = tuple(parts)
+        if not parts:
+            raise _InvalidInputError("the robot body has no parts")
+        for index, part in enumerate(parts):
+            if not isinstance(part, RobotPart):
+                raise _InvalidInputError(f"robot part {index} is not a RobotPart")
+        names = tuple(part.name for part in parts)
+        if len(set(names)) != len(names) or any("|" in name for name in names):
+            raise _InvalidInputError(f"robot part names must be distinct, without '|': {names}")
+        J = np.array([part.J_PE for part in parts])
+        if not np.isfinite(J).all() or np.abs(J).max() > _MAX_MAGNITUDE:
+            raise _InvalidInputError("a robot part's motion Jacobian is not finite")
+        c = np.array([part.ellipsoid.center for part in parts])
+        if np.abs(c - p_WE).max() > _MAX_MAGNITUDE:
+            raise _InvalidInputError("a robot part is implausibly far")
+        rigid = np.array([part.rigid for part in parts])
+        p_EC = np.array([part.p_EC if part.rigid else np.zeros(3) for part in parts])
+        R_EC = np.array([part.R_EC if part.rigid else np.eye(3) for part in parts])
+        # A rigid part's pose now is where E puts it (its pose in E is what moves with E).
+        R = np.array([part.ellipsoid.rotation for part in parts])
+        R[rigid] = R_WE @ R_EC[rigid]
+        c[rigid] = p_WE + p_EC[rigid] @ R_WE.T
+        a = np.array([part.ellipsoid.semi_axes for part in parts])
+        return cls(names, c, R, a, rigid, p_EC, R_EC, J, keyed=True)
+
+    def key(self, p: int, obstacle: str) -> str:
+        return normal_key(self.names[p], obstacle) if self.keyed else obstacle
+
+    def moved(self, step, p_WE, R_WE):
+        """(c, Q) of every part after the step (dc, dtheta): rigid parts exactly with E, the
+        others by their motion Jacobians."""
+        c, Q = np.empty_like(self.c), np.empty_like(self.Q)
+        _kernels.moved_parts(
+            step, _ZERO3, False, p_WE, R_WE, self.c, self.R, self.a, self.rigid, self.p_EC,
+            self.R_EC, self.J, c, Q,
+        )  # fmt: skip
+        return c, Q
+
+    def held_rotation(self, rotation, dc_guess, p_WE, R_WE):
+        """(c, Q) of every part for the step (0, rotation), except that a non-rigid part's
+        rotation is taken at (dc_guess, rotation) (it also follows dc), and for each part the
+        3 x 3 map from dc to its centre's motion."""
+        c, Q = np.empty_like(self.c), np.empty_like(self.Q)
+        step = np.concatenate([_ZERO3, rotation])
+        _kernels.moved_parts(
+            step, dc_guess, True, p_WE, R_WE, self.c, self.R, self.a, self.rigid, self.p_EC,
+            self.R_EC, self.J, c, Q,
+        )  # fmt: skip
+        return c, Q, self.translation_maps
 
 
 class CbfQp:
@@ -376,7 +502,9 @@ class CbfQp:
         semi_axes, p_EC = self._ee_shape(ee_shape)
         R_WE = np.asarray(R_WE, dtype=float)
         return Ellipsoid(
-            center=np.asarray(p_WE, dtype=float) + R_WE @ p_EC, rotation=R_WE, semi_axes=semi_axes
+            center=np.asarray(p_WE, dtype=float) + R_WE @ p_EC,
+            rotation=R_WE,
+            semi_axes=semi_axes,
         )
 
     @staticmethod
@@ -411,6 +539,7 @@ class CbfQp:
         obstacles: Sequence[Obstacle],
         normals: Mapping[str, np.ndarray] | None = None,
         ee_shape=None,
+        robot_parts=None,
     ) -> FilterResult:
         """Returns the certified action closest to `nominal_action`.
 
@@ -422,17 +551,32 @@ class CbfQp:
                 ones are dropped); obstacles without one start as `config.initial_normal` says.
             ee_shape: this step's end-effector ellipsoid [a_x, a_y, a_z, p_EC] in E, if not the
                 configured one (knows_drake.perception.end_effector_shape).
+            robot_parts: the robot body as parts (a sequence of knows_drake.values.RobotPart,
+                or a RobotBody), which `config.robot_body` "gripper" and "arm" need; a
+                RobotBody without parts (its inputs were unusable) stops with its reason.
         """
         start = time.perf_counter()
         normals = _sanitised_normals(normals)
         try:
-            return self._filter(nominal_action, p_WE, R_WE, obstacles, normals, start, ee_shape)
+            return self._filter(
+                nominal_action,
+                p_WE,
+                R_WE,
+                obstacles,
+                normals,
+                start,
+                ee_shape,
+                robot_parts,
+            )
         except _InvalidInputError as error:
             return self._emergency_stop(nominal_action, normals, str(error), start)
         except Exception as error:  # the control loop must never see an exception
             logger.exception("CBF-QP filter failed unexpectedly")
             return self._emergency_stop(
-                nominal_action, normals, f"internal error: {type(error).__name__}: {error}", start
+                nominal_action,
+                normals,
+                f"internal error: {type(error).__name__}: {error}",
+                start,
             )
 
     # --- internals -------------------------------------------------------------------------
@@ -494,10 +638,12 @@ class CbfQp:
         nominal = np.minimum(np.maximum(nominal, -1.0), 1.0)  # np.clip is slow on small arrays
         return nominal, p_WE, R_WE, names, centers, shapes, velocities
 
-    def _first_normals(self, c_R, R_WE, semi_axes, Q_R, obstacles, starts, fresh):
-        """Starts for obstacles seen for the first time (rows of `starts` where `fresh`)."""
+    def _first_normals(self, body, p, obstacles, starts, fresh):
+        """Starts for the pairs of part p with obstacles seen for the first time (rows of
+        `starts` where `fresh`)."""
         cfg = self.config
         m = len(obstacles)
+        c_R, Q_R = body.c[p], body.Q[p]
         centers = np.array([o.ellipsoid.center for o in obstacles]).reshape(m, 3)
         shapes = np.array([o.ellipsoid.shape_matrix for o in obstacles]).reshape(m, 3, 3)
         index = np.flatnonzero(fresh)
@@ -519,7 +665,7 @@ class CbfQp:
             starts[j] = sub_n[k]
             if cfg.initial_normal == "separating" and sub_h[k] < 0.0:
                 # No separating plane found by ascent: ask the SOCP whether one exists.
-                robot = self._robot_ellipsoid(c_R, R_WE, semi_axes, Q_R)
+                robot = self._robot_ellipsoid(c_R, body.R[p], body.a[p], Q_R)
                 try:
                     h_best, n_best = max_barrier(robot, obstacles[j].ellipsoid)
                 except RuntimeError as error:
@@ -528,68 +674,74 @@ class CbfQp:
                 if h_best > sub_h[k]:
                     starts[j] = n_best
 
-    def _certify(self, step, R_WE, semi_axes, p_EC, p_WE, geometry):
+    def _best_normals(self, c, Q, centers, shapes, starts, targets, multistart, n, h):
+        """best_normals for every part p (centre c[p], shape Q[p]) against every obstacle, the
+        pairs stacked part by part into n (P * m, 3) and h (P * m,)."""
+        _kernels.part_best_normals(
+            c, Q, centers, shapes, starts, targets, self.config.normal_iterations, multistart,
+            n, h,
+        )  # fmt: skip
+
+    def _certify(self, step, body, p_WE, R_WE, geometry):
         """The exact certificate of one step (dc, dtheta): (passed, h_next - margin, normals at
-        the next pose)."""
+        the next pose), per (part, obstacle) pair."""
         cfg = self.config
         centers_next, shapes, n_now, targets = geometry
-        R_next = _rotation_matrix(step[_ROTATION]) @ R_WE
-        c_R_next = p_WE + step[_TRANSLATION] + R_next @ p_EC
-        Q_R_next = (R_next * semi_axes**2) @ R_next.T
-        m = len(targets)
-        n_next, h_next = np.empty((m, 3)), np.empty(m)
-        _kernels.best_normals(
-            c_R_next,
-            Q_R_next,
-            centers_next,
-            shapes,
-            n_now,
-            targets + cfg.safety_margin,
-            cfg.normal_iterations,
-            False,
-            n_next,
-            h_next,
-        )
+        c_next, Q_next = body.moved(step, p_WE, R_WE)
+        n_next, h_next = np.empty_like(n_now), np.empty(len(targets))
+        self._best_normals(
+            c_next, Q_next, centers_next, shapes, n_now, targets + cfg.safety_margin, False,
+            n_next, h_next,
+        )  # fmt: skip
         H_next = h_next - cfg.safety_margin
         return bool(np.all(H_next >= targets)), H_next, n_next
 
     def _filter(
-        self, nominal_action, p_WE, R_WE, obstacles, normals, start, ee_shape=None
-    ) -> FilterResult:
+        self, nominal_action, p_WE, R_WE, obstacles, normals, start, ee_shape=None,
+        robot_parts=None,
+    ) -> FilterResult:  # fmt: skip
         cfg = self.config
         nominal, p_WE, R_WE, names, centers, shapes, velocities = self._validated_inputs(
             nominal_action, p_WE, R_WE, obstacles
         )
-        ee_semi_axes, p_EC = self._ee_shape(ee_shape)
+        if robot_parts is not None:
+            body = _Body.from_parts(robot_parts, p_WE, R_WE)
+        elif cfg.robot_body != "end_effector":
+            raise _InvalidInputError(f"robot body {cfg.robot_body!r}: no parts given")
+        else:
+            ee_semi_axes, p_EC = self._ee_shape(ee_shape)
+            body = _Body.end_effector(p_WE, R_WE, ee_semi_axes, p_EC)
         x_nominal = nominal[:_ACTION_DOFS] * self._action_bound  # physical [m, rad] per step
-        lever_arm = R_WE @ p_EC
-        c_R = p_WE + lever_arm
-        Q_R = (R_WE * ee_semi_axes**2) @ R_WE.T
-        m = len(names)
+        m, P = len(names), len(body.names)
+        K = P * m  # (part, obstacle) pairs, part by part
         self._step_solver_failures = []
         if m == 0:
-            status = FilterStatus(solver=self.solver_name, solve_time_s=time.perf_counter() - start)
+            status = FilterStatus(
+                solver=self.solver_name,
+                solve_time_s=time.perf_counter() - start,
+                part_names=body.names,
+            )
             return FilterResult(nominal, normals, status, x_nominal.copy())
         certify_start = time.perf_counter()
+        pair_part = np.repeat(np.arange(P), m)
+        pair_names = tuple(names) * P
 
         # 1. Each normal at its best separating direction now, warm-started from the carried one.
-        starts = np.array([normals.get(name, _NO_NORMAL) for name in names]).reshape(m, 3)
+        starts = np.array(
+            [normals.get(body.key(p, name), _NO_NORMAL) for p in range(P) for name in names]
+        ).reshape(K, 3)
         fresh = ~np.isfinite(starts).all(axis=1)
-        if fresh.any():
-            self._first_normals(c_R, R_WE, ee_semi_axes, Q_R, obstacles, starts, fresh)
-        n_now, h_now = np.empty((m, 3)), np.empty(m)
-        _kernels.best_normals(
-            c_R,
-            Q_R,
-            centers,
-            shapes,
-            starts,
-            np.full(m, np.inf),
-            cfg.normal_iterations,
-            True,
-            n_now,
-            h_now,
-        )
+        for p in range(P):
+            rows = slice(p * m, (p + 1) * m)
+            if fresh[rows].any():
+                part_starts = starts[rows]
+                self._first_normals(body, p, obstacles, part_starts, fresh[rows])
+                starts[rows] = part_starts
+        n_now, h_now = np.empty((K, 3)), np.empty(K)
+        # With several parts most pairs are far apart: their ascent stops once h proves them
+        # FAR_APART (a lower bound is all the rows and the certificate need there).
+        refine_to = np.full(K, FAR_APART if body.keyed else np.inf)
+        self._best_normals(body.c, body.Q, centers, shapes, starts, refine_to, True, n_now, h_now)
         H_now = h_now - cfg.safety_margin
         # What the next pose must certify: the discrete CBF condition where H >= 0, and no
         # deepening where it is not (zero motion passes both for static obstacles).
@@ -602,15 +754,34 @@ class CbfQp:
         def certify(step):
             nonlocal certify_time
             t0 = time.perf_counter()
-            verdict = self._certify(step, R_WE, ee_semi_axes, p_EC, p_WE, geometry)
+            verdict = self._certify(step, body, p_WE, R_WE, geometry)
             certify_time += time.perf_counter() - t0
             return verdict
 
-        base = dict(obstacle_names=names, barrier_values=tuple(H_now.tolist()))
+        def per_obstacle(values):
+            """Each obstacle's smallest value over the parts, and that part's name."""
+            grid = np.asarray(values).reshape(P, m)
+            closest = np.argmin(grid, axis=0)
+            return tuple(grid.min(axis=0).tolist()), tuple(body.names[p] for p in closest)
+
+        barrier_values, barrier_parts = per_obstacle(H_now)
+        base = dict(
+            obstacle_names=names,
+            barrier_values=barrier_values,
+            part_names=body.names,
+            barrier_parts=barrier_parts,
+        )
+
+        def active(slack):
+            tight = np.flatnonzero(slack < 1e-6)
+            return dict(
+                active_obstacles=tuple(pair_names[k] for k in tight),
+                active_parts=tuple(body.names[pair_part[k]] for k in tight),
+            )
 
         def certified(step, normalised, certificate, H_next, n_next, **fields):
             new_normals = dict(normals)
-            new_normals.update(zip(names, n_next, strict=True))
+            new_normals.update((body.key(pair_part[k], pair_names[k]), n_next[k]) for k in range(K))
             action = nominal.copy()  # keeps the gripper command
             action[:_ACTION_DOFS] = normalised
             status = FilterStatus(
@@ -619,7 +790,7 @@ class CbfQp:
                 solve_time_s=time.perf_counter() - start,
                 intervention=math.dist(step, x_nominal),
                 certificate=certificate,
-                predicted_barrier_values=tuple(H_next.tolist()),
+                predicted_barrier_values=per_obstacle(H_next)[0],
                 added_rotation=added_rotation(step[_ROTATION], x_nominal[_ROTATION]),
                 certificate_time_s=certify_time,
                 solver_failures=tuple(self._step_solver_failures),
@@ -634,43 +805,59 @@ class CbfQp:
             if ok:
                 return certified(x_nominal, nominal[:_ACTION_DOFS], "nominal", H_next, n_next)
 
-        # 3. The QP over the whole step, its solution certified.
-        rows = np.empty((m, _ACTION_DOFS))
-        scratch_n, scratch_h = np.empty((m, 3)), np.empty(m)
-        grad_normal, lower = np.empty((m, 3)), np.empty(m)
-        finite = _kernels.cbf_rows(
-            c_R,
-            Q_R,
-            lever_arm,
-            centers,
-            shapes,
-            velocities,
-            n_now,
-            cfg.gamma,
-            cfg.safety_margin,
-            cfg.time_step,
-            cfg.use_obstacle_velocity,
-            scratch_n,
-            scratch_h,
-            rows,
-            grad_normal,
-            lower,
-        )
+        # 3. The QP over the whole step, its solution certified. Each pair's row is first
+        # order in its part's motion: about E for a rigid part (lever arm c - p_WE), about the
+        # part's centre then through J_PE for the others.
+        rows = np.empty((K, _ACTION_DOFS))
+        scratch_n, scratch_h = np.empty((K, 3)), np.empty(K)
+        grad_normal, lower = np.empty((K, 3)), np.empty(K)
+        finite = True
+        for p in range(P):
+            block = slice(p * m, (p + 1) * m)
+            lever_arm = body.c[p] - p_WE if body.rigid[p] else np.zeros(3)
+            finite &= _kernels.cbf_rows(
+                body.c[p],
+                body.Q[p],
+                lever_arm,
+                centers,
+                shapes,
+                velocities,
+                n_now[block],
+                cfg.gamma,
+                cfg.safety_margin,
+                cfg.time_step,
+                cfg.use_obstacle_velocity,
+                scratch_n[block],
+                scratch_h[block],
+                rows[block],
+                grad_normal[block],
+                lower[block],
+            )
+            if not body.rigid[p]:
+                rows[block] = rows[block] @ body.J[p]
         if not finite:
             raise _InvalidInputError("non-finite CBF coefficients (check obstacle and pose inputs)")
         # Inside the margin the row asks for no deepening rather than recovery.
         lower = np.where(H_now >= 0.0, lower, lower + cfg.gamma * H_now) + _ROW_TIGHTENING
         rotation_lo = np.maximum(
-            -cfg.max_rotation, np.minimum(0.0, x_nominal[_ROTATION]) - cfg.max_added_rotation
+            -cfg.max_rotation,
+            np.minimum(0.0, x_nominal[_ROTATION]) - cfg.max_added_rotation,
         )
         rotation_hi = np.minimum(
-            cfg.max_rotation, np.maximum(0.0, x_nominal[_ROTATION]) + cfg.max_added_rotation
+            cfg.max_rotation,
+            np.maximum(0.0, x_nominal[_ROTATION]) + cfg.max_added_rotation,
         )
         box_lo = np.concatenate([np.full(3, -cfg.max_translation), rotation_lo])
         box_hi = np.concatenate([np.full(3, cfg.max_translation), rotation_hi])
         failures = []
         x, slack, violation, failure = self._solve(
-            self._hessian_head, x_nominal, rows, lower, box_lo, box_hi, x_nominal[_ROTATION]
+            self._hessian_head,
+            x_nominal,
+            rows,
+            lower,
+            box_lo,
+            box_hi,
+            x_nominal[_ROTATION],
         )
         held_rotations = []
         if not failure:
@@ -685,9 +872,7 @@ class CbfQp:
                     solved=True,
                     solver=self._last_solver_name,
                     max_violation=violation,
-                    active_obstacles=tuple(
-                        name for name, s in zip(names, slack, strict=True) if s < 1e-6
-                    ),
+                    **active(slack),
                 )
             failures.append(f"QP step not certified (min h_next - margin {H_next.min():.2e})")
             held_rotations.append(x[_ROTATION])
@@ -695,39 +880,43 @@ class CbfQp:
             failures.append(failure)
 
         # 4. The rotation held (the QP's, the policy's, none), the translation re-solved with
-        # exact rows: with R_next and the normals fixed, h_next(n) = h_rot(n) + n . dc.
+        # exact rows: with R_next and the normals fixed, h_next(n) = h_rot(n) + n . dc for the
+        # rigid parts. A link's rotation also follows dc: its rows take it at the last guess of
+        # dc (zero, then the solution), up to `link_passes` times, each certified exactly.
         held_rotations += [x_nominal[_ROTATION], np.zeros(3)]
         tried = []
+        link_passes = 1 if body.all_rigid else 3
         for rotation in held_rotations:
             if any(np.array_equal(rotation, other) for other in tried):
                 continue
             tried.append(rotation)
-            step = self._translation_step(
-                rotation, x_nominal, p_WE, R_WE, ee_semi_axes, p_EC, geometry
-            )
-            if step is None:
-                continue
-            dc, slack, violation, name = step
-            full = np.concatenate([dc, rotation])
-            ok, H_next, n_next = certify(full)
-            if ok:
-                self._step_solver_failures += failures  # why the full step was not taken
-                return certified(
-                    full,
-                    full / self._action_bound,
-                    "held_rotation",
-                    H_next,
-                    n_next,
-                    solved=True,
-                    solver=name,
-                    max_violation=violation,
-                    active_obstacles=tuple(
-                        name for name, s in zip(names, slack, strict=True) if s < 1e-6
-                    ),
+            dc_guess = np.zeros(3)
+            for _ in range(link_passes):
+                step = self._translation_step(
+                    rotation, dc_guess, x_nominal, p_WE, R_WE, body, geometry
                 )
+                if step is None:
+                    break
+                dc, slack, violation, name = step
+                full = np.concatenate([dc, rotation])
+                ok, H_next, n_next = certify(full)
+                if ok:
+                    self._step_solver_failures += failures  # why the full step was not taken
+                    return certified(
+                        full,
+                        full / self._action_bound,
+                        "held_rotation",
+                        H_next,
+                        n_next,
+                        solved=True,
+                        solver=name,
+                        max_violation=violation,
+                        **active(slack),
+                    )
+                dc_guess = dc
         failures.append("no certified step with the rotation held")
         new_normals = dict(normals)
-        new_normals.update(zip(names, n_now, strict=True))
+        new_normals.update((body.key(pair_part[k], pair_names[k]), n_now[k]) for k in range(K))
         return self._emergency_stop(
             nominal,
             new_normals,
@@ -738,48 +927,41 @@ class CbfQp:
             **base,
         )
 
-    def _translation_step(self, rotation, x_nominal, p_WE, R_WE, semi_axes, p_EC, geometry):
-        """The translation closest to the nominal whose rows are exact for the held rotation:
-        (dc, row slack, violation, solver name), or None when infeasible or failed."""
+    def _translation_step(self, rotation, dc_guess, x_nominal, p_WE, R_WE, body, geometry):
+        """The translation closest to the nominal whose rows are exact for the held rotation
+        (for the rigid parts; a link's rotation taken at `dc_guess`): (dc, row slack, violation,
+        solver name), or None when infeasible or failed."""
         cfg = self.config
         centers_next, shapes, n_now, targets = geometry
-        R_next = _rotation_matrix(rotation) @ R_WE
-        c_R_rot = p_WE + R_next @ p_EC  # the next centre for dc = 0
-        Q_R_next = (R_next * semi_axes**2) @ R_next.T
-        m = len(targets)
-        n_rot, h_rot = np.empty((m, 3)), np.empty(m)
-        _kernels.best_normals(
-            c_R_rot,
-            Q_R_next,
-            centers_next,
-            shapes,
-            n_now,
-            np.full(m, np.inf),
-            cfg.normal_iterations,
-            False,
-            n_rot,
-            h_rot,
-        )
-        # n . dc >= margin + target - h_rot(n): exact in dc for this n.
+        c_rot, Q_rot, maps = body.held_rotation(rotation, dc_guess, p_WE, R_WE)
+        K, m = len(targets), len(centers_next)
+        n_rot, h_rot = np.empty((K, 3)), np.empty(K)
+        self._best_normals(c_rot, Q_rot, centers_next, shapes, n_now, np.full(K, np.inf),
+                           False, n_rot, h_rot)  # fmt: skip
+        # n . (M dc) >= margin + target - h_rot(n), M the part's dc -> centre map.
         lower = cfg.safety_margin + targets - h_rot + _ROW_TIGHTENING
         bound = np.full(3, cfg.max_translation)
         dc_nominal = x_nominal[_TRANSLATION]
-        if not (np.isfinite(n_rot).all() and np.isfinite(lower).all()):
+        if body.all_rigid:
+            rows = n_rot
+        else:
+            rows = np.einsum("pjk,pkl->pjl", n_rot.reshape(len(maps), m, 3), maps).reshape(K, 3)
+        if not (np.isfinite(rows).all() and np.isfinite(lower).all()):
             return None
         # Three variables and an identity Hessian: an exact dual active-set method takes
         # microseconds where OSQP and Clarabel took milliseconds on the nearly infeasible ones.
-        C = np.concatenate([n_rot, self._box_rows])
+        C = np.concatenate([rows, self._box_rows])
         d = np.concatenate([lower, -bound, -bound])
         dc = np.empty(3)
         outcome = _kernels.projection_qp(dc_nominal, C, d, dc)
         if outcome == _kernels.PROJECTION_INFEASIBLE:
             return None
         if outcome == _kernels.PROJECTION_SOLVED:
-            slack = n_rot @ dc - lower
+            slack = rows @ dc - lower
             return dc, slack, max(0.0, float(-slack.min())), "active_set"
         self._step_solver_failures.append("iteration limit (active_set)")
         dc, slack, violation, failure = self._solve(
-            np.full(3, 2.0), dc_nominal, n_rot, lower, -bound, bound
+            np.full(3, 2.0), dc_nominal, rows, lower, -bound, bound
         )
         if failure:
             return None
@@ -825,7 +1007,11 @@ class CbfQp:
         if trust_region:
             # The scale s: unscaled, with a tiny pull towards 1 so the minimiser is unique.
             Q, q = self._identity2_trust, np.append(q, -_SCALE_WEIGHT)
-            y_lo, y_hi, y_start = np.append(y_lo, 0.0), np.append(y_hi, 1.0), np.append(y_start, 1)
+            y_lo, y_hi, y_start = (
+                np.append(y_lo, 0.0),
+                np.append(y_hi, 1.0),
+                np.append(y_start, 1),
+            )
             A_scaled = np.hstack([A_scaled, np.zeros((len(binding), 1))])
             trust_A = program.trust_A
             trust_A[:, 3:6] = np.diag(D[_ROTATION])

@@ -268,6 +268,11 @@ class RobotBodyModel:
     def link_shapes(self) -> Mapping[str, PartShape]:
         return dict(self._link_shapes)
 
+    def arm_joint_limits(self) -> np.ndarray:
+        """(7, 2): each arm joint's [lower, upper] position limit, rad."""
+        m = self._model
+        return np.array([m.jnt_range[int(m.joint(j).id)] for j in ARM_JOINTS])
+
     @property
     def part_names(self) -> tuple[str, ...]:
         return (*self._gripper, *self._link_shapes)
@@ -277,6 +282,7 @@ class RobotBodyModel:
         d.qpos[self._qpos_arm] = q_arm
         d.qpos[self._qpos_fingers] = q_gripper
         mujoco.mj_kinematics(m, d)
+        self._has_inertia = inertia
         if inertia:
             mujoco.mj_comPos(m, d)
             # The joint-space mass matrix qM: mj_makeM (MuJoCo >= 3.3) or mj_crb (earlier).
@@ -289,13 +295,21 @@ class RobotBodyModel:
             self._data.site_xmat[self._site].reshape(3, 3).copy(),
         )
 
+    def _ensure_dynamics(self) -> None:
+        """Jacobians and the mass matrix need mj_comPos and mj_makeM, which a configuration
+        forwarded for kinematics only (`parts(..., arm=False)`) did not run."""
+        if not self._has_inertia:
+            self._forward(self._data.qpos[self._qpos_arm], self._data.qpos[self._qpos_fingers])
+
     def end_effector_jacobian(self) -> np.ndarray:
         """J (6, 7): [v; w] of E per arm joint velocity, at the last configuration."""
+        self._ensure_dynamics()
         self._mujoco.mj_jacSite(self._model, self._data, self._jacp, self._jacr, self._site)
         return np.vstack([self._jacp[:, self._dof_arm], self._jacr[:, self._dof_arm]])
 
     def arm_mass_matrix(self) -> np.ndarray:
         """M (7, 7): the arm's block of the joint-space mass matrix, as the OSC reads it."""
+        self._ensure_dynamics()
         self._mujoco.mj_fullM(self._model, self._M, self._data.qM)
         return self._M[np.ix_(self._dof_arm, self._dof_arm)].copy()
 
@@ -304,6 +318,18 @@ class RobotBodyModel:
         J = self.end_effector_jacobian()
         M_inv_Jt = np.linalg.solve(self.arm_mass_matrix(), J.T)
         return M_inv_Jt @ np.linalg.inv(J @ M_inv_Jt)
+
+    def tracked(self, q_arm, q_gripper, step, *, substeps: int = 10) -> np.ndarray:
+        """The arm's joint positions after it tracks the end-effector motion `step` = [dc;
+        dtheta] as the OSC's kinematic model says (dq = Jbar dx), integrated in `substeps`
+        re-linearised pieces: a kinematic stand-in for the controller, for closed-loop tests."""
+        q = _finite_vector(q_arm, 7, "the arm joint positions").copy()
+        q_gripper = _finite_vector(q_gripper, 2, "the finger joint positions")
+        piece = np.asarray(step, dtype=float) / substeps
+        for _ in range(substeps):
+            self._forward(q, q_gripper)
+            q += self.joint_step_map() @ piece
+        return q
 
     def parts(self, q_arm, q_gripper, *, arm: bool = True) -> tuple[RobotPart, ...]:
         """The body parts in W at joint positions q_arm (7,) and finger positions q_gripper (2,):
@@ -341,12 +367,18 @@ def panda_model():
     world frame is the robot's base frame."""
     ensure_libero_offline()
     # lazy: robosuite takes seconds to import
+    import mujoco
     from robosuite.models.grippers import gripper_factory
     from robosuite.models.robots import Panda
 
     robot = Panda(idn=0)
     robot.add_gripper(gripper_factory("PandaGripper", idn=0))
-    return robot.get_model(mode="mujoco")
+    model = robot.get_model(mode="mujoco")
+    # The robot's XML alone lacks the scene's <compiler angle="radian">, so its hinge ranges
+    # were read as degrees (poses and axes are not angles there: the kinematics are the same).
+    hinges = model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE
+    model.jnt_range[hinges] = np.degrees(model.jnt_range[hinges])
+    return model
 
 
 PANDA_HOME_Q = (0.0, 0.196, 0.0, -2.618, 0.0, 2.942, 0.785)
