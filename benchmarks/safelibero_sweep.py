@@ -33,7 +33,7 @@ from pathlib import Path
 
 from knows_drake.benchmark import tasks
 from knows_drake.benchmark.results import ResultsFile
-from knows_drake.benchmark.tables import level_table, table
+from knows_drake.benchmark.tables import contact_parts_table, level_table, table
 from knows_drake.evaluation import (
     EpisodeProgress,
     EvaluationOptions,
@@ -44,6 +44,7 @@ from knows_drake.evaluation import (
 from knows_drake.evaluation.policy_servers import start_policy_servers
 from knows_drake.evaluation.runners import route_to_servers
 from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
+from knows_drake.values import ROBOT_BODIES
 from knows_drake.workers import BACKENDS, connect_ray
 
 
@@ -117,6 +118,11 @@ def main(argv=None) -> int:
         help="filtered methods: where a new obstacle's normal starts (run's option of that "
         "name; recorded in each row, and resuming skips only rows of the same setting)",
     )  # fmt: skip
+    parser.add_argument(
+        "--robot-body", choices=ROBOT_BODIES, default="end_effector",
+        help="filtered methods: the robot body the filter protects (run's option of that name; "
+        "recorded in each row, and resuming skips only rows of the same setting)",
+    )  # fmt: skip
     parser.add_argument("--table-only", action="store_true")
     parser.add_argument(
         "--by-level", action="store_true", help="print the table pooled over each level's cells"
@@ -160,7 +166,8 @@ def main(argv=None) -> int:
             options = EvaluationOptions(
                 suite=suite, task=task, level=level, methods=methods, episodes=episodes,
                 policy=args.policy, image_size=args.image_size, actions_per_chunk=executed,
-                initial_normal=args.initial_normal, policy_servers=servers,
+                initial_normal=args.initial_normal, robot_body=args.robot_body,
+                policy_servers=servers,
             )  # fmt: skip
             jobs += pending_jobs(options, results_file, chunk=args.chunk)
         jobs = route_to_servers(jobs)  # round-robin over the whole sweep, not per cell
@@ -186,6 +193,8 @@ def main(argv=None) -> int:
     if args.results.exists():
         rows = [json.loads(line) for line in args.results.read_text().splitlines() if line]
     print(level_table(rows) if args.by_level else table(rows))
+    print("\nFirst robot-object contact by robot part:\n")
+    print(contact_parts_table(rows))
     if args.figure:
         from knows_drake.visualization.tables import table1_figure
 

@@ -32,6 +32,7 @@ from knows_drake.systems.ellipsoid_tracker import EllipsoidTracker, TrackedObsta
 from knows_drake.systems.end_effector_shape import EndEffectorShape
 from knows_drake.systems.libero_scene import LiberoSceneSystem, camera_port_prefix
 from knows_drake.systems.obstacle_sources import ObstacleSnapshot
+from knows_drake.systems.robot_body import RobotBodySource
 from knows_drake.values import CONTROL_PERIOD
 
 
@@ -193,6 +194,36 @@ def AddCbfQpFilter(
     return cbf_filter
 
 
+def AddRobotBody(
+    builder: DiagramBuilder,
+    scene_system: LiberoSceneSystem,
+    cbf_filter: CbfQpFilter,
+    *,
+    tracker: EllipsoidTracker | None = None,
+) -> RobotBodySource:
+    """Adds RobotBodySource, named "robot_body", for the filter's body of parts (its config's
+    robot_body: "gripper", or "arm" through the scene's MuJoCo model) from the scene's X_WE,
+    gripper and q_arm. With `tracker` (carrying), a held target is one more part."""
+    robot_body = cbf_filter.qp.config.robot_body
+    source = builder.AddNamedSystem(
+        "robot_body",
+        RobotBodySource(
+            robot_body,
+            model=scene_system.scene.model if robot_body == "arm" else None,
+            carrying=tracker is not None,
+        ),
+    )
+    for name in ("X_WE", "gripper", "q_arm"):
+        if source.HasInputPort(name):
+            builder.Connect(scene_system.GetOutputPort(name), source.GetInputPort(name))
+    if tracker is not None:
+        builder.Connect(
+            tracker.GetOutputPort("tracked_objects"), source.GetInputPort("tracked_objects")
+        )
+    builder.Connect(source.GetOutputPort("robot_body"), cbf_filter.GetInputPort("robot_body"))
+    return source
+
+
 def AddCarryingShape(
     builder: DiagramBuilder,
     scene_system: LiberoSceneSystem,
@@ -246,12 +277,15 @@ def MakeSafeLiberoDiagram(
             f"contradicts method {spec.name!r}; choose the method for that setting (e.g. "
             f"{spec.name.removesuffix('_static')}_static for obstacles held still)"
         )
+    body_parts = filter_config.robot_body != "end_effector"
     if spec.obstacles == "ground_truth_snapshot":
         obstacles = AddObstacleSnapshot(builder)
-        AddCbfQpFilter(
+        cbf_filter = AddCbfQpFilter(
             builder, scene_system, policy, obstacles.GetOutputPort("obstacles"),
             filter_config=filter_config, solver=solver,
         )  # fmt: skip
+        if body_parts:
+            AddRobotBody(builder, scene_system, cbf_filter)
         return builder.Build()
     tracker = AddEllipsoidTracker(builder, scene_system, config=tracker_config, noise=noise)
     estimator = extractor = None
@@ -263,9 +297,12 @@ def MakeSafeLiberoDiagram(
     obstacles = AddTrackedObstacles(builder, scene_system, tracker, target_estimator=estimator)
     cbf_filter = AddCbfQpFilter(
         builder, scene_system, policy, obstacles.GetOutputPort("obstacles"),
-        filter_config=filter_config, solver=solver, ee_shape_input=carrying_shape,
+        filter_config=filter_config, solver=solver,
+        ee_shape_input=carrying_shape and not body_parts,
     )  # fmt: skip
-    if carrying_shape:
+    if body_parts:
+        AddRobotBody(builder, scene_system, cbf_filter, tracker=tracker if carrying_shape else None)
+    elif carrying_shape:
         AddCarryingShape(builder, scene_system, tracker, cbf_filter)
     builder.ExportOutput(tracker.GetOutputPort("tracked_objects"), "tracked_objects")
     if spec.reads_attention:

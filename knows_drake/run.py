@@ -23,12 +23,14 @@ of SR / CR / SSR per method ends the run. `--workers N` runs episodes in N proce
 """
 
 import argparse
+import dataclasses
 import os
 import sys
 from pathlib import Path
 
 from knows_drake.benchmark.methods import METHODS
 from knows_drake.benchmark.metrics import format_summary, summarize
+from knows_drake.benchmark.tables import contact_parts_table
 from knows_drake.benchmark.tasks import LEVELS, SUITES
 from knows_drake.cbf import solver_names
 from knows_drake.evaluation import (
@@ -40,6 +42,7 @@ from knows_drake.evaluation import (
 )
 from knows_drake.policies.loading import VLA_DEFAULTS, vla_kind
 from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
+from knows_drake.values import ROBOT_BODIES
 from knows_drake.workers import BACKENDS
 
 
@@ -109,6 +112,12 @@ def parse_args(argv=None) -> EvaluationOptions:
     parser.add_argument(
         "--image-size", type=int, help="rendered camera size (default: 128 house, 224 pi0.5)"
     )
+    parser.add_argument(
+        "--robot-body", choices=ROBOT_BODIES, default="end_effector",
+        help="filtered methods: what the filter keeps away from obstacles: one end-effector "
+        "ellipsoid (what result rows without the field ran), the gripper's hand and fingers, "
+        "or the gripper and arm links 3-6",
+    )  # fmt: skip
     parser.add_argument(
         "--initial-normal", choices=("separating", "centre"), default="separating",
         help="where each new obstacle's virtual normal starts: the best separating hyperplane's "
@@ -193,6 +202,7 @@ def parse_args(argv=None) -> EvaluationOptions:
         solver=args.solver,
         image_size=args.image_size or default_size,
         initial_normal=args.initial_normal,
+        robot_body=args.robot_body,
         backend=args.backend,
         ray_address=args.ray_address,
         gpus_per_worker=args.ray_gpus,
@@ -208,6 +218,8 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(format_summary(summarize(results)))
+    print("\nfirst robot-object contact by robot part:")
+    print(contact_parts_table([dataclasses.asdict(r) for r in results]))
     errored = [r for r in results if r.errored]
     for r in errored[:5]:
         print(f"  errored {r.method} {r.key}: {r.error}", file=sys.stderr)

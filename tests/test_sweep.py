@@ -5,7 +5,7 @@ resume into each other nor share a table row."""
 import json
 
 from knows_drake.benchmark.results import LEGACY_HOUSE_WEIGHTS, row_setting
-from knows_drake.benchmark.tables import level_table, policy_label, table
+from knows_drake.benchmark.tables import contact_parts_table, level_table, policy_label, table
 
 from .benchmark_scripts import load_script
 
@@ -67,7 +67,9 @@ def test_the_table_keeps_settings_apart(tmp_path, capsys):
     results = tmp_path / "sweep.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert main(["--table-only", "--results", str(results)]) == 0
-    assert capsys.readouterr().out.strip() == table(rows)
+    out = capsys.readouterr().out.strip()
+    assert out.startswith(table(rows))
+    assert out.endswith(contact_parts_table(rows))  # first contacts by robot part follow
 
 
 def test_the_level_table_pools_cells_and_counts(tmp_path, capsys):
@@ -87,7 +89,7 @@ def test_the_level_table_pools_cells_and_counts(tmp_path, capsys):
     results = tmp_path / "sweep.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert main(["--table-only", "--by-level", "--results", str(results)]) == 0
-    assert capsys.readouterr().out.strip() == level_table(rows)
+    assert capsys.readouterr().out.strip().startswith(level_table(rows))
 
 
 def test_a_bad_setting_is_refused(tmp_path):
@@ -108,3 +110,41 @@ def test_knows_on_a_checkpoint_without_head_selection_stops_before_any_episode(
     with pytest.raises(SystemExit, match="has none; run python -m knows_drake.select"):
         main(argv)
     assert not results.exists()
+
+
+def test_rows_record_the_robot_body():
+    assert row_setting(row()).robot_body is None  # no_cbf: no filter
+    assert row_setting(row(method="naive")).robot_body == "end_effector"  # before the field
+    assert row_setting(row(method="naive", robot_body="arm")).robot_body == "arm"
+    assert policy_label(row(method="naive", robot_body="arm")).endswith(", arm body")
+    assert policy_label(row(method="naive")) == policy_label(row(method="naive", robot_body=None))
+
+
+def test_contacts_are_counted_by_robot_part():
+    rows = [
+        row(
+            method="naive",
+            collision_contact=True,
+            first_contact_robot_geom="robot0_link5_collision",
+        ),
+        row(
+            method="naive",
+            collision_contact=True,
+            first_contact_robot_geom="gripper0_hand_collision",
+        ),
+        row(
+            method="naive",
+            collision_contact=True,
+            first_contact_robot_geom="robot0_link5_collision",
+        ),
+        row(method="naive", collision_contact=False),
+    ]
+    (line,) = contact_parts_table(rows).splitlines()[2:]
+    assert line.endswith("| 4 | 3 | hand 1, link5 2 |")
+
+
+def test_run_takes_the_robot_body():
+    from knows_drake.run import parse_args
+
+    assert parse_args([]).robot_body == "end_effector"
+    assert parse_args(["--robot-body", "arm"]).robot_body == "arm"

@@ -55,6 +55,11 @@ class EpisodeRunner:
             if self.spec.filtered
             else None
         )
+        self._robot_body = (
+            self.diagram.GetSubsystemByName("cbf_qp_filter").qp.config.robot_body
+            if self.spec.filtered
+            else None
+        )
 
     def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
@@ -81,6 +86,7 @@ class EpisodeRunner:
             episode=scenario.episode,
             actions_per_chunk=self._actions_per_chunk,
             initial_normal=self._initial_normal,
+            robot_body=self._robot_body,
             policy_weights=self.policy_weights,
         )
         monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
@@ -166,10 +172,14 @@ class EpisodeRunner:
             }[spare]
             targets = self.diagram.GetSubsystemByName("tracked_obstacles")
             targets.SetExcluded(targets.GetMyMutableContextFromRoot(context), spared)
-        if self.diagram.HasSubsystemNamed("end_effector_shape"):
-            shape = self.diagram.GetSubsystemByName("end_effector_shape")
-            shape.SetCandidates(
-                shape.GetMyMutableContextFromRoot(context), (scenario.target_object,)
+        for carrier in ("end_effector_shape", "robot_body"):
+            if not self.diagram.HasSubsystemNamed(carrier):
+                continue
+            system = self.diagram.GetSubsystemByName(carrier)
+            if carrier == "robot_body" and not system.carrying:
+                continue
+            system.SetCandidates(
+                system.GetMyMutableContextFromRoot(context), (scenario.target_object,)
             )
         if self.spec.obstacles == "ground_truth_snapshot":
             snapshot = self.diagram.GetSubsystemByName("obstacles")

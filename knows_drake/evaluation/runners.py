@@ -175,6 +175,7 @@ class RunnerCache:
                 filter_config=libero_filter_config(
                     use_obstacle_velocity=spec.obstacle_velocity,
                     initial_normal=options.initial_normal,
+                    robot_body=options.robot_body,
                 ),
                 solver=options.solver,
             )
