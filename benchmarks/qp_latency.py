@@ -9,6 +9,14 @@ them over a 70 cm cube. Times are for the whole filter step: wall time as the fi
 (status.solve_time_s) and this thread's CPU time around the call (robust to other processes on
 a shared machine). Paper (KNOWS, OSQP, RTX PRO 6000 host): 11.4 ms.
 
+`--bodies end_effector,gripper,arm` measures the robot-body models instead, on the Panda arm
+(robosuite's model, moved through MuJoCo's kinematics as the OSC's kinematic model says) with
+obstacles clustered on the paths of its parts towards a goal: the same scenes for every body,
+the body model's own cost (kinematics, Jacobians) left out of the times:
+
+    .venv/bin/python benchmarks/qp_latency.py --bodies end_effector,gripper,arm \
+        --obstacles 1,5,10 --solvers osqp,clarabel
+
 `--baseline PATH` measures the same scenes with the package found at PATH (e.g. a worktree of
 an earlier commit) in a subprocess, so that the "before" rows come from the same run:
 
@@ -37,6 +45,7 @@ from knows_drake.kinematic import (
 
 PAPER_OSQP_MS = 11.4
 TARGET_P99_MS = 5.0  # 50 obstacles
+TARGET_ARM_MEDIAN_MS = 1.0  # the arm body (7 parts), 10 obstacles, OSQP
 
 
 def configs():
@@ -126,6 +135,139 @@ def measure(config_name, solver, num_obstacles, dense, episodes, steps, seed):
     )
 
 
+_PANDA = {}
+
+
+def _panda_body():
+    """The Panda's body model (robosuite's robot alone), built once."""
+    if not _PANDA:
+        from knows_drake.sim.robot_body import RobotBodyModel, panda_model
+
+        _PANDA["body"] = RobotBodyModel(panda_model())
+    return _PANDA["body"]
+
+
+def body_scene(rng, body, num_obstacles):
+    """A start configuration near the Panda's home, a goal for E, and obstacles on the paths
+    of random parts towards it (each part's centre moved by J_PE along the goal), none within
+    1 cm of any part of the arm body now."""
+    from knows_drake.sim.robot_body import PANDA_HOME_Q
+
+    q = np.array(PANDA_HOME_Q) + rng.uniform(-0.2, 0.2, 7)
+    fingers = np.array([0.02, -0.02])
+    parts = body.parts(q, fingers)
+    p_WE, _ = body.end_effector_pose()
+    goal = p_WE + rng.uniform([-0.2, -0.2, -0.25], [0.2, 0.2, 0.05])
+    obstacles = []
+    while len(obstacles) < num_obstacles:
+        part = parts[rng.integers(len(parts))]
+        centre = (
+            part.ellipsoid.center
+            + rng.uniform(0.3, 0.9) * (part.J_PE[:3, :3] @ (goal - p_WE))
+            + rng.uniform(-0.08, 0.08, 3)
+        )
+        candidate = Ellipsoid(centre, random_rotation(rng), rng.uniform(0.02, 0.06, 3))
+        if not any(_overlaps(p.ellipsoid.inflated(0.01), candidate) for p in parts):
+            obstacles.append(Obstacle(f"o{len(obstacles)}", candidate))
+    return q, fingers, goal, obstacles
+
+
+def measure_body(robot_body, solver, num_obstacles, episodes, steps, seed):
+    body = _panda_body()
+    config = libero_filter_config(robot_body=robot_body)
+    qp = CbfQp(config, solver=solver)
+    rng = np.random.default_rng(seed)
+    for episode in range(-1, episodes):  # episode -1 warms up (kernels, solver libraries)
+        if episode <= 0:
+            wall, cpu, certify, solved, stops, certificates = [], [], [], 0, 0, {}
+        q, fingers, goal, obstacles = body_scene(rng, body, num_obstacles)
+        normals = {}
+        for _ in range(steps):
+            parts = body.parts(q, fingers, arm=robot_body == "arm")
+            p_WE, R_WE = body.end_effector_pose()
+            nominal = goal_reaching_action(p_WE, goal)
+            robot_parts = None if robot_body == "end_effector" else parts
+            start = time.thread_time()
+            result = qp.filter(nominal, p_WE, R_WE, obstacles, normals, robot_parts=robot_parts)
+            cpu.append(time.thread_time() - start)
+            status = result.status
+            wall.append(status.solve_time_s)
+            certify.append(status.certificate_time_s)
+            solved += status.solved
+            stops += status.emergency_stop
+            kind = status.certificate or ("stop" if status.emergency_stop else "")
+            certificates[kind] = certificates.get(kind, 0) + 1
+            normals = result.normals
+            step = np.concatenate(
+                [
+                    result.action[:3] * config.max_translation,
+                    result.action[3:6] * config.max_rotation,
+                ]
+            )
+            if not step.any() or np.linalg.norm(goal - p_WE) < 1e-3:
+                break
+            q = body.tracked(q, fingers, step)
+    wall_ms, cpu_ms = np.array(wall) * 1e3, np.array(cpu) * 1e3
+    return dict(
+        config=robot_body,
+        scenes="panda",
+        obstacles=num_obstacles,
+        solver=solver,
+        parts=len(status.part_names),
+        steps=len(wall_ms),
+        solved_share=solved / len(wall_ms),
+        median_ms=float(np.median(wall_ms)),
+        p95_ms=float(np.percentile(wall_ms, 95)),
+        p99_ms=float(np.percentile(wall_ms, 99)),
+        max_ms=float(wall_ms.max()),
+        cpu_median_ms=float(np.median(cpu_ms)),
+        cpu_p95_ms=float(np.percentile(cpu_ms, 95)),
+        cpu_p99_ms=float(np.percentile(cpu_ms, 99)),
+        certificate_median_ms=float(np.median(certify)) * 1e3,
+        emergency_stops=int(stops),
+        certificates=certificates,
+    )
+
+
+BODY_HEADER = (
+    f"{'body':>12} {'parts':>5} {'obst':>5} {'solver':>8} {'steps':>6} {'solved':>7} "
+    f"{'med ms':>7} {'p95 ms':>7} {'cpu med':>8} {'cpu p95':>8} {'cert med':>8} {'stops':>6}"
+)
+
+
+def print_body_row(r):
+    print(
+        f"{r['config']:>12} {r['parts']:>5} {r['obstacles']:>5} {r['solver']:>8} "
+        f"{r['steps']:>6} {r['solved_share']:>7.0%} {r['median_ms']:>7.2f} {r['p95_ms']:>7.2f} "
+        f"{r['cpu_median_ms']:>8.2f} {r['cpu_p95_ms']:>8.2f} {r['certificate_median_ms']:>8.2f} "
+        f"{r['emergency_stops']:>6}",
+        flush=True,
+    )
+
+
+def run_body_rows(args):
+    print(BODY_HEADER)
+    print("-" * len(BODY_HEADER))
+    rows = []
+    for robot_body in args.bodies.split(","):
+        for num_obstacles in (int(m) for m in args.obstacles.split(",")):
+            for solver in args.solvers.split(","):
+                rows.append(
+                    measure_body(
+                        robot_body, solver, num_obstacles, args.episodes, args.steps,
+                        seed=num_obstacles,
+                    )
+                )  # fmt: skip
+                print_body_row(rows[-1])
+    arm = [r for r in rows if r["config"] == "arm" and r["obstacles"] == 10]
+    for r in arm:
+        print(
+            f"target: arm body, 10 obstacles, median <= {TARGET_ARM_MEDIAN_MS} ms; measured "
+            f"{r['solver']} {r['median_ms']:.2f} ms (wall), {r['cpu_median_ms']:.2f} ms (CPU)"
+        )
+    return rows
+
+
 def run_rows(args):
     rows = []
     for dense in (True, False) if args.scenes == "both" else (args.scenes == "dense",):
@@ -176,6 +318,9 @@ def main(argv=None):
     parser.add_argument("--solvers", default="osqp")
     parser.add_argument("--configs", default="point,gripper")
     parser.add_argument("--scenes", choices=("dense", "sparse", "both"), default="both")
+    parser.add_argument(
+        "--bodies", help="measure these robot bodies (end_effector,gripper,arm) on the Panda"
+    )
     parser.add_argument("--baseline", help="also measure the package at this path (before)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--json", help="also write the rows to this JSON file")
@@ -189,6 +334,12 @@ def main(argv=None):
         f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; {args.episodes} rollouts x "
         f"up to {args.steps} steps per row)"
     )
+    if args.bodies:
+        rows = run_body_rows(args)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(dict(bodies=rows), f, indent=2)
+        return
     print(HEADER)
     print("-" * len(HEADER))
     before = []
