@@ -216,3 +216,60 @@ def value_parts(body):
     from knows_drake.sim.robot_body import PANDA_HOME_Q
 
     return body.parts(PANDA_HOME_Q, (0.02, -0.02), arm=False)
+
+
+def test_non_finite_joints_stop_the_filter(body):
+    """RobotBodySource -> CbfQpFilter: a NaN joint position gives the emergency stop."""
+    from pydrake.math import RigidTransform, RotationMatrix
+
+    from knows_drake.cbf import CbfQpConfig, Obstacle
+    from knows_drake.geometry import Ellipsoid
+    from knows_drake.sim.robot_body import PANDA_HOME_Q, panda_model
+    from knows_drake.systems.cbf_qp_filter import CbfQpFilter
+    from knows_drake.systems.robot_body import RobotBodySource
+
+    source = RobotBodySource("arm", model=panda_model())
+    cbf_filter = CbfQpFilter(CbfQpConfig(robot_body="arm"))
+    source_context, filter_context = (
+        source.CreateDefaultContext(),
+        cbf_filter.CreateDefaultContext(),
+    )
+    model = source.body_model
+    model.parts(PANDA_HOME_Q, (0.02, -0.02))
+    p_WE, R_WE = model.end_effector_pose()
+    X_WE = RigidTransform(RotationMatrix(R_WE), p_WE)
+    source.GetInputPort("X_WE").FixValue(source_context, X_WE)
+    source.GetInputPort("gripper").FixValue(source_context, [0.02, -0.02])
+    obstacle = Obstacle("o", Ellipsoid.sphere(p_WE + [0.0, 0.0, -0.2], 0.03))
+    cbf_filter.GetInputPort("X_WE").FixValue(filter_context, X_WE)
+    cbf_filter.GetInputPort("obstacles").FixValue(filter_context, (obstacle,))
+    cbf_filter.GetInputPort("nominal_action").FixValue(filter_context, [0, 0, -0.5, 0, 0, 0, 1])
+    for q_arm, stops in ((list(PANDA_HOME_Q), False), ([np.nan, *PANDA_HOME_Q[1:]], True)):
+        source.GetInputPort("q_arm").FixValue(source_context, q_arm)
+        value = source.GetOutputPort("robot_body").Eval(source_context)
+        cbf_filter.GetInputPort("robot_body").FixValue(filter_context, value)
+        status = cbf_filter.GetOutputPort("status").Eval(filter_context)
+        assert status.emergency_stop == stops, status.reason
+        if stops:
+            assert "finite" in status.reason
+            action = cbf_filter.GetOutputPort("safe_action").Eval(filter_context)
+            np.testing.assert_array_equal(action, [0, 0, 0, 0, 0, 0, 1])
+        else:
+            assert status.part_names[-1] == "link6"
+
+
+def test_diagrams_wire_the_robot_body(spatial_scene):
+    from knows_drake.benchmark.ground_truth import libero_filter_config
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.systems.idle_policy import IdlePolicy
+
+    for robot_body in ("gripper", "arm"):
+        diagram = MakeSafeLiberoDiagram(
+            "naive", spatial_scene, IdlePolicy(),
+            filter_config=libero_filter_config(robot_body=robot_body),
+        )  # fmt: skip
+        source = diagram.GetSubsystemByName("robot_body")
+        assert not source.carrying
+        assert source.HasInputPort("q_arm") == (robot_body == "arm")
+    diagram = MakeSafeLiberoDiagram("naive", spatial_scene, IdlePolicy())
+    assert not diagram.HasSubsystemNamed("robot_body")
