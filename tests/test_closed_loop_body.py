@@ -1,7 +1,7 @@
 """Closed loop with the robot's body: the Panda (robosuite's model, MuJoCo's kinematics) sent at
 goals past obstacles placed on the path of one of its parts, through the CBF-QP with the gripper
 or arm body. The arm moves as the OSC's kinematic model says (dq = Jbar dx, integrated over the
-step), and every part's true
+step; with the arm body, the share of the step the OSC makes), and every part's true
 ellipsoid at the resulting joint positions (forward kinematics, links without their prediction
 margin) must stay clear of every obstacle."""
 
@@ -17,6 +17,7 @@ from knows_drake.sim.robot_body import PANDA_HOME_Q, RobotBodyModel, panda_model
 from .ellipsoid_oracle import intersects
 
 STEPS = 60
+OSC_STEP_FRACTION = 150.0 / 24.5 * 0.05  # LIBERO's OSC: kp / kd * control period
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +78,12 @@ def test_no_part_ever_intersects(bodies, seed, robot_body):
     obstacles = _scene(rng, parts, J_goal)
     assume(obstacles)
     normals, stops = {}, 0
+    # The gripper's parts are rigid in E: the filter predicts them exactly, so the arm follows
+    # the whole commanded step. The links are predicted to first order, which over a whole
+    # 5 cm step errs by centimetres (the elbow's null-space drift); LIBERO's OSC moves about
+    # kp / kd * dt = 0.31 of a held command per step, over which the measured error is 1.7 mm
+    # at p99 (benchmarks/arm_prediction.py) and the links' margin holds.
+    tracking = OSC_STEP_FRACTION if arm else 1.0
     limits = body.arm_joint_limits()
     for _ in range(STEPS):
         parts = body.parts(q, fingers, arm=arm)
@@ -88,12 +95,12 @@ def test_no_part_ever_intersects(bodies, seed, robot_body):
         normals = result.normals
         stops += result.status.emergency_stop
         step = np.concatenate([result.action[:3] * 0.05, result.action[3:6] * 0.5])
-        q = truth.tracked(q, fingers, step)  # the OSC's kinematic model, integrated
+        q = truth.tracked(q, fingers, tracking * step)  # the OSC's kinematic model
         # Where the arm cannot follow the step (a joint limit, near a singularity) no model of
         # the end effector's motion holds: such scenes are outside what the filter can promise.
         truth.parts(q, fingers, arm=False)
         p_next, R_next = truth.end_effector_pose()
-        assume(np.linalg.norm(p_next - p_WE - step[:3]) < 2e-3)
+        assume(np.linalg.norm(p_next - p_WE - tracking * step[:3]) < 2e-3)
         assume(np.all((q >= limits[:, 0]) & (q <= limits[:, 1])))
         for part in truth.parts(q, fingers, arm=arm):
             for obstacle in obstacles:

@@ -368,7 +368,7 @@ END_EFFECTOR_PART = "end_effector"
 # [m] With several parts, a pair's normal is refined only until h reaches this: beyond it the
 # pair's barrier value is a lower bound of the distance, which is all the rows and the certificate
 # need (at worst that pair's row is more cautious than it had to be).
-FAR_APART = 0.5
+FAR_APART = 0.15
 
 
 def normal_key(part: str, obstacle: str) -> str:
