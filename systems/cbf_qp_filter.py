@@ -13,7 +13,7 @@ from pydrake.systems.framework import LeafSystem, ValueProducer
 from knows_drake.cbf import ACTION_SIZE, CbfQp, CbfQpConfig, FilterResult, FilterStatus
 from knows_drake.values import RobotBody
 
-MAX_BODY_PARTS = 8  # normal slots per obstacle with a body of parts (the arm has 7, +1 held)
+MAX_BODY_PARTS = 10  # normal slots per obstacle with a body of parts (the arm has 8, +1 held)
 
 
 class CbfQpFilter(LeafSystem):

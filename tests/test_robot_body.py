@@ -15,9 +15,11 @@ from knows_drake.sim.robot_body import (
     FINGER_JOINTS,
     FINGER_STEP_TRAVEL,
     GRIPPER_PART_BODIES,
+    HAND_HALVES,
     RobotBodyModel,
     calibrate_gripper_parts,
     gripper_parts,
+    half_space_points,
     part_geometry_points,
     rotation_vector,
 )
@@ -73,13 +75,17 @@ def test_gripper_parts_enclose_the_gripper_at_every_opening(spatial_scene):
             parts = gripper_parts(
                 data.site_xpos[site], data.site_xmat[site].reshape(3, 3), q_gripper
             )
+            R_WE = data.site_xmat[site].reshape(3, 3)
+            p_WE = data.site_xpos[site]
             for part in parts:
                 points = part_geometry_points(model, data, GRIPPER_PART_BODIES[part.name])
                 assert len(points) >= 8
+                if part.name in HAND_HALVES:  # each half: the hand's hull cut at E's y-z plane
+                    points_E = (points - p_WE) @ R_WE
+                    points = p_WE + half_space_points(points_E, HAND_HALVES[part.name]) @ R_WE.T
                 assert part.ellipsoid.contains(points).all(), (part.name, opening)
             # A finger's ellipsoid also holds the finger one step's travel further either way.
-            R_WE = data.site_xmat[site].reshape(3, 3)
-            for part in parts[1:]:
+            for part in parts[2:]:
                 shape = PANDA_GRIPPER_PARTS[part.name]
                 points = part_geometry_points(model, data, GRIPPER_PART_BODIES[part.name])
                 step_W = FINGER_STEP_TRAVEL * (R_WE @ np.array(shape.axis_F))
@@ -92,7 +98,8 @@ def test_fingers_slide_with_the_measured_opening():
     closed = {p.name: p for p in gripper_parts(p_WE, R_WE, (0.0, 0.0))}
     opened = {p.name: p for p in gripper_parts(p_WE, R_WE, (0.04, -0.04))}
     shift = {n: opened[n].ellipsoid.center - closed[n].ellipsoid.center for n in closed}
-    np.testing.assert_allclose(shift["hand"], 0.0)
+    np.testing.assert_allclose(shift["hand1"], 0.0)
+    np.testing.assert_allclose(shift["hand2"], 0.0)
     np.testing.assert_allclose(shift["finger1"], [-0.04, 0.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(shift["finger2"], [0.04, 0.0, 0.0], atol=1e-6)
     # Near the fingertips (grip site level) the closed gripper is a few centimetres wide.
@@ -108,7 +115,7 @@ def test_links_enclose_their_collision_geometry(spatial_scene, body):
             points = part_geometry_points(spatial_scene.model, data, bodies)
             assert parts[name].ellipsoid.contains(points).all(), name
         np.testing.assert_allclose(
-            parts["hand"].ellipsoid.center,
+            parts["hand1"].ellipsoid.center,
             gripper_parts(
                 data.site_xpos[spatial_scene.model.site("gripper0_grip_site").id],
                 data.site_xmat[spatial_scene.model.site("gripper0_grip_site").id].reshape(3, 3),
@@ -195,7 +202,7 @@ def test_robot_body_source_outputs_the_parts_and_stops_on_bad_joints():
     source.GetInputPort("q_arm").FixValue(context, list(PANDA_HOME_Q))
     value = source.GetOutputPort("robot_body").Eval(context)
     assert [p.name for p in value.parts] == [
-        "hand", "finger1", "finger2", "link3", "link4", "link5", "link6",
+        "hand1", "hand2", "finger1", "finger2", "link3", "link4", "link5", "link6",
     ]  # fmt: skip
     assert value.invalid_reason == ""
     assert value.parts[0].rigid and not value.parts[-1].rigid

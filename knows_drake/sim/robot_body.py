@@ -4,10 +4,13 @@ links, and their motion over one control step predicted through the arm's kinema
 Frames: W world, E the end effector (the grip site LIBERO's OSC tracks), B a part's MuJoCo body,
 C a part's ellipsoid (centre and principal axes).
 
-- Gripper parts (hand, finger1, finger2) are rigid in E except that each finger slides along its
-  joint axis: their ellipsoids are stored in E for closed fingers (q = 0) and shifted by q along
-  that axis (`gripper_parts`). Each finger's ellipsoid encloses the finger over one step's travel
-  either way (FINGER_STEP_TRAVEL), so the fingers' own motion needs no term in the filter.
+- Gripper parts (hand1, hand2, finger1, finger2) are rigid in E except that each finger slides
+  along its joint axis: their ellipsoids are stored in E for closed fingers (q = 0) and shifted
+  by q along that axis (`gripper_parts`). The hand, a flat box 20 cm across the fingers, is two
+  ellipsoids, its halves on either side of E's y-z plane (finger 1's side, then finger 2's): one
+  ellipsoid of the whole hand reached 15 cm along x and down to the fingertips' height. Each
+  finger's ellipsoid encloses the finger over one step's travel either way
+  (FINGER_STEP_TRAVEL), so the fingers' own motion needs no term in the filter.
 - Arm links: ellipsoids in their body frames (`RobotBodyModel`). Over one step the filter commands
   an end-effector motion V = [dc; dtheta] (world frame, at E). The OSC tracks it through the
   dynamically consistent pseudo-inverse of E's Jacobian J, dq = Jbar V with
@@ -46,11 +49,14 @@ ARM_JOINTS = tuple(f"robot0_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = {"finger1": "gripper0_finger_joint1", "finger2": "gripper0_finger_joint2"}
 EEF_SITE = "gripper0_grip_site"
 
+HAND_BODIES = ("gripper0_right_gripper",)
 GRIPPER_PART_BODIES = {
-    "hand": ("gripper0_right_gripper",),
+    "hand1": HAND_BODIES,  # x <= 0 in E, finger 1's side
+    "hand2": HAND_BODIES,  # x >= 0 in E
     "finger1": ("gripper0_leftfinger", "gripper0_finger_joint1_tip"),
     "finger2": ("gripper0_rightfinger", "gripper0_finger_joint2_tip"),
 }
+HAND_HALVES = {"hand1": -1.0, "hand2": 1.0}  # the sign of E's x on each half
 GRIPPER_PART_NAMES = tuple(GRIPPER_PART_BODIES)
 
 # Links whose collision geometry meets objects in the benchmark: the forearm (link 5) and wrist
@@ -137,6 +143,19 @@ def _in_frame(points_W, p_WF, R_WF) -> np.ndarray:
     return (np.asarray(points_W) - p_WF) @ np.asarray(R_WF)
 
 
+def half_space_points(points, sign: float, axis: int = 0) -> np.ndarray:
+    """Points whose convex hull is hull(points) cut to sign * x_axis >= 0: the points on that
+    side and where each segment between the two sides crosses the plane (a polytope's section
+    is the hull of its edges' crossings, and every edge is such a segment)."""
+    points = np.asarray(points, dtype=float)
+    side = sign * points[:, axis]
+    inner, outer = points[side >= 0.0], points[side < 0.0]
+    a, b = inner[:, np.newaxis, :], outer[np.newaxis, :, :]
+    t = a[..., axis] / (a[..., axis] - b[..., axis])  # where the segment a -> b meets x = 0
+    crossings = (a + t[..., np.newaxis] * (b - a)).reshape(-1, 3)
+    return np.vstack([inner, crossings])
+
+
 def calibrate_gripper_parts(model, data) -> dict[str, PartShape]:
     """The gripper parts' ellipsoids in E at closed fingers, from the collision geometry in a
     forwarded MjData (any arm configuration and finger opening)."""
@@ -146,8 +165,9 @@ def calibrate_gripper_parts(model, data) -> dict[str, PartShape]:
     shapes = {}
     for name, bodies in GRIPPER_PART_BODIES.items():
         points_E = _in_frame(part_geometry_points(model, data, bodies), p_WE, R_WE)
-        if name not in FINGER_JOINTS:
-            shapes[name] = _rounded_shape(fit_enclosing_ellipsoid(points_E))
+        if name in HAND_HALVES:
+            half = half_space_points(points_E, HAND_HALVES[name])
+            shapes[name] = _rounded_shape(fit_enclosing_ellipsoid(half))
             continue
         joint = model.joint(FINGER_JOINTS[name])
         q = float(data.qpos[int(joint.qposadr[0])])
