@@ -226,7 +226,8 @@ class FilterStatus:
         intervention: |safe - nominal| in physical units (metres and radians together).
         certificate: how the returned step was certified: "nominal" (the policy's own action),
             "qp", "held_rotation" (translation re-solved with the rotation held and the
-            normals fixed), or "" (none: an emergency stop or no obstacles).
+            normals fixed; with arm links, possibly that translation shortened and without
+            rotation), or "" (none: an emergency stop or no obstacles).
         predicted_barrier_values: h_j - safety_margin [m] at the predicted next pose and obstacle
             positions, certified lower bounds (empty after an emergency stop).
         added_rotation: rotation in the returned step that the policy did not ask for [rad]:
@@ -886,6 +887,7 @@ class CbfQp:
         held_rotations += [x_nominal[_ROTATION], np.zeros(3)]
         tried = []
         link_passes = 1 if body.all_rigid else 3
+        last = None  # the last re-solved translation and its solver
         for rotation in held_rotations:
             if any(np.array_equal(rotation, other) for other in tried):
                 continue
@@ -898,6 +900,7 @@ class CbfQp:
                 if step is None:
                     break
                 dc, slack, violation, name = step
+                last = (dc, name)
                 full = np.concatenate([dc, rotation])
                 ok, H_next, n_next = certify(full)
                 if ok:
@@ -914,6 +917,20 @@ class CbfQp:
                         **active(slack),
                     )
                 dc_guess = dc
+        if not body.all_rigid and last is not None:
+            # A link's rotation follows dc, so its re-solved rows are not exact: the last
+            # translation (with no rotation) is shortened towards zero, which static obstacles
+            # always certify.
+            dc, name = last
+            for scale in (0.5, 0.25, 0.0):
+                full = np.concatenate([scale * dc, np.zeros(3)])
+                ok, H_next, n_next = certify(full)
+                if ok:
+                    self._step_solver_failures += failures
+                    return certified(
+                        full, full / self._action_bound, "held_rotation", H_next, n_next,
+                        solved=True, solver=name,
+                    )  # fmt: skip
         failures.append("no certified step with the rotation held")
         new_normals = dict(normals)
         new_normals.update((body.key(pair_part[k], pair_names[k]), n_now[k]) for k in range(K))
