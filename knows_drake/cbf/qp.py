@@ -728,9 +728,8 @@ class CbfQp:
         pair_names = tuple(names) * P
 
         # 1. Each normal at its best separating direction now, warm-started from the carried one.
-        starts = np.array(
-            [normals.get(body.key(p, name), _NO_NORMAL) for p in range(P) for name in names]
-        ).reshape(K, 3)
+        keys = [body.key(p, name) for p in range(P) for name in names]
+        starts = np.array([normals.get(key, _NO_NORMAL) for key in keys]).reshape(K, 3)
         fresh = ~np.isfinite(starts).all(axis=1)
         for p in range(P):
             rows = slice(p * m, (p + 1) * m)
@@ -782,7 +781,7 @@ class CbfQp:
 
         def certified(step, normalised, certificate, H_next, n_next, **fields):
             new_normals = dict(normals)
-            new_normals.update((body.key(pair_part[k], pair_names[k]), n_next[k]) for k in range(K))
+            new_normals.update(zip(keys, n_next, strict=True))
             action = nominal.copy()  # keeps the gripper command
             action[:_ACTION_DOFS] = normalised
             status = FilterStatus(
@@ -933,7 +932,7 @@ class CbfQp:
                     )  # fmt: skip
         failures.append("no certified step with the rotation held")
         new_normals = dict(normals)
-        new_normals.update((body.key(pair_part[k], pair_names[k]), n_now[k]) for k in range(K))
+        new_normals.update(zip(keys, n_now, strict=True))
         return self._emergency_stop(
             nominal,
             new_normals,
