@@ -215,7 +215,8 @@ class FilterStatus:
     Attributes:
         obstacle_names: the obstacles considered, in input order.
         barrier_values: H_j = h_j - safety_margin [m] at the current state, with each normal at
-            its best separating direction (negative: closer than the margin, or overlapping).
+            its best separating direction (negative: closer than the margin, or overlapping);
+            with several parts, a lower bound once h_j exceeds FAR_APART.
         active_obstacles: names whose row is tight at the solution.
         emergency_stop: whether the output is the emergency-stop action.
         reason: why it stopped ('' otherwise).
