@@ -28,11 +28,10 @@ from torch import nn
 from torch.nn import functional
 
 from knows_drake.attention.extraction import extract_grid
+from knows_drake.policies.interface import ActionChunk, TokenLayout
 
 if TYPE_CHECKING:
     import numpy as np
-
-    from knows_drake.policies.interface import ActionChunk
 
 PAD, UNK = 0, 1
 
@@ -381,8 +380,6 @@ class HouseVlaPolicy:
     """
 
     def __init__(self, model: HouseVla, *, hooked_layers=(), device="cpu", dtype=torch.float32):
-        from knows_drake.policies.interface import TokenLayout
-
         self.model = model.to(device=device, dtype=dtype).eval()
         self.device, self.dtype = torch.device(device), dtype
         config = model.config
@@ -418,8 +415,6 @@ class HouseVlaPolicy:
 
     @torch.inference_mode()
     def infer(self, observation):
-        from knows_drake.policies.interface import ActionChunk
-
         self._captured = {}
         actions = self.model(
             self._images(observation.agentview_rgb),
