@@ -27,7 +27,7 @@ from knows_drake.attention.target import (
 )
 from knows_drake.geometry import Ellipsoid
 from knows_drake.perception.synthetic import look_at, pinhole
-from knows_drake.sim.libero_scene import CameraInfo, Pose
+from knows_drake.values import CameraInfo, Pose
 
 PAPER_MS = 9.4
 GRID = 16

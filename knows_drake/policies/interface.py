@@ -14,7 +14,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-ACTION_SIZE = 7
+from knows_drake.values import ACTION_SIZE
+
 STATE_SIZE = 8  # LIBERO proprioception: end-effector position (3), axis-angle (3), fingers (2)
 
 
@@ -87,4 +88,3 @@ class Policy(Protocol):
         for a chunk this policy inferred for `instruction`. None: the backend's default unit,
         if it has one."""
         ...
-

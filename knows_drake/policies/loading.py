@@ -26,11 +26,6 @@ VLA_KINDS = ("house", "pi05", "remote")
 # pi0.5 with 5 of 10; the house VLA executes its whole chunk of 8, which succeeded at least as
 # often as 2, 4 or 6 (benchmarks/RESULTS.md, "actions per chunk").
 VLA_DEFAULTS = {"house": (8, 128), "pi05": (5, 224), "remote": (5, 224)}
-# What result rows written before they recorded the setting ran VLAs at (the default then).
-LEGACY_ACTIONS_PER_CHUNK = 4
-# The weights that result rows naming "house" ran before rows recorded them (policy_weights):
-# the house checkpoint shipped before the current one.
-LEGACY_HOUSE_WEIGHTS = "ad11b9ec2c7d"
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
@@ -83,15 +78,6 @@ def policy_weights(name: str) -> str | None:
     path = folder / WEIGHTS
     stat = path.stat()  # the key: a file rewritten in place is hashed again
     return _file_sha256(path, stat.st_mtime_ns, stat.st_size)[:12]
-
-
-def recorded_policy_weights(row) -> str | None:
-    """The weights a result row ran: its `policy_weights` field, or for rows written before
-    the field that name "house", the checkpoint shipped then (LEGACY_HOUSE_WEIGHTS)."""
-    weights = row.get("policy_weights")
-    if weights is None and row["policy"] == "house":
-        return LEGACY_HOUSE_WEIGHTS
-    return weights
 
 
 @functools.cache
@@ -148,14 +134,11 @@ def default_actions_per_chunk(name: str) -> int:
 
 
 __all__ = [
-    "LEGACY_ACTIONS_PER_CHUNK",
-    "LEGACY_HOUSE_WEIGHTS",
     "VLA_DEFAULTS",
     "VLA_KINDS",
     "default_actions_per_chunk",
     "house_attention_unit",
     "load_vla",
     "policy_weights",
-    "recorded_policy_weights",
     "vla_kind",
 ]
