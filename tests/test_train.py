@@ -7,7 +7,8 @@ import pytest
 from knows_drake.policies.demos import demo_tasks, record_demonstrations
 from knows_drake.policies.house_vla import HouseVlaPolicy, load_checkpoint
 from knows_drake.policies.interface import Observation
-from knows_drake.train import TrainConfig, main, train
+from knows_drake.policies.training import TrainConfig, train
+from knows_drake.train import main
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +68,7 @@ def test_preloaded_chunks_match_lerobots_delta_timestamps(tiny_dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig
-    from knows_drake.train import PreloadedFrames
+    from knows_drake.policies.training import PreloadedFrames
 
     chunk = 4
     reference = LeRobotDataset(
@@ -95,7 +96,7 @@ def test_preloaded_chunks_match_lerobots_delta_timestamps(tiny_dataset):
 def test_the_random_shift_translates_whole_images():
     import torch
 
-    from knows_drake.train import _shifted
+    from knows_drake.policies.training import _shifted
 
     image = torch.arange(16 * 16, dtype=torch.float32).reshape(1, 1, 16, 16).repeat(64, 3, 1, 1)
     shifted = _shifted((image % 256).to(torch.uint8), 2, torch.Generator().manual_seed(0))
@@ -164,7 +165,7 @@ def test_a_run_can_fine_tune_a_trained_checkpoint(tiny_dataset, tmp_path):
 def test_chunk_errors_break_the_training_loss_down(tiny_dataset, tmp_path):
     import torch
 
-    from knows_drake.train import PreloadedFrames, _loss, chunk_errors
+    from knows_drake.policies.training import PreloadedFrames, _loss, chunk_errors
 
     train(tiny(tiny_dataset, tmp_path / "run", 3), progress=False)
     model, _ = load_checkpoint(tmp_path / "run" / "policy")
@@ -202,7 +203,7 @@ def test_several_recordings_train_as_one_dataset(tiny_dataset, second_dataset, t
 
     from knows_drake.policies.demos import fingerprint
     from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig
-    from knows_drake.train import PreloadedFrames
+    from knows_drake.policies.training import PreloadedFrames
 
     both = [tiny_dataset, second_dataset]
     config = dataclasses.replace(tiny(tiny_dataset, tmp_path / "run", 3), data=both)

@@ -28,7 +28,7 @@ def run(*, checkpoint: str, data: list[Path], episodes: list[int] | None) -> lis
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from knows_drake.train import PreloadedFrames, chunk_errors
+    from knows_drake.policies.training import PreloadedFrames, chunk_errors
 
     model = load_house_policy(None if checkpoint == "house" else checkpoint).model
     rows = []

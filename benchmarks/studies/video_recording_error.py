@@ -28,7 +28,7 @@ DIMENSIONS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 def images_and_chunks(model, dataset) -> tuple[dict, np.ndarray]:
     """Every frame's images (uint8, as training sees them) and the model's action chunk for it
     (no image shift), from one decoding pass over `dataset`."""
-    from knows_drake.train import PreloadedFrames
+    from knows_drake.policies.training import PreloadedFrames
 
     frames = PreloadedFrames(dataset, model, model.config.chunk, torch.device("cpu"))
     batch = frames.batch(torch.arange(len(frames)), torch.Generator().manual_seed(0), shift=0)
