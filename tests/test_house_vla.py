@@ -225,9 +225,8 @@ def test_a_warm_start_copies_the_weights_and_drops_only_the_axis_angle_columns(t
 
 
 def test_the_shipped_checkpoint_is_the_six_task_retrain_and_knows_can_read_it():
-    """The six-task H100 retrain (RESULTS.md, "The six-task retrain"), shipped since
-    2026-12-21; the models shipped before it stay loadable from benchmarks/results for their
-    recorded rows."""
+    """The shipped checkpoint is the six-task retrain (RESULTS.md, "The six-task retrain"); the
+    models shipped before it stay loadable from benchmarks/results for their recorded rows."""
     from pathlib import Path
 
     from knows_drake.benchmark.results import LEGACY_HOUSE_WEIGHTS

@@ -2,11 +2,8 @@
 deflects it.
 
 A CBF filter in front of a behaviour-cloned policy pushes the arm off every path the
-demonstrations showed. Measured with the house VLA (benchmarks/RESULTS.md, "Why filtered
-episodes fail"): under the Naive filter on SafeLIBERO object/1 level I it grasps the pudding,
-is deflected round the bottle on the way to the basket and then opens the gripper 0.27-0.35 m
-short of the basket, in each of the three episodes looked at; unfiltered it succeeds in them.
-The demonstrations never showed a loaded gripper anywhere but on the expert's own path.
+demonstrations showed, and a policy that never saw a loaded gripper off the expert's own path
+does not find its way back (benchmarks/RESULTS.md, "Why filtered episodes fail").
 
 So a recording can put one obstacle into each episode that only the CbfQp sees: it is not in
 the scene (nothing is rendered or simulated; LIBERO's training data has no obstacles either),

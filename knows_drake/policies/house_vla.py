@@ -1,12 +1,12 @@
 """The house VLA: a small attention-bearing vision-language-action model built like pi0.5 in
-miniature (issue 5), so that KNOWS can read a competent policy's attention without pi0.5.
+miniature, so that KNOWS can read a competent policy's attention without pi0.5.
 
 Sequence: [agent-view patches | wrist patches | instruction tokens | proprioception] (the
 prefix, attending to each other both ways) followed by H action queries (attending to the whole
 prefix and to each other), decoded to H 7-D actions. Each layer is pre-norm (RMSNorm) attention
 with grouped-query heads and rotary position embeddings at absolute sequence positions, then a
 gated MLP; attention runs through PyTorch's fused scaled_dot_product_attention. The same
-structure as pi0.5's Gemma layers is what lets one extraction routine (issue 6) serve both.
+structure as pi0.5's Gemma layers is what lets one extraction routine serve both.
 
 Language: a word vocabulary of our own, built from the instructions the model is trained on
 (the 16 SafeLIBERO tasks have fixed LIBERO instruction strings), with an unknown-word token. It
