@@ -7,6 +7,8 @@
     python -m knows_drake.run --level III --method knows --policy lerobot/pi05_libero_finetuned \\
         --attention-unit 9,0                                     # pi0.5 (weights in the cache)
     python -m knows_drake.run --safelibero-root /path/to/SafeLIBERO/libero/libero --level I
+    python -m knows_drake.run --policy expert --method tracked_oracle --episodes 1 --meshcat \\
+        --meshcat-html out/episode.html --video out    # watch it: Meshcat, its recording, MP4
 
 Policies: `house` (default) is the house VLA checkpoint shipped in the package, run in receding
 horizon (`--actions-per-chunk` of each chunk, default 4 of 8); a folder holding a house-VLA
@@ -123,10 +125,14 @@ def parse_args(argv=None) -> EvaluationOptions:
         help="where each new obstacle's virtual normal starts: the best separating hyperplane's "
         "or along c_R - c_O (what result rows without the field ran with)",
     )  # fmt: skip
+    add_watch_arguments(parser)
     args = parser.parse_args(argv)
 
     def fail(message):
         parser.error(message)  # one line, exit status 2
+
+    if watching(args) and (args.workers != 1 or args.backend != "process"):
+        fail("--meshcat, --meshcat-html and --video watch episodes in this process: --workers 1")
 
     if args.suite not in SUITES:
         fail(f"unknown suite {args.suite!r}; choose one of {', '.join(SUITES)}")
@@ -209,10 +215,63 @@ def parse_args(argv=None) -> EvaluationOptions:
     )
 
 
+def add_watch_arguments(parser) -> None:
+    """The options that watch episodes (knows_drake.visualization)."""
+    parser.add_argument(
+        "--meshcat", action="store_true",
+        help="draw each episode live in Meshcat (the URL is printed): ellipsoids by role, "
+        "separating planes, nominal and filtered actions",
+    )  # fmt: skip
+    parser.add_argument(
+        "--meshcat-html", type=Path, metavar="PATH",
+        help="save each episode's Meshcat recording as one self-contained HTML page; PATH may "
+        "hold {stem} (method_suite_task_level_episode), added before the suffix when several "
+        "episodes run",
+    )  # fmt: skip
+    parser.add_argument(
+        "--video", type=Path, metavar="DIR",
+        help="write one MP4 per episode into DIR: agent view and wrist with the ellipsoids, "
+        "the attention and the named target, and a strip of barrier values",
+    )  # fmt: skip
+
+
+def watching(args) -> bool:
+    return bool(args.meshcat or args.meshcat_html or args.video)
+
+
+def watch_episodes(options: EvaluationOptions, args) -> None:
+    """Runs the episodes of `options` not yet in its results file here, one at a time, each
+    watched as `args` asks (Meshcat, its HTML recording, a video); their rows go to the results
+    file as run() writes them."""
+    from knows_drake.benchmark.results import ResultsFile
+    from knows_drake.evaluation import episode_runner, pending_jobs
+    from knows_drake.visualization import EpisodeVisualization
+
+    html = args.meshcat_html
+    several = len(options.methods) * len(options.episodes) > 1
+    if html is not None and several and "{stem}" not in str(html):
+        html = html.with_name(f"{html.stem}_{{stem}}{html.suffix}")
+    viz = EpisodeVisualization(
+        meshcat=True if args.meshcat else None, html_path=html, video_dir=args.video
+    )
+    results_file = ResultsFile(options.results_path)
+    for job in pending_jobs(options, results_file):
+        for scenario in job.scenarios:
+            result = viz.run(episode_runner(job.method, scenario, options), scenario)
+            results_file.append(result)
+    for path in viz.written:
+        print(f"wrote {path}")
+
+
 def main(argv=None) -> int:
     options = parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
+    watch = argparse.ArgumentParser(add_help=False)
+    add_watch_arguments(watch)
+    watch_args, _ = watch.parse_known_args(argv)
     try:
+        if watching(watch_args):
+            watch_episodes(options, watch_args)  # then run() finds them all done
         results = run(options=options)
     except (FileNotFoundError, ValueError) as error:  # missing assets, bad tree, ...
         print(f"error: {error}", file=sys.stderr)

@@ -298,3 +298,16 @@ def test_drawing_shows_each_robot_part_and_the_nearest_parts_plane():
     # The filtered arrow is shorter than the nominal one: the scale of its shaft.
     shaft = _unpack(meshcat._GetPackedProperty("/knows/actions/filtered/shaft", "scale"))
     assert shaft["value"][2] == pytest.approx(0.2 * 0.05 * 4.0)
+
+
+def test_run_command_watches_episodes_in_its_own_process():
+    import argparse
+
+    from knows_drake import run
+
+    with pytest.raises(SystemExit):  # Meshcat and videos are made where the episodes run
+        run.parse_args(["--policy", "expert", "--workers", "2", "--video", "out"])
+    options = run.parse_args(["--policy", "expert", "--meshcat", "--meshcat-html", "e.html"])
+    assert options.workers == 1
+    assert run.watching(argparse.Namespace(meshcat=False, meshcat_html=None, video="out"))
+    assert not run.watching(argparse.Namespace(meshcat=False, meshcat_html=None, video=None))
