@@ -41,10 +41,12 @@ from knows_drake.evaluation import (
     episode_list,
     missing_attention_unit,
     run,
+    run_watched,
 )
 from knows_drake.policies.loading import VLA_DEFAULTS, vla_kind
 from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
 from knows_drake.values import ROBOT_BODIES
+from knows_drake.visualization import EpisodeVisualization
 from knows_drake.workers import BACKENDS
 
 
@@ -241,25 +243,15 @@ def watching(args) -> bool:
 
 def watch_episodes(options: EvaluationOptions, args) -> None:
     """Runs the episodes of `options` not yet in its results file here, one at a time, each
-    watched as `args` asks (Meshcat, its HTML recording, a video); their rows go to the results
-    file as run() writes them."""
-    from knows_drake.benchmark.results import ResultsFile
-    from knows_drake.evaluation import episode_runner, pending_jobs
-    from knows_drake.visualization import EpisodeVisualization
-
+    watched as `args` asks (Meshcat, its HTML recording, a video)."""
     html = args.meshcat_html
     several = len(options.methods) * len(options.episodes) > 1
     if html is not None and several and "{stem}" not in str(html):
         html = html.with_name(f"{html.stem}_{{stem}}{html.suffix}")
-    viz = EpisodeVisualization(
+    visualization = EpisodeVisualization(
         meshcat=True if args.meshcat else None, html_path=html, video_dir=args.video
     )
-    results_file = ResultsFile(options.results_path)
-    for job in pending_jobs(options, results_file):
-        for scenario in job.scenarios:
-            result = viz.run(episode_runner(job.method, scenario, options), scenario)
-            results_file.append(result)
-    for path in viz.written:
+    for path in run_watched(options=options, visualization=visualization):
         print(f"wrote {path}")
 
 

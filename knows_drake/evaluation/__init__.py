@@ -21,6 +21,7 @@ from knows_drake.evaluation.runners import (
     run,
     run_episodes,
     run_one,
+    run_watched,
     scenarios_for,
 )
 
@@ -40,5 +41,6 @@ __all__ = [
     "run",
     "run_episodes",
     "run_one",
+    "run_watched",
     "scenarios_for",
 ]

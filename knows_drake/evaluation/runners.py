@@ -371,3 +371,16 @@ def run(*, options: EvaluationOptions, progress: bool = True) -> list[EpisodeRes
     settings = {m: result_setting(m, options) for m in options.methods}
     keys = {(settings[m], s.key) for m in options.methods for s in scenarios_for(options)}
     return [r for key, r in results_file.finished().items() if key in keys]
+
+
+def run_watched(*, options: EvaluationOptions, visualization) -> list:
+    """Runs the episodes of `options` not yet in its results file in this process, one at a
+    time, each through `visualization` (a knows_drake.visualization.EpisodeVisualization:
+    Meshcat, its HTML recording, a video); their rows go to the results file as run() writes
+    them. Returns the files the visualization wrote."""
+    results_file = ResultsFile(options.results_path)
+    for job in pending_jobs(options, results_file):
+        for scenario in job.scenarios:
+            runner = episode_runner(job.method, scenario, options)
+            results_file.append(visualization.run(runner, scenario))
+    return list(visualization.written)
