@@ -26,3 +26,19 @@ def unselected_checkpoint(tmp_path):
     record["config"].update(attention_layer=None, attention_head=None)
     (folder / CONFIG).write_text(json.dumps(record))
     return folder
+
+
+@pytest.fixture(scope="module")
+def spatial_scene():
+    """LIBERO spatial task 0 at its first init state, no cameras (geometry and kinematics)."""
+    # Imported here: every test loads this file, and most need no LIBERO scene.
+    from knows_drake.benchmark.init_states import load_init_states
+    from knows_drake.sim.libero_scene import LiberoScene
+    from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file, task_init_states_file
+
+    suite = "libero_spatial"
+    task = suite_task_names(suite)[0]
+    scene = LiberoScene(task_bddl_file(suite, task), image_size=64, cameras=())
+    scene.reset(load_init_states(task_init_states_file(suite, task))[0])
+    yield scene
+    scene.close()

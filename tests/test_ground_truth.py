@@ -1,27 +1,13 @@
 import numpy as np
-import pytest
 
 from knows_drake.benchmark.ground_truth import (
     PANDA_GRIPPER_CENTER_E,
     PANDA_GRIPPER_SEMI_AXES,
     ground_truth_obstacle,
 )
-from knows_drake.benchmark.init_states import load_init_states
 from knows_drake.cbf import Obstacle
 from knows_drake.geometry import Ellipsoid
-from knows_drake.sim.libero_scene import LiberoScene
-from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file, task_init_states_file
 from knows_drake.systems.obstacle_sources import ObstacleSnapshot
-
-
-@pytest.fixture(scope="module")
-def spatial_scene():
-    suite = "libero_spatial"
-    task = suite_task_names(suite)[0]
-    scene = LiberoScene(task_bddl_file(suite, task), image_size=64, cameras=())
-    scene.reset(load_init_states(task_init_states_file(suite, task))[0])
-    yield scene
-    scene.close()
 
 
 def gripper_ellipsoid(scene) -> Ellipsoid:

@@ -5,9 +5,6 @@ import mujoco
 import numpy as np
 import pytest
 
-from knows_drake.benchmark.init_states import load_init_states
-from knows_drake.sim.libero_scene import LiberoScene
-from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file, task_init_states_file
 from knows_drake.sim.panda import PANDA_GRIPPER_PARTS
 from knows_drake.sim.robot_body import (
     ARM_LINK_BODIES,
@@ -25,16 +22,6 @@ from knows_drake.sim.robot_body import (
 )
 
 OPENINGS = (0.0, 0.02, 0.04)  # each finger's joint position: closed, half, full (its range)
-
-
-@pytest.fixture(scope="module")
-def spatial_scene():
-    suite = "libero_spatial"
-    task = suite_task_names(suite)[0]
-    scene = LiberoScene(task_bddl_file(suite, task), image_size=64, cameras=())
-    scene.reset(load_init_states(task_init_states_file(suite, task))[0])
-    yield scene
-    scene.close()
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from knows_drake.visualization.meshcat_episode import MeshcatEpisodeRecorder
 from knows_drake.visualization.scene_geometry import object_points, table_top
+from knows_drake.visualization.video import EpisodeVideo
 
 # The LIBERO table seen from above its far corner, facing the robot (W: the robot's base lies
 # towards -x, z up; the table top is at about z = 0.9 m).
@@ -71,8 +73,6 @@ class EpisodeVisualization:
         self._runner = runner
         self._recorder = None
         if self.meshcat is not None:
-            from knows_drake.visualization.meshcat_episode import MeshcatEpisodeRecorder
-
             self._recorder = MeshcatEpisodeRecorder(
                 self.meshcat, runner.diagram, **self._drawing_options
             )
@@ -90,8 +90,6 @@ class EpisodeVisualization:
             for path in ("/Grid", "/Axes"):
                 self.meshcat.SetProperty(path, "visible", False)
         if self.video_dir is not None:
-            from knows_drake.visualization.video import EpisodeVideo
-
             path = self.video_dir / f"{episode_stem(scenario, self._runner.method)}.mp4"
             self._video = EpisodeVideo(
                 path,

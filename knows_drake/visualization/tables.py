@@ -13,6 +13,8 @@ from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
+from knows_drake.benchmark.tables import policy_label
+
 # The order methods are drawn in when present; others follow alphabetically.
 METHOD_ORDER = (
     "no_cbf",
@@ -73,8 +75,6 @@ def _ordered(values, order):
 
 def default_title(rows: list[dict], rates) -> str:
     """What the figure pools: the policies, the cells and the episodes behind each bar."""
-    from knows_drake.benchmark.tables import policy_label
-
     ran = [r for r in rows if not r.get("error")]
     policies = sorted({policy_label(r) for r in ran})
     cells = sorted({(r["suite"], r["task_index"]) for r in ran})
