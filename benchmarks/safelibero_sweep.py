@@ -37,6 +37,7 @@ from knows_drake.benchmark.tables import contact_parts_table, level_table, table
 from knows_drake.evaluation import (
     EpisodeProgress,
     EvaluationOptions,
+    add_backend_arguments,
     missing_attention_unit,
     pending_jobs,
     run_episodes,
@@ -45,7 +46,7 @@ from knows_drake.evaluation.policy_servers import start_policy_servers
 from knows_drake.evaluation.runners import route_to_servers
 from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
 from knows_drake.values import ROBOT_BODIES
-from knows_drake.workers import BACKENDS, connect_ray
+from knows_drake.workers import connect_ray
 
 
 def parse_cells(text: str) -> list[tuple[str, int, str]]:
@@ -86,15 +87,7 @@ def main(argv=None) -> int:
         help="parallel jobs (processes, or Ray tasks in flight; 0 with --ray-address: one per "
         "CPU of the cluster)",
     )  # fmt: skip
-    parser.add_argument("--backend", choices=BACKENDS, default="process")
-    parser.add_argument(
-        "--ray-address", help="--backend ray: the cluster's head (auto, or HOST:PORT); default: "
-        "a local Ray of --workers CPUs",
-    )  # fmt: skip
-    parser.add_argument(
-        "--ray-gpus", type=float, default=0.0,
-        help="--backend ray: GPUs each job holds (a VLA run inside the worker)",
-    )  # fmt: skip
+    add_backend_arguments(parser)
     parser.add_argument(
         "--max-retries", type=int, default=1,
         help="--backend ray: resubmissions of a job whose worker or node died",

@@ -38,6 +38,7 @@ from knows_drake.cbf import solver_names
 from knows_drake.evaluation import (
     POLICIES,
     EvaluationOptions,
+    add_backend_arguments,
     episode_list,
     missing_attention_unit,
     run,
@@ -47,7 +48,6 @@ from knows_drake.policies.loading import VLA_DEFAULTS, vla_kind
 from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
 from knows_drake.values import ROBOT_BODIES
 from knows_drake.visualization import EpisodeVisualization
-from knows_drake.workers import BACKENDS
 
 
 def parse_args(argv=None) -> EvaluationOptions:
@@ -94,18 +94,7 @@ def parse_args(argv=None) -> EvaluationOptions:
         help="parallel episodes (processes, or Ray tasks in flight; 0 with --ray-address: one "
         "per CPU of the cluster)",
     )  # fmt: skip
-    parser.add_argument(
-        "--backend", choices=BACKENDS, default="process",
-        help="where episodes run: this host's processes, or one Ray task each",
-    )  # fmt: skip
-    parser.add_argument(
-        "--ray-address", help="--backend ray: the cluster's head (auto, or HOST:PORT); default: "
-        "a local Ray of --workers CPUs",
-    )  # fmt: skip
-    parser.add_argument(
-        "--ray-gpus", type=float, default=0.0,
-        help="--backend ray: GPUs each episode task holds (a VLA run inside the worker)",
-    )  # fmt: skip
+    add_backend_arguments(parser)
     parser.add_argument("--results", type=Path, help="JSON-lines results file")
     parser.add_argument(
         "--safelibero-root",

@@ -9,7 +9,12 @@ the notebooks use them.
 """
 
 from knows_drake.evaluation.episodes import EpisodeRunner, privileged_targets
-from knows_drake.evaluation.options import POLICIES, EvaluationOptions, episode_list
+from knows_drake.evaluation.options import (
+    POLICIES,
+    EvaluationOptions,
+    add_backend_arguments,
+    episode_list,
+)
 from knows_drake.evaluation.runners import (
     EpisodeJob,
     EpisodeProgress,
@@ -32,6 +37,7 @@ __all__ = [
     "EpisodeRunner",
     "EvaluationOptions",
     "RunnerCache",
+    "add_backend_arguments",
     "episode_list",
     "episode_runner",
     "missing_attention_unit",

@@ -7,6 +7,8 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
+from knows_drake.workers import BACKENDS
+
 # house: the shipped house VLA; idle: holds still (measures the displacement rule's false
 # alarms); expert: the privileged scripted expert. House-VLA and pi0.5 checkpoints, hub ids and
 # ws:// policy servers are accepted too (knows_drake.policies.loading).
@@ -54,6 +56,23 @@ class EvaluationOptions:
             return self.results
         source = "original_" if self.safelibero_root else ""
         return Path("results") / f"{source}{self.suite}_{self.task}_{self.level}.jsonl"
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that choose where episodes run (knows_drake.workers), shared by the run
+    command and the sweep."""
+    parser.add_argument(
+        "--backend", choices=BACKENDS, default="process",
+        help="where episodes run: this host's processes, or one Ray task each",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ray-address", help="--backend ray: the cluster's head (auto, or HOST:PORT); default: "
+        "a local Ray of --workers CPUs",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ray-gpus", type=float, default=0.0,
+        help="--backend ray: GPUs each episode task holds (a VLA run inside the worker)",
+    )  # fmt: skip
 
 
 def episode_list(text: str) -> tuple[int, ...]:
