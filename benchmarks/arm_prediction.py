@@ -12,7 +12,9 @@ positions before and after the step) with two predictions from the body model at
   the OSC's lag behind the command, which the end effector's own barrier has as well.
 
 Error per part and step: |dc error| + a_max |dtheta error| (a bound on how far any point of the
-part's ellipsoid moved from where the prediction put it; a_max its longest semi-axis).
+part's ellipsoid moved from where the prediction put it; a_max its longest semi-axis). Also the
+smallest singular value of E's Jacobian at every step, against the floor below which the arm
+body's prediction is not trusted (SINGULAR_VALUE_FLOOR).
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/arm_prediction.py [--episodes 2] [--noise 0.3]
 """
@@ -27,7 +29,11 @@ from knows_drake.benchmark.init_states import load_init_states
 from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
 from knows_drake.sim.libero_scene import LiberoScene
 from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file, task_init_states_file
-from knows_drake.sim.robot_body import RobotBodyModel, rotation_vector
+from knows_drake.sim.robot_body import (
+    SINGULAR_VALUE_FLOOR,
+    RobotBodyModel,
+    rotation_vector,
+)
 
 TASKS = (("libero_spatial", 0), ("libero_spatial", 1), ("libero_object", 1), ("libero_object", 3))
 MAX_TRANSLATION, MAX_ROTATION = 0.05, 0.5
@@ -53,6 +59,7 @@ def run_episode(scene, body, suite, task, episode, *, noise, max_steps, rng):
     q_gripper = scene.gripper_qpos()
     parts = body.parts(scene.arm_joint_positions(), q_gripper)
     for _ in range(max_steps):
+        rows.append({"part": "", "singular_value": body.end_effector_min_singular_value()})
         X_WE = scene.X_WE()
         action = np.array(expert.act(X_WE, scene.gripper_qpos(), scene.object_poses()))
         if noise > 0:
@@ -106,8 +113,21 @@ def main():
                     noise=noise, max_steps=args.max_steps, rng=rng,
                 )  # fmt: skip
         scene.close()
-    table = {}
+    singular = np.array([r["singular_value"] for r in rows if not r["part"]])
+    rows = [r for r in rows if r["part"]]
+    table = {
+        "singular_value": {
+            "steps": len(singular),
+            "min_p1_p5_p50": [round(float(x), 4) for x in np.percentile(singular, [0, 1, 5, 50])],
+            "below_floor": int((singular < SINGULAR_VALUE_FLOOR).sum()),
+        }
+    }
     print(f"{len(rows)} part-steps in {time.perf_counter() - started:.0f} s")
+    print(
+        f"E's Jacobian, smallest singular value over {len(singular)} steps: min / p1 / p5 / p50 "
+        f"{' / '.join(f'{x:.3f}' for x in table['singular_value']['min_p1_p5_p50'])}; "
+        f"{table['singular_value']['below_floor']} steps below the floor {SINGULAR_VALUE_FLOOR}"
+    )
     print(f"{'part':8s} {'steps':>6s} {'moved p50/p95':>16s} {'kinematic p50/p95/p99/max':>28s}"
           f" {'commanded p50/p95':>18s}   (mm)")  # fmt: skip
     for name in dict.fromkeys(r["part"] for r in rows):

@@ -10,6 +10,7 @@ from knows_drake.cbf import (
     CbfQp,
     CbfQpConfig,
     Obstacle,
+    _kernels,
     available_solver_names,
     evaluate_barrier,
     initial_normal,
@@ -22,6 +23,18 @@ from .strategies import random_ellipsoid, seeds
 
 # Without a margin the rows are exactly the issue's, which the tests recompute independently.
 CONFIG = CbfQpConfig(safety_margin=0.0)
+# The configured solver every step, through the MathematicalProgram (no compiled first try).
+PROGRAM_ONLY = dataclasses.replace(CONFIG, compiled_qp=False)
+# "active_set": the compiled dual active-set method first (the default), then the solvers.
+SOLVER_CASES = ("active_set", *available_solver_names())
+
+
+def _filter_for(solver) -> CbfQp:
+    if solver == "active_set":
+        return CbfQp(CONFIG)
+    return CbfQp(PROGRAM_ONLY, solver=solver)
+
+
 BOUNDS = np.array([0.05] * 3 + [0.5] * 3)
 
 
@@ -64,12 +77,12 @@ def certificate_holds(qp, p_WE, R_WE, action, obstacles, tolerance=1e-7):
     return True
 
 
-@pytest.mark.parametrize("solver", available_solver_names())
+@pytest.mark.parametrize("solver", SOLVER_CASES)
 @settings(max_examples=40, deadline=None)
 @given(seed=seeds, num_obstacles=st.integers(1, 5))
 def test_every_returned_step_is_certified(solver, seed, num_obstacles):
     rng = np.random.default_rng(seed)
-    qp = CbfQp(CONFIG, solver=solver)
+    qp = _filter_for(solver)
     p_WE, R_WE = random_pose(rng)
     obstacles = [
         Obstacle(f"o{j}", random_ellipsoid(rng), rng.normal(size=3) * 0.1)
@@ -224,11 +237,12 @@ def test_a_failed_solve_falls_back_to_the_other_solver_then_to_the_held_rotation
     obstacle = Obstacle("box", Ellipsoid.sphere([0.15, 0, 0], 0.05))
     nominal = [1, 0.2, 0, 0, 0, 0, 1]
     starved = {"max_iter": 1}
-    rescued = CbfQp(solver="osqp", solver_options=starved).filter(
+    program_only = CbfQpConfig(compiled_qp=False)
+    rescued = CbfQp(program_only, solver="osqp", solver_options=starved).filter(
         nominal, np.zeros(3), np.eye(3), [obstacle]
     )
     assert not rescued.status.emergency_stop and rescued.status.solver == "clarabel"
-    no_fallback = dataclasses.replace(CbfQpConfig(), fallback_solver="")
+    no_fallback = dataclasses.replace(program_only, fallback_solver="")
     stopped = CbfQp(no_fallback, solver="osqp", solver_options=starved).filter(
         nominal, np.zeros(3), np.eye(3), [obstacle]
     )
@@ -236,6 +250,31 @@ def test_a_failed_solve_falls_back_to_the_other_solver_then_to_the_held_rotation
     assert not stopped.status.emergency_stop
     assert stopped.status.certificate == "held_rotation" and stopped.action[0] < 1.0
     assert "IterationLimit (osqp)" in " ".join(stopped.status.solver_failures)
+
+
+def test_the_compiled_qp_matches_the_solvers_and_falls_back_to_them(monkeypatch):
+    rng = np.random.default_rng(3)
+    compared = 0
+    for _ in range(40):
+        p_WE, R_WE = random_pose(rng)
+        obstacles = [Obstacle(f"o{j}", random_ellipsoid(rng)) for j in range(4)]
+        nominal = random_action(rng)
+        compiled = CbfQp(CONFIG).filter(nominal, p_WE, R_WE, obstacles)
+        reference = CbfQp(PROGRAM_ONLY, solver="clarabel").filter(nominal, p_WE, R_WE, obstacles)
+        if compiled.status.certificate == "qp" and reference.status.certificate == "qp":
+            assert compiled.status.solver == "active_set"
+            # The QP's minimiser is unique; the interior-point solver stops ~1e-5 short of it.
+            np.testing.assert_allclose(compiled.action, reference.action, atol=1e-4)
+            compared += 1
+    assert compared >= 5
+    # Where the compiled method fails, the configured solver decides, and the status says so.
+    monkeypatch.setattr(
+        "knows_drake.cbf._kernels.step_qp", lambda *args: _kernels.PROJECTION_FAILED
+    )
+    obstacle = Obstacle("box", Ellipsoid.sphere([0.15, 0, 0], 0.05))
+    result = CbfQp(CONFIG).filter([1, 0.2, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), [obstacle])
+    assert not result.status.emergency_stop and result.status.solver == "osqp"
+    assert "iteration limit (active_set)" in result.status.solver_failures
 
 
 def test_remembered_nan_normal_is_replaced_not_sent_to_the_solver():
@@ -333,11 +372,13 @@ def test_approaching_obstacle_velocity_makes_the_filter_retreat():
 def test_solvers_by_name_and_by_instance():
     obstacle = Obstacle("box", Ellipsoid.sphere([0.15, 0, 0], 0.05))
     actions = []
-    for solver in [*available_solver_names(), OsqpSolver(), ClarabelSolver()]:
-        result = CbfQp(CONFIG, solver=solver).filter(
-            [1, 0.2, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), [obstacle]
-        )
+    for solver in [*SOLVER_CASES, OsqpSolver(), ClarabelSolver()]:
+        qp = _filter_for(solver) if isinstance(solver, str) else CbfQp(PROGRAM_ONLY, solver=solver)
+        result = qp.filter([1, 0.2, 0, 0, 0, 0, 1], np.zeros(3), np.eye(3), [obstacle])
         assert not result.status.emergency_stop
+        assert result.status.solved and result.status.certificate == "qp"
+        expected = solver if isinstance(solver, str) else solver.solver_id().name()
+        assert result.status.solver == expected
         actions.append(result.action)
     for action in actions[1:]:
         np.testing.assert_allclose(action, actions[0], atol=1e-4)

@@ -36,7 +36,11 @@ def test_filter_adds_no_tick_of_lag():
 
 
 def test_every_available_solver_gives_the_same_safe_actions():
-    results = {name: run(scenario=SCENARIO, solver=name) for name in available_solver_names()}
+    # Each solver every step, through the MathematicalProgram (no compiled first try).
+    scenario = dataclasses.replace(
+        SCENARIO, filter=dataclasses.replace(SCENARIO.filter, compiled_qp=False)
+    )
+    results = {name: run(scenario=scenario, solver=name) for name in available_solver_names()}
     assert {"osqp", "clarabel", "scs"} <= set(results)
     reference = results["clarabel"]  # interior point: the most accurate here
     # 1e-3 of a unit action is 50 um and 0.5 mrad per step: first-order methods (OSQP, SCS) stop

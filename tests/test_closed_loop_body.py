@@ -12,7 +12,12 @@ from hypothesis import strategies as st
 
 from knows_drake.cbf import CbfQp, CbfQpConfig, Obstacle
 from knows_drake.geometry import Ellipsoid
-from knows_drake.sim.robot_body import PANDA_HOME_Q, RobotBodyModel, panda_model
+from knows_drake.sim.robot_body import (
+    PANDA_HOME_Q,
+    SINGULAR_VALUE_FLOOR,
+    RobotBodyModel,
+    panda_model,
+)
 
 from .ellipsoid_oracle import intersects
 
@@ -61,21 +66,8 @@ def _scene(rng, parts, J_goal):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "robot_body",
-    [
-        "gripper",
-        pytest.param(
-            "arm",
-            marks=pytest.mark.xfail(
-                reason="the links' one-step motion is predicted to first order, not certified "
-                "exactly: hypothesis found a link5 overlap (seed 205)",
-                strict=False,
-            ),
-        ),
-    ],
-)
-@settings(max_examples=16, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@pytest.mark.parametrize("robot_body", ["gripper", "arm"])
+@settings(max_examples=24, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1))
 def test_no_part_ever_intersects(bodies, seed, robot_body):
     body, truth = bodies
@@ -102,6 +94,9 @@ def test_no_part_ever_intersects(bodies, seed, robot_body):
     for _ in range(STEPS):
         parts = body.parts(q, fingers, arm=arm)
         p_WE, R_WE = body.end_effector_pose()
+        # Near the wrist singularity the links' motion is not predictable from E's (the joint
+        # motion jumps): the arm body's promise is for configurations away from it.
+        assume(not arm or body.end_effector_min_singular_value() >= SINGULAR_VALUE_FLOOR)
         nominal = np.zeros(7)
         nominal[:3] = np.clip((goal - p_WE) / 0.05, -1.0, 1.0)
         nominal[3:6] = rng.uniform(-0.1, 0.1, 3)  # a policy's small rotations
@@ -116,6 +111,7 @@ def test_no_part_ever_intersects(bodies, seed, robot_body):
         p_next, R_next = truth.end_effector_pose()
         assume(np.linalg.norm(p_next - p_WE - tracking * step[:3]) < 2e-3)
         assume(np.all((q >= limits[:, 0]) & (q <= limits[:, 1])))
+        assume(not arm or truth.end_effector_min_singular_value() >= SINGULAR_VALUE_FLOOR)
         for part in truth.parts(q, fingers, arm=arm):
             for obstacle in obstacles:
                 assert not intersects(part.ellipsoid, obstacle.ellipsoid), (part.name, obstacle)

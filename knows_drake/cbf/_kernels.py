@@ -186,8 +186,15 @@ def best_normal(start, d, Q_R, Q_O, target, max_iterations, n):
     signed distance between the ellipsoids (translational penetration depth when negative),
     whether or not the ascent converged. Stops early once h >= target.
     """
-    g, H = np.empty(3), np.empty((3, 3))
-    trial = np.empty(3)
+    scratch = np.empty((7, 3))
+    return _best_normal(start, d, Q_R, Q_O, target, max_iterations, n, scratch)
+
+
+@njit(cache=True)
+def _best_normal(start, d, Q_R, Q_O, target, max_iterations, n, scratch):
+    """best_normal with its work arrays in `scratch` (7, 3), which callers looping over many
+    pairs allocate once (allocations took about a third of its time)."""
+    g, trial, t1, t2, H = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4:7]
     if not _unit_into(start[0], start[1], start[2], n) and not _unit_into(d[0], d[1], d[2], n):
         n[0], n[1], n[2] = 0.0, 0.0, 1.0
     f = _barrier_and_derivatives(n, d, Q_R, Q_O, g, H)
@@ -200,14 +207,16 @@ def best_normal(start, d, Q_R, Q_O, target, max_iterations, n):
             k = 1
         if abs(n[2]) < abs(n[k]):
             k = 2
-        e = np.zeros(3)
-        e[k] = 1.0
-        t1 = np.empty(3)
-        t1[0] = n[1] * e[2] - n[2] * e[1]
-        t1[1] = n[2] * e[0] - n[0] * e[2]
-        t1[2] = n[0] * e[1] - n[1] * e[0]
-        t1 /= np.sqrt(t1[0] ** 2 + t1[1] ** 2 + t1[2] ** 2)
-        t2 = np.empty(3)
+        e0 = 1.0 if k == 0 else 0.0
+        e1 = 1.0 if k == 1 else 0.0
+        e2 = 1.0 if k == 2 else 0.0
+        t1[0] = n[1] * e2 - n[2] * e1
+        t1[1] = n[2] * e0 - n[0] * e2
+        t1[2] = n[0] * e1 - n[1] * e0
+        t1_norm = np.sqrt(t1[0] ** 2 + t1[1] ** 2 + t1[2] ** 2)
+        t1[0] /= t1_norm
+        t1[1] /= t1_norm
+        t1[2] /= t1_norm
         t2[0] = n[1] * t1[2] - n[2] * t1[1]
         t2[1] = n[2] * t1[0] - n[0] * t1[2]
         t2[2] = n[0] * t1[1] - n[1] * t1[0]
@@ -218,11 +227,12 @@ def best_normal(start, d, Q_R, Q_O, target, max_iterations, n):
             break
         # M = -(Riemannian Hessian) = -P (H - f I) P on the tangent plane; positive definite
         # where h > 0 (H is negative semidefinite), shifted where it is not.
-        Ht1 = H @ t1
-        Ht2 = H @ t2
-        m11 = -(t1 @ Ht1) + f
-        m22 = -(t2 @ Ht2) + f
-        m12 = -(t1 @ Ht2)
+        m11, m22, m12 = f, f, 0.0
+        for i in range(3):
+            for j in range(3):
+                m11 -= t1[i] * H[i, j] * t1[j]
+                m22 -= t2[i] * H[i, j] * t2[j]
+                m12 -= t1[i] * H[i, j] * t2[j]
         half_trace, half_gap = 0.5 * (m11 + m22), 0.5 * (m11 - m22)
         smallest = half_trace - np.sqrt(half_gap * half_gap + m12 * m12)
         floor = 1e-3 * gradient_norm + 1e-12
@@ -270,17 +280,20 @@ def best_normals(c_R, Q_R, centers, shapes, starts, targets, max_iterations, mul
     d = np.empty(3)
     candidate = np.empty(3)
     start = np.empty(3)
+    scratch = np.empty((7, 3))
     for j in range(centers.shape[0]):
         for k in range(3):
             d[k] = c_R[k] - centers[j, k]
-        h[j] = best_normal(starts[j], d, Q_R, shapes[j], targets[j], max_iterations, n[j])
+        h[j] = _best_normal(starts[j], d, Q_R, shapes[j], targets[j], max_iterations, n[j], scratch)
         if multistart and h[j] < 0.0 and h[j] < targets[j]:
             for s in range(7):
                 for k in range(3):
                     start[k] = d[k] if s == 0 else 0.0
                 if s > 0:
                     start[(s - 1) // 2] = 1.0 if s % 2 == 1 else -1.0
-                value = best_normal(start, d, Q_R, shapes[j], targets[j], max_iterations, candidate)
+                value = _best_normal(
+                    start, d, Q_R, shapes[j], targets[j], max_iterations, candidate, scratch
+                )
                 if value > h[j]:
                     h[j] = value
                     for k in range(3):
@@ -384,6 +397,54 @@ def projection_qp(x0, C, d, x):
 
 
 @njit(cache=True)
+def step_qp(A, b, D, x_nominal, box_lo, box_hi, rotation, max_added_rotation, scale_weight, x):
+    """The filter's step QP, min sum_k (x_k - x_nominal_k)^2 / D_k^2 subject to A x >= b,
+    box_lo <= x <= box_hi and, where `rotation` (the policy's, 3) is given (its length is 3;
+    empty otherwise), |x[3:6] - s rotation|_inf <= max_added_rotation for some s in [0, 1] with
+    a pull of `scale_weight` (s - 1)^2 / 2 towards s = 1. Solved exactly by `projection_qp` in
+    y = x / D and t = s sqrt(scale_weight / 2), where the Hessian is the identity.
+
+    Writes x (the step); returns projection_qp's outcome."""
+    n, k = x_nominal.shape[0], A.shape[0]
+    trust = rotation.shape[0] == 3
+    nv = n + 1 if trust else n
+    rows = k + 2 * nv + (6 if trust else 0)
+    C = np.zeros((rows, nv))
+    d = np.empty(rows)
+    y0 = np.empty(nv)
+    root = np.sqrt(0.5 * scale_weight)
+    for i in range(k):
+        for j in range(n):
+            C[i, j] = A[i, j] * D[j]
+        d[i] = b[i]
+    for j in range(n):
+        y0[j] = x_nominal[j] / D[j]
+        C[k + j, j] = 1.0
+        d[k + j] = box_lo[j] / D[j]
+        C[k + nv + j, j] = -1.0
+        d[k + nv + j] = -box_hi[j] / D[j]
+    if trust:
+        y0[n] = root
+        C[k + n, n] = 1.0
+        d[k + n] = 0.0
+        C[k + nv + n, n] = -1.0
+        d[k + nv + n] = -root
+        r = k + 2 * nv
+        for a in range(3):  # +-(D_rot y_rot - rotation t / root) <= max_added_rotation
+            C[r + a, 3 + a] = D[3 + a]
+            C[r + a, n] = -rotation[a] / root
+            d[r + a] = -max_added_rotation
+            C[r + 3 + a, 3 + a] = -D[3 + a]
+            C[r + 3 + a, n] = rotation[a] / root
+            d[r + 3 + a] = -max_added_rotation
+    y = np.empty(nv)
+    outcome = projection_qp(y0, C, d, y)
+    for j in range(n):
+        x[j] = y[j] * D[j]
+    return outcome
+
+
+@njit(cache=True)
 def part_best_normals(
     c_parts, Q_parts, centers, shapes, starts, targets, max_iterations, multistart, n, h
 ):
@@ -393,21 +454,24 @@ def part_best_normals(
     d = np.empty(3)
     candidate = np.empty(3)
     start = np.empty(3)
+    scratch = np.empty((7, 3))
     for p in range(c_parts.shape[0]):
         Q_R = Q_parts[p]
         for j in range(m):
             i = p * m + j
             for k in range(3):
                 d[k] = c_parts[p, k] - centers[j, k]
-            h[i] = best_normal(starts[i], d, Q_R, shapes[j], targets[i], max_iterations, n[i])
+            h[i] = _best_normal(
+                starts[i], d, Q_R, shapes[j], targets[i], max_iterations, n[i], scratch
+            )
             if multistart and h[i] < 0.0 and h[i] < targets[i]:
                 for s in range(7):
                     for k in range(3):
                         start[k] = d[k] if s == 0 else 0.0
                     if s > 0:
                         start[(s - 1) // 2] = 1.0 if s % 2 == 1 else -1.0
-                    value = best_normal(
-                        start, d, Q_R, shapes[j], targets[i], max_iterations, candidate
+                    value = _best_normal(
+                        start, d, Q_R, shapes[j], targets[i], max_iterations, candidate, scratch
                     )
                     if value > h[i]:
                         h[i] = value

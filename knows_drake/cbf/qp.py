@@ -37,8 +37,11 @@ obstacle in the QP) were unsound for flat and elongated shapes, h being concave 
 by re-solving with exact rows keeps more of the policy's motion than backtracking towards zero
 would. The normals are no longer QP variables: at its maximiser a normal's first-order gain is
 zero. The full-step QP has seven variables (dc, dtheta, s); rows that cannot bind anywhere in the
-action box are dropped, and above `interior_point_above_rows` rows the interior-point solver is
-tried first.
+action box are dropped. It is solved first by a compiled dual active-set method (Goldfarb and
+Idnani's; exact, tens of microseconds for these few variables, where OSQP through Drake took
+half a millisecond at 80 rows); the configured solver, through the MathematicalProgram, decides
+where that fails, or every step with `compiled_qp` False. Above `interior_point_above_rows`
+rows the interior-point solver is tried before the configured one.
 
 Robot bodies (`CbfQpConfig.robot_body`): "end_effector" is the one ellipsoid above; "gripper"
 and "arm" are several parts (knows_drake.values.RobotPart, given each step), each with its own
@@ -89,6 +92,8 @@ _ROTATION = slice(3, 6)
 _ACTION_DOFS = 6
 _NO_NORMAL = np.full(3, np.nan)
 _ZERO3 = np.zeros(3)
+_EYE3 = np.eye(3)
+_NO_ROTATION = np.zeros(0)
 
 
 @dataclass
@@ -132,6 +137,10 @@ class CbfQpConfig:
     # iteration count barely grows with the rows) is tried first: ADMM (OSQP) needed thousands
     # of iterations, up to its limit, on some 50-obstacle steps. -1: always the configured order.
     interior_point_above_rows: int = 8
+    # Solve each QP first with the compiled dual active-set method (exact for these few
+    # variables, tens of microseconds), the solver above deciding only where it fails. False:
+    # the solver above every step, through the MathematicalProgram.
+    compiled_qp: bool = True
     # A QP solution violating any row or bound by more than this is rejected (then the held-
     # rotation re-solves are tried, then the emergency stop).
     constraint_tolerance: float = 1e-6
@@ -334,6 +343,10 @@ def _sanitised_normals(normals) -> dict[str, np.ndarray]:
         for k, name in enumerate(names):
             with contextlib.suppress(TypeError, ValueError):  # wrong shape or type: stays NaN
                 stacked[k] = normals[name]
+    with np.errstate(invalid="ignore", over="ignore", under="ignore"):
+        norms = np.sqrt(np.einsum("ij,ij->i", stacked, stacked))
+    if np.all((norms > 1e-150) & (norms < 1e150)):  # the usual case: no square over/underflowed
+        return dict(zip(names, stacked / norms[:, np.newaxis], strict=True))
     with np.errstate(invalid="ignore", over="ignore"):
         scale = np.abs(stacked).max(axis=1)
         usable = (scale > 0.0) & (scale < np.inf)
@@ -385,7 +398,7 @@ class _Body:
 
     def __init__(self, names, c, R, a, rigid, p_EC, R_EC, J, keyed):
         self.names, self.c, self.R, self.a = names, c, R, a
-        self.Q = np.einsum("pik,pk,pjk->pij", R, a**2, R)
+        self.Q = (R * (a * a)[:, np.newaxis, :]) @ R.transpose(0, 2, 1)
         self.rigid, self.p_EC, self.R_EC = rigid, p_EC, R_EC
         self.J = np.zeros((len(names), 6, 6)) if J is None else J
         self.keyed = keyed  # normals keyed by "part|obstacle" (else by obstacle)
@@ -425,9 +438,9 @@ class _Body:
         c = np.array([part.ellipsoid.center for part in parts])
         if np.abs(c - p_WE).max() > _MAX_MAGNITUDE:
             raise _InvalidInputError("a robot part is implausibly far")
-        rigid = np.array([part.rigid for part in parts])
-        p_EC = np.array([part.p_EC if part.rigid else np.zeros(3) for part in parts])
-        R_EC = np.array([part.R_EC if part.rigid else np.eye(3) for part in parts])
+        rigid = np.array([part.p_EC is not None for part in parts])
+        p_EC = np.array([_ZERO3 if part.p_EC is None else part.p_EC for part in parts])
+        R_EC = np.array([_EYE3 if part.R_EC is None else part.R_EC for part in parts])
         # A rigid part's pose now is where E puts it (its pose in E is what moves with E).
         R = np.array([part.ellipsoid.rotation for part in parts])
         R[rigid] = R_WE @ R_EC[rigid]
@@ -493,6 +506,7 @@ class CbfQp:
         self._identity2_trust = np.diag([2.0] * 6 + [_SCALE_WEIGHT])
         self._box_rows = np.vstack([np.eye(3), -np.eye(3)])  # |dc|_inf <= max_translation
         self._step_solver_failures: list[str] = []
+        self._keys: dict[tuple, list[str]] = {}
 
     @property
     def program_sizes(self) -> tuple[int, ...]:
@@ -684,6 +698,18 @@ class CbfQp:
             n, h,
         )  # fmt: skip
 
+    def _pair_keys(self, body, names) -> list[str]:
+        """The normals' keys of every (part, obstacle) pair, part by part; remembered per set of
+        names (building 80 keys each step cost more than the QP's solve)."""
+        cache_key = (body.names, names) if body.keyed else names
+        keys = self._keys.get(cache_key)
+        if keys is None:
+            if len(self._keys) >= 256:
+                self._keys.clear()
+            P = len(body.names)
+            keys = self._keys[cache_key] = [body.key(p, name) for p in range(P) for name in names]
+        return keys
+
     def _certify(self, step, body, p_WE, R_WE, geometry):
         """The exact certificate of one step (dc, dtheta): (passed, h_next - margin, normals at
         the next pose), per (part, obstacle) pair."""
@@ -729,7 +755,7 @@ class CbfQp:
         pair_names = tuple(names) * P
 
         # 1. Each normal at its best separating direction now, warm-started from the carried one.
-        keys = [body.key(p, name) for p in range(P) for name in names]
+        keys = self._pair_keys(body, names)
         starts = np.array([normals.get(key, _NO_NORMAL) for key in keys]).reshape(K, 3)
         fresh = ~np.isfinite(starts).all(axis=1)
         for p in range(P):
@@ -1013,10 +1039,29 @@ class CbfQp:
             return None, None, 0.0, "non-finite QP coefficients"
         num_vars = len(x_nominal)
         trust_region = rotation is not None
-        program = self._program_for(num_vars, len(binding), trust_region)
         # Solved in y = x / D with D = (H / 2)^(-1/2), so that the cost is |y - y_nominal|^2:
         # an identity Hessian keeps ADMM (OSQP) from crawling along the cheap rotation.
         D = 1.0 / np.sqrt(0.5 * hessian_diagonal)
+        if cfg.compiled_qp:
+            x = np.empty(num_vars)
+            outcome = _kernels.step_qp(
+                A, b, D, x_nominal, box_lo, box_hi,
+                rotation if trust_region else _NO_ROTATION, cfg.max_added_rotation,
+                _SCALE_WEIGHT, x,
+            )  # fmt: skip
+            if outcome == _kernels.PROJECTION_SOLVED:
+                x = np.minimum(np.maximum(x, box_lo), box_hi)
+                slack = rows @ x - lower
+                violation = max(0.0, float(-slack.min()))
+                if violation <= cfg.constraint_tolerance:
+                    self._last_solver_name = "active_set"
+                    return x, slack, violation, ""
+                self._step_solver_failures.append(
+                    f"solution violates its constraints by {violation:.2e} (active_set)"
+                )
+            elif outcome == _kernels.PROJECTION_FAILED:
+                self._step_solver_failures.append("iteration limit (active_set)")
+        program = self._program_for(num_vars, len(binding), trust_region)
         y_nominal = x_nominal / D
         Q, q = self._identity2[num_vars], -2.0 * y_nominal
         y_lo, y_hi, y_start = box_lo / D, box_hi / D, x_free / D

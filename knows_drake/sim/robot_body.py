@@ -45,6 +45,13 @@ FINGER_STEP_TRAVEL = 0.006  # m: a finger moves at most 4.9 mm per control step 
 ARM_LINK_MARGIN = 0.003  # m added to each link's semi-axes: the one-step prediction's error
 # against LIBERO's OSC, p99 over expert and noisy-expert episodes (benchmarks/arm_prediction.py)
 
+# [m per rad] Below this smallest singular value of E's Jacobian (the wrist singularity, joints 5
+# and 7 aligned) the links' one-step prediction does not hold: the joint motion that tracks an
+# end-effector step grows without bound and jumps (a 0.54 rad turn of joint 5 for a 15 mm step,
+# seen at 0.008). The arm body's guarantee is for configurations above it; how often real
+# episodes come below it is measured by benchmarks/arm_prediction.py.
+SINGULAR_VALUE_FLOOR = 0.03
+
 ARM_JOINTS = tuple(f"robot0_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = {"finger1": "gripper0_finger_joint1", "finger2": "gripper0_finger_joint2"}
 EEF_SITE = "gripper0_grip_site"
@@ -326,6 +333,12 @@ class RobotBodyModel:
         self._ensure_dynamics()
         self._mujoco.mj_jacSite(self._model, self._data, self._jacp, self._jacr, self._site)
         return np.vstack([self._jacp[:, self._dof_arm], self._jacr[:, self._dof_arm]])
+
+    def end_effector_min_singular_value(self) -> float:
+        """The smallest singular value of E's Jacobian at the last configuration [m per rad, the
+        rotation rows scaled by 1 m]: the distance from a singularity, compared with
+        SINGULAR_VALUE_FLOOR."""
+        return float(np.linalg.svd(self.end_effector_jacobian(), compute_uv=False)[-1])
 
     def arm_mass_matrix(self) -> np.ndarray:
         """M (7, 7): the arm's block of the joint-space mass matrix, as the OSC reads it."""

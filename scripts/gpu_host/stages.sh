@@ -15,6 +15,8 @@
 #     [sweep args, e.g. --actions-per-chunk 8]
 #   bash scripts/gpu_host/stages.sh latency CHECKPOINT    # house VLA, then full-size pi0.5
 #   bash scripts/gpu_host/stages.sh pi05-latency          # full-size pi0.5 only
+#   bash scripts/gpu_host/stages.sh ray SECONDS [ray_throughput args]  # Ray's wheels: README.md
+#   (sweep: RESULTS=/tmp/other.jsonl another results file than /tmp/sweep.jsonl)
 # /tmp survives between runs of one warm lease, so an interrupted stage resumes (recording
 # keeps finished shards, training resumes from last.pt, result files are appended to).
 # Results are copied under $OUT as they finish.
@@ -60,8 +62,18 @@ case $stage in
     checkpoint=$1; seconds=$2; cells=$3; methods=$4; episodes=$5; first=$6; shift 6
     timeout "$seconds" python3 benchmarks/safelibero_sweep.py --policy "$checkpoint" \
       --cells "$cells" --methods "$methods" --episodes "$episodes" --first-episode "$first" \
-      --workers 16 --chunk 1 --results /tmp/sweep.jsonl "$@" 2>&1 | quiet | tail -30
-    cp /tmp/sweep.jsonl "$OUT/" ;;
+      --workers 16 --chunk 1 --results "${RESULTS:-/tmp/sweep.jsonl}" "$@" 2>&1 | quiet | tail -30
+    cp "${RESULTS:-/tmp/sweep.jsonl}" "$OUT/" ;;
+  ray)  # SECONDS [ray_throughput args]; Ray's wheels joined into .raywhl/ (chunks.sh)
+    if [ ! -d /tmp/raysite/ray ]; then
+      mkdir -p /tmp/raywhl && tar xf .raywhl/ray-wheels.tar -C /tmp/raywhl &&
+        python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
+          --target /tmp/raysite /tmp/raywhl/*.whl || exit 1
+    fi
+    export PYTHONPATH=/tmp/raysite:$PYTHONPATH PATH=/tmp/raysite/bin:$PATH
+    seconds=$1; shift
+    timeout "$seconds" python3 benchmarks/ray_throughput.py "$@" 2>&1 | quiet |
+      tee "$OUT/ray_throughput.txt" | tail -20 ;;
   latency|pi05-latency)  # carry .whl (transformers 5.5.4 + tokenizers 0.22.2, README.md)
     wheels=$(ls .whl/*.whl 2>/dev/null || ls /tmp/whl/*.whl 2>/dev/null)  # /tmp/whl: run 1
     if [ -n "$wheels" ]; then
