@@ -59,7 +59,8 @@ def run_episode(scene, body, suite, task, episode, *, noise, max_steps, rng):
     q_gripper = scene.gripper_qpos()
     parts = body.parts(scene.arm_joint_positions(), q_gripper)
     for _ in range(max_steps):
-        rows.append({"part": "", "singular_value": body.end_effector_min_singular_value()})
+        singular_value = body.end_effector_min_singular_value()
+        rows.append({"part": "", "singular_value": singular_value})
         X_WE = scene.X_WE()
         action = np.array(expert.act(X_WE, scene.gripper_qpos(), scene.object_poses()))
         if noise > 0:
@@ -85,6 +86,7 @@ def run_episode(scene, body, suite, task, episode, *, noise, max_steps, rng):
                     "moved": surface_error(actual, a),
                     "kinematic": surface_error(actual - part.J_PE @ achieved, a),
                     "commanded": surface_error(actual - part.J_PE @ commanded, a),
+                    "near_singular": singular_value < SINGULAR_VALUE_FLOOR,
                 }
             )
         q_gripper = scene.gripper_qpos()
@@ -141,6 +143,19 @@ def main():
             f"{name:8s} {len(mine):6d} {q['moved'][0]:7.2f}/{q['moved'][1]:<7.2f}"
             f" {q['kinematic'][0]:7.3f}/{q['kinematic'][1]:.3f}/{q['kinematic'][2]:.3f}"
             f"/{q['kinematic'][3]:.3f}    {q['commanded'][0]:7.2f}/{q['commanded'][1]:.2f}"
+        )
+    near = [r for r in rows if r["near_singular"] and r["part"].startswith("link")]
+    if near:
+        errors = np.array([r["kinematic"] for r in near]) * 1e3
+        table["links_below_floor"] = {
+            "part_steps": len(near),
+            "kinematic_p50_p95_max": [
+                round(float(x), 3) for x in np.percentile(errors, [50, 95, 100])
+            ],
+        }
+        print(
+            f"links on the {len(near)} part-steps below the floor: kinematic p50 / p95 / max "
+            f"{' / '.join(f'{x:.3f}' for x in table['links_below_floor']['kinematic_p50_p95_max'])} mm"
         )
     if args.json:
         with open(args.json, "a") as f:

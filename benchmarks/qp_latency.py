@@ -15,7 +15,11 @@ obstacles clustered on the paths of its parts towards a goal: the same scenes fo
 the body model's own cost (kinematics, Jacobians) left out of the times:
 
     .venv/bin/python benchmarks/qp_latency.py --bodies end_effector,gripper,arm \
-        --obstacles 1,5,10 --solvers osqp,clarabel
+        --obstacles 1,5,10 --solvers active_set,osqp,clarabel
+
+`--solvers`: "active_set" is the filter as it is configured by default (each QP solved first by
+the compiled dual active-set method, OSQP through the MathematicalProgram where that fails); a
+Drake solver's name measures that solver on every step's QP.
 
 `--baseline PATH` measures the same scenes with the package found at PATH (e.g. a worktree of
 an earlier commit) in a subprocess, so that the "before" rows come from the same run:
@@ -24,6 +28,7 @@ an earlier commit) in a subprocess, so that the "before" rows come from the same
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -45,7 +50,18 @@ from knows_drake.kinematic import (
 
 PAPER_OSQP_MS = 11.4
 TARGET_P99_MS = 5.0  # 50 obstacles
-TARGET_ARM_MEDIAN_MS = 1.0  # the arm body (7 parts), 10 obstacles, OSQP
+TARGET_ARM_MEDIAN_MS = 1.0  # the arm body (7 or more parts), 10 obstacles
+
+
+def make_filter(config, solver: str) -> CbfQp:
+    """ "active_set": the filter as configured by default (the compiled dual active-set method
+    first, OSQP through the MathematicalProgram where it fails); any other name: that solver
+    every step (the compiled method off, where the code measured has it)."""
+    if solver == "active_set":
+        return CbfQp(config)
+    if hasattr(config, "compiled_qp"):
+        config = dataclasses.replace(config, compiled_qp=False)
+    return CbfQp(config, solver=solver)
 
 
 def configs():
@@ -88,7 +104,7 @@ def _overlaps(a, b) -> bool:
 
 
 def measure(config_name, solver, num_obstacles, dense, episodes, steps, seed):
-    qp = CbfQp(configs()[config_name], solver=solver)
+    qp = make_filter(configs()[config_name], solver)
     rng = np.random.default_rng(seed)
     wall, cpu, certify, solved, stops, certificates = [], [], [], 0, 0, {}
     for episode in range(-1, episodes):  # episode -1 warms up (kernels, solver libraries)
@@ -175,7 +191,7 @@ def body_scene(rng, body, num_obstacles):
 def measure_body(robot_body, solver, num_obstacles, episodes, steps, seed):
     body = _panda_body()
     config = libero_filter_config(robot_body=robot_body)
-    qp = CbfQp(config, solver=solver)
+    qp = make_filter(config, solver)
     rng = np.random.default_rng(seed)
     for episode in range(-1, episodes):  # episode -1 warms up (kernels, solver libraries)
         if episode <= 0:
@@ -315,7 +331,12 @@ def main(argv=None):
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--steps", type=int, default=80)
     parser.add_argument("--obstacles", default="1,10,50")
-    parser.add_argument("--solvers", default="osqp")
+    parser.add_argument(
+        "--solvers",
+        default="active_set,osqp",
+        help="active_set (the default filter: compiled first, OSQP behind) and/or Drake solvers "
+        "used every step (osqp, clarabel, ...)",
+    )
     parser.add_argument("--configs", default="point,gripper")
     parser.add_argument("--scenes", choices=("dense", "sparse", "both"), default="both")
     parser.add_argument(

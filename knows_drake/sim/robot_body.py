@@ -44,6 +44,7 @@ CALIBRATION_ROUND_UP = 0.003  # m added to every fitted semi-axis (then rounded 
 FINGER_STEP_TRAVEL = 0.006  # m: a finger moves at most 4.9 mm per control step (measured)
 ARM_LINK_MARGIN = 0.003  # m added to each link's semi-axes: the one-step prediction's error
 # against LIBERO's OSC, p99 over expert and noisy-expert episodes (benchmarks/arm_prediction.py)
+SINGULAR_LINK_MARGIN = 0.005  # m, instead, below SINGULAR_VALUE_FLOOR: the error's largest there
 
 # [m per rad] Below this smallest singular value of E's Jacobian (the wrist singularity, joints 5
 # and 7 aligned) the links' one-step prediction does not hold: the joint motion that tracks an
@@ -254,7 +255,8 @@ class RobotBodyModel:
 
     `parts(q_arm, q_gripper)` -> the gripper parts and the arm links (RobotPart, in W), with
     each link's motion Jacobian J_PE at that configuration; each link's ellipsoid is grown by
-    `link_margin` for the prediction's error. Not thread-safe (one MjData).
+    `link_margin` for the prediction's error (`singular_link_margin` where E's Jacobian is within
+    SINGULAR_VALUE_FLOOR of singular). Not thread-safe (one MjData).
     """
 
     def __init__(
@@ -265,6 +267,7 @@ class RobotBodyModel:
         gripper: Mapping[str, PartShape] | None = None,
         link_shapes: Mapping[str, PartShape] | None = None,
         link_margin: float = ARM_LINK_MARGIN,
+        singular_link_margin: float | None = None,
     ):
         import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
@@ -283,6 +286,12 @@ class RobotBodyModel:
             link_shapes = calibrate_link_shapes(m, self._data, links)
         self._link_shapes = dict(link_shapes)
         self._link_margin = float(link_margin)
+        # Scaled with the margin given (a margin of 0 for the true shapes stays 0).
+        self._singular_link_margin = float(
+            link_margin * SINGULAR_LINK_MARGIN / ARM_LINK_MARGIN
+            if singular_link_margin is None
+            else singular_link_margin
+        )
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
         self._M = np.zeros((m.nv, m.nv))
@@ -346,9 +355,11 @@ class RobotBodyModel:
         self._mujoco.mj_fullM(self._model, self._M, self._data.qM)
         return self._M[np.ix_(self._dof_arm, self._dof_arm)].copy()
 
-    def joint_step_map(self) -> np.ndarray:
-        """Jbar (7, 6): joint motion per end-effector motion, M^-1 J^T (J M^-1 J^T)^-1."""
-        J = self.end_effector_jacobian()
+    def joint_step_map(self, J=None) -> np.ndarray:
+        """Jbar (7, 6): joint motion per end-effector motion, M^-1 J^T (J M^-1 J^T)^-1 (J: E's
+        Jacobian, if already evaluated at the last configuration)."""
+        if J is None:
+            J = self.end_effector_jacobian()
         M_inv_Jt = np.linalg.solve(self.arm_mass_matrix(), J.T)
         return M_inv_Jt @ np.linalg.inv(J @ M_inv_Jt)
 
@@ -374,14 +385,17 @@ class RobotBodyModel:
         parts = list(gripper_parts(p_WE, R_WE, q_gripper, self._gripper))
         if not arm:
             return tuple(parts)
-        Jbar = self.joint_step_map()
+        J = self.end_effector_jacobian()
+        Jbar = self.joint_step_map(J)
+        near_singular = np.linalg.svd(J, compute_uv=False)[-1] < SINGULAR_VALUE_FLOOR
+        margin = self._singular_link_margin if near_singular else self._link_margin
         for name, shape in self._link_shapes.items():
             body = self._link_bodies[name]
             R_WB = self._data.xmat[body].reshape(3, 3)
             c = self._data.xpos[body] + R_WB @ np.array(shape.p_FC)
             self._mujoco.mj_jac(self._model, self._data, self._jacp, self._jacr, c, body)
             J_C = np.vstack([self._jacp[:, self._dof_arm], self._jacr[:, self._dof_arm]])
-            semi_axes = np.array(shape.semi_axes) + self._link_margin
+            semi_axes = np.array(shape.semi_axes) + margin
             parts.append(RobotPart(name, Ellipsoid(c, R_WB @ shape.R_FC, semi_axes), J_C @ Jbar))
         return tuple(parts)
 
