@@ -153,10 +153,9 @@ def main():
                 round(float(x), 3) for x in np.percentile(errors, [50, 95, 100])
             ],
         }
-        print(
-            f"links on the {len(near)} part-steps below the floor: kinematic p50 / p95 / max "
-            f"{' / '.join(f'{x:.3f}' for x in table['links_below_floor']['kinematic_p50_p95_max'])} mm"
-        )
+        quantiles = " / ".join(f"{x:.3f}" for x in np.percentile(errors, [50, 95, 100]))
+        print(f"links on the {len(near)} part-steps below the floor: kinematic p50 / p95 / max "
+              f"{quantiles} mm")  # fmt: skip
     if args.json:
         with open(args.json, "a") as f:
             f.write(json.dumps({"episodes": args.episodes, "noise": args.noise, **table}) + "\n")
