@@ -223,7 +223,7 @@ def _best_normal(start, d, Q_R, Q_O, target, max_iterations, n, scratch):
         r1 = t1[0] * g[0] + t1[1] * g[1] + t1[2] * g[2]
         r2 = t2[0] * g[0] + t2[1] * g[1] + t2[2] * g[2]
         gradient_norm = np.sqrt(r1 * r1 + r2 * r2)
-        if gradient_norm < 1e-13:
+        if gradient_norm < 1e-10:  # h then within ~1e-18 m of its maximum along the sphere
             break
         # M = -(Riemannian Hessian) = -P (H - f I) P on the tangent plane; positive definite
         # where h > 0 (H is negative semidefinite), shifted where it is not.
