@@ -36,12 +36,24 @@
   pass, and of the expert's LAST denoising step (each step overwrites the previous one). The
   chunk carries them as `Pi05LayerInputs`; `knows_drake.attention.extraction.pi05_grid`
   recomputes a head's grid from them.
+* Compiled inference (`compile_mode`, one of PI05_COMPILE_MODES; default "none", the eager path
+  above): the chunk runs as one static function of tensors (`pi05_compiled.StaticChunk`: the
+  same modules in lerobot's order, bitwise equal to the eager path when uncompiled) under
+  torch.compile ("default", "reduce-overhead", "max-autotune") or recorded into one CUDA graph
+  ("cudagraphs"). The noise is a graph input; the hooked layers' attention inputs are graph
+  outputs (no hooks fire), cloned out of graph memory. Warm-up (compile / capture) runs once,
+  at construction, on a blank observation; its time is `warmup_s`. The attention kernel is
+  fixed then, and a call at other shapes (noise, batch, tokens) is refused with
+  `Pi05CompileError` instead of recompiling. `attention_reader` then recomputes the one head
+  through a compiled / captured function of its own (`pi05_compiled.CompiledGrid`, warmed up
+  when the reader is made, `extraction_warmup_s`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -50,7 +62,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from knows_drake.attention.extraction import Pi05LayerInputs, pi05_grid
+from knows_drake.attention.extraction import Pi05LayerInputs, _pi05_context, pi05_grid
 from knows_drake.policies.interface import (
     ACTION_SIZE,
     STATE_SIZE,
@@ -58,16 +70,25 @@ from knows_drake.policies.interface import (
     Observation,
     TokenLayout,
 )
+from knows_drake.policies.pi05_compiled import (
+    CompiledChunk,
+    CompiledGrid,
+    Pi05CompileError,
+    sdpa_mask,
+)
 from knows_drake.policies.pi05_config import (
     AGENTVIEW_KEY,
     CAMERA_KEYS,
     IMAGE_SIZE,
     PI05_ATTENTION_KERNELS,
+    PI05_COMPILE_MODES,
     STATE_KEY,
     TASK_KEY,
     WEIGHTS_FILE,
     WRIST_KEY,
 )
+
+logger = logging.getLogger(__name__)
 
 
 class Pi05WeightsError(RuntimeError):
@@ -300,27 +321,16 @@ def check_normalisation(preprocessor, postprocessor, config) -> None:
 # ------------------------------------------------------------------ the policy interface
 
 
-def sdpa_mask(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """lerobot's float32 additive mask (0 / -2.38e38) in the attention's compute dtype.
-
-    On CUDA, SDPA's memory-efficient kernel (the one that takes a mask) refuses a bias whose
-    dtype differs from the query's ("invalid dtype for bias - should match query's dtype"); the
-    eager path simply promotes. Masked entries stay finite (clamped to the dtype's lowest), so a
-    query row with no visible key (lerobot's padded language tokens) keeps finite logits, as in
-    fp32, instead of turning into NaN.
-    """
-    return mask.to(dtype).clamp_min(torch.finfo(dtype).min)
-
-
 class Pi05Policy:
     """The Policy interface over lerobot's PI05Policy (see the module docstring).
 
     `policy` is a PI05Policy; `preprocessor` / `postprocessor` its lerobot pipelines.
     `hooked_layers`: layer indices (or "all") whose attention inputs each chunk carries.
     `attention`: "sdpa" (fused, default) or "eager" (lerobot's); it may be changed between
-    calls. `seed`: the noise seed applied at each reset(). `clip`: clip actions to [-1, 1].
-    The wrapper hooks the PI05Policy's attention modules: one wrapper per PI05Policy at a time
-    (close() removes the hooks).
+    calls, except under a compiled mode. `seed`: the noise seed applied at each reset(). `clip`:
+    clip actions to [-1, 1]. `compile_mode`: one of PI05_COMPILE_MODES ("none": lerobot's eager
+    path; see the module docstring), warmed up here. The wrapper hooks the PI05Policy's
+    attention modules: one wrapper per PI05Policy at a time (close() removes the hooks).
     """
 
     def __init__(
@@ -333,7 +343,12 @@ class Pi05Policy:
         attention: str = "sdpa",
         seed: int = 0,
         clip: bool = True,
+        compile_mode: str = "none",
     ):
+        if compile_mode not in PI05_COMPILE_MODES:
+            raise ValueError(
+                f"compile_mode must be one of {PI05_COMPILE_MODES}, got {compile_mode!r}"
+            )
         if getattr(policy, "_knows_drake_wrapper", False):
             raise ValueError("this PI05Policy is already wrapped: close() the other Pi05Policy")
         self.policy = policy.eval()
@@ -375,6 +390,18 @@ class Pi05Policy:
         self._cast_mask = None
         policy._knows_drake_wrapper = True
         self.reset()
+        self.compile_mode = compile_mode
+        self._compiled: CompiledChunk | None = None
+        self._warmup_inputs: dict[int, Pi05LayerInputs] = {}
+        self._warmup_prefix_length: int | None = None
+        self.warmup_s: float | None = None
+        self.extraction_warmup_s: dict[tuple[int, int, str], float] = {}
+        if compile_mode != "none":
+            try:
+                self._warm_up()
+            except BaseException:
+                self.close()
+                raise
 
     # -------------------------------------------------------------- construction
 
@@ -392,7 +419,7 @@ class Pi05Policy:
     ) -> Pi05Policy:
         """From a checkpoint folder or hub id (e.g. lerobot/pi05_libero_finetuned), weights
         and normalisation statistics verified (Pi05WeightsError otherwise); `options` as
-        Pi05Policy's (hooked_layers, attention, seed, clip)."""
+        Pi05Policy's (hooked_layers, attention, seed, clip, compile_mode)."""
         policy = load_pi05_weights(
             pretrained,
             device=device,
@@ -419,7 +446,52 @@ class Pi05Policy:
         for handle in self._handles:
             handle.remove()
         self._handles = []
+        self._compiled = None  # its graphs' memory goes with it
+        self._warmup_inputs = {}
         self.policy._knows_drake_wrapper = False
+
+    # -------------------------------------------------------------- compiled inference
+
+    def _warm_up(self) -> None:
+        """Compile / capture the chunk at the shapes of a blank observation (all observations
+        give the same: images resized to the checkpoint's resolution, language padded to the
+        tokenizer's max length) with zero noise (the seeded generator is not advanced)."""
+        resolution = self.config.image_resolution[0]
+        blank = np.zeros((resolution, resolution, 3), np.uint8)
+        observation = Observation(blank, blank, np.zeros(STATE_SIZE), "warm up")
+        batch = self.preprocessor(observation_to_batch(observation, image_size=resolution))
+        shape = (1, self.config.chunk_size, self.config.max_action_dim)
+        noise = torch.zeros(shape, dtype=torch.float32, device=self.device)
+        compiled = CompiledChunk(
+            self.policy,
+            mode=self.compile_mode,
+            hooked_layers=self.hooked_layers,
+            attention=self.attention,
+        )
+        self.warmup_s = compiled.warm_up(batch, noise)
+        self._compiled = compiled
+        _, self._warmup_inputs = compiled(batch, noise)
+        self._warmup_prefix_length = self._prefix_length(batch)
+        logger.info(
+            "pi0.5 compile mode %r (%s attention): warm-up %.1f s",
+            self.compile_mode,
+            self.attention,
+            self.warmup_s,
+        )
+
+    @property
+    def compile_report(self) -> dict:
+        """The compile mode, the attention kernel, the warm-up seconds of the chunk and of each
+        (layer, head, camera) extractor made so far."""
+        return {
+            "compile_mode": self.compile_mode,
+            "attention": self.attention,
+            "warmup_s": self.warmup_s,
+            "extraction_warmup_s": {
+                f"{layer},{head},{camera}": seconds
+                for (layer, head, camera), seconds in self.extraction_warmup_s.items()
+            },
+        }
 
     # -------------------------------------------------------------- layout
 
@@ -509,6 +581,12 @@ class Pi05Policy:
             raise ValueError(
                 f"attention must be one of {PI05_ATTENTION_KERNELS}, got {self.attention!r}"
             )
+        compiled = getattr(self, "_compiled", None)
+        if compiled is not None and self.attention != compiled.attention:
+            raise Pi05CompileError(
+                f"this policy was compiled (mode {self.compile_mode!r}) with {compiled.attention} "
+                f"attention; attention {self.attention!r} needs a new Pi05Policy"
+            )
 
     def reset(self, seed: int | None = None) -> None:
         """Start an episode: re-seed the noise generator (with `seed` if given, which then
@@ -534,16 +612,19 @@ class Pi05Policy:
         batch = self.preprocessor(observation_to_batch(observation, image_size=resolution))
         if noise is None:
             noise = self.next_noise()
-        self._captured, self._suffix_calls = {}, {}
-        try:
-            normalised = self.policy.predict_action_chunk(batch, noise=noise.to(self.device))
-        finally:
-            self._cast_mask = None
+        if self._compiled is not None:
+            normalised, layer_inputs = self._compiled(batch, noise.to(self.device))
+        else:
+            self._captured, self._suffix_calls = {}, {}
+            try:
+                normalised = self.policy.predict_action_chunk(batch, noise=noise.to(self.device))
+            finally:
+                self._cast_mask = None
+            layer_inputs = self._layer_inputs()
         actions = self.postprocessor(normalised)
         actions = actions[0].float().cpu()
         if self.clip:
             actions = actions.clamp(-1.0, 1.0)
-        layer_inputs = self._layer_inputs()
         prefix_length = (
             next(iter(layer_inputs.values())).prefix_hidden.shape[1]
             if layer_inputs
@@ -586,10 +667,36 @@ class Pi05Policy:
         if camera not in CAMERA_KEYS:
             raise ValueError(f"unknown camera {camera!r}; pi0.5 sees {sorted(CAMERA_KEYS)}")
 
-        def read_grid(chunk: ActionChunk, instruction: str) -> np.ndarray:
-            return grid_to_upright(pi05_grid(self.model, chunk, layer, head, camera=camera))
+        if self._compiled is None:
 
-        return read_grid
+            def read_grid(chunk: ActionChunk, instruction: str) -> np.ndarray:
+                return grid_to_upright(pi05_grid(self.model, chunk, layer, head, camera=camera))
+
+            return read_grid
+        layout = self._layout(self._warmup_prefix_length)
+        extractor = CompiledGrid(
+            self.model,
+            layer,
+            head,
+            layout.vision[camera],
+            layout.grid[camera],
+            mode=self.compile_mode,
+        )
+        self.extraction_warmup_s[(layer, head, camera)] = extractor.warm_up(
+            self._warmup_inputs[layer]
+        )
+
+        def read_compiled_grid(chunk: ActionChunk, instruction: str) -> np.ndarray:
+            chunk_layout, inputs = _pi05_context(chunk, layer, camera)
+            if tuple(chunk_layout.vision[camera]) != extractor.columns:
+                raise Pi05CompileError(
+                    f"the chunk's {camera} columns {chunk_layout.vision[camera]} are not the "
+                    f"{extractor.columns} the extractor was compiled for"
+                )
+            grid = extractor(inputs).cpu().numpy().astype(np.float64)
+            return grid_to_upright(grid)
+
+        return read_compiled_grid
 
 
 def time_inference(policy, observation: Observation, repeats: int = 10, warmup: int = 1) -> dict:
@@ -621,9 +728,11 @@ __all__ = [
     "AGENTVIEW_KEY",
     "CAMERA_KEYS",
     "IMAGE_SIZE",
+    "PI05_COMPILE_MODES",
     "STATE_KEY",
     "TASK_KEY",
     "WRIST_KEY",
+    "Pi05CompileError",
     "Pi05Policy",
     "Pi05WeightsError",
     "check_normalisation",
