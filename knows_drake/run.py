@@ -45,7 +45,7 @@ from knows_drake.evaluation import (
     run_watched,
 )
 from knows_drake.policies.loading import VLA_DEFAULTS, vla_kind
-from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
+from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS, PI05_COMPILE_MODES
 from knows_drake.values import ROBOT_BODIES
 from knows_drake.visualization import EpisodeVisualization
 
@@ -88,6 +88,12 @@ def parse_args(argv=None) -> EvaluationOptions:
         "--attention-kernels", choices=PI05_ATTENTION_KERNELS, default="sdpa",
         help="pi0.5: fused SDPA attention or lerobot's eager attention (same actions within "
         "bf16 rounding; extraction works under both)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--compile", choices=PI05_COMPILE_MODES, default="none", dest="compile_mode",
+        help="pi0.5: run each chunk compiled (torch.compile modes) or as one CUDA graph "
+        "(cudagraphs, CUDA only), warmed up once when the policy loads; none: lerobot's eager "
+        "path. Extraction works under all",
     )  # fmt: skip
     parser.add_argument(
         "--workers", type=int, default=1,
@@ -156,6 +162,11 @@ def parse_args(argv=None) -> EvaluationOptions:
         attention_unit = (layer, head)
     if args.attention_kernels != "sdpa" and kind != "pi05":
         fail(f"--attention-kernels applies to pi0.5 only, not --policy {args.policy}")
+    if args.compile_mode != "none" and kind != "pi05":
+        fail(
+            f"--compile applies to pi0.5 in this process only, not --policy {args.policy} (a "
+            "policy server takes its own --compile)"
+        )
     if reads_attention and kind == "pi05" and attention_unit is None:
         fail("method knows with pi0.5 needs --attention-unit LAYER,HEAD")
     if attention_unit is None and (problem := missing_attention_unit(args.policy, methods)):
@@ -193,6 +204,7 @@ def parse_args(argv=None) -> EvaluationOptions:
         attention_unit=attention_unit,
         device=args.device,
         attention_kernels=args.attention_kernels,
+        compile_mode=args.compile_mode,
         workers=args.workers,
         results=args.results,
         safelibero_root=args.safelibero_root,

@@ -394,8 +394,12 @@ def test_the_cli_serves_a_checkpoint_and_a_killed_server_errors_the_episode(poli
         process.wait(5)
 
 
-def test_the_cli_refuses_attention_kernels_for_the_house_vla(capsys):
+def test_the_cli_refuses_attention_kernels_and_compile_for_the_house_vla(capsys):
     with pytest.raises(SystemExit) as stopped:
         server_main(["--policy", "house", "--attention-kernels", "eager", "--port", "0"])
     assert stopped.value.code == 2
     assert "--attention-kernels applies to pi0.5 only" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stopped:
+        server_main(["--policy", "house", "--compile", "cudagraphs", "--port", "0"])
+    assert stopped.value.code == 2
+    assert "--compile applies to pi0.5 only" in capsys.readouterr().err

@@ -32,6 +32,8 @@ def test_defaults_are_sensible():
     assert options.attention_kernels == "sdpa"
     pi05 = ["--policy", "lerobot/pi05_libero_finetuned"]  # a hub id: parsed, not loaded
     assert parse_args([*pi05, "--attention-kernels", "eager"]).attention_kernels == "eager"
+    assert options.compile_mode == "none"
+    assert parse_args([*pi05, "--compile", "cudagraphs"]).compile_mode == "cudagraphs"
 
 
 @pytest.mark.parametrize(
@@ -50,6 +52,8 @@ def test_defaults_are_sensible():
         (["--initial-normal", "center"], "invalid choice: 'center'"),
         (["--attention-kernels", "eager"], "--attention-kernels applies to pi0.5 only"),
         (["--attention-kernels", "flash"], "invalid choice: 'flash'"),
+        (["--compile", "default"], "--compile applies to pi0.5 in this process only"),
+        (["--compile", "inductor"], "invalid choice: 'inductor'"),
     ],
 )
 def test_bad_arguments_get_one_line_errors(args, message):

@@ -93,8 +93,8 @@ class RunnerCache:
             self.scenes[key] = benchmark_scenarios.make_scene(scenario, image_size=image_size)
         return self.scenes[key]
 
-    def vla(self, name: str, *, device, hooked_layers, attention_kernels: str):
-        key = (name, device, hooked_layers, attention_kernels)
+    def vla(self, name: str, *, device, hooked_layers, attention_kernels: str, compile_mode="none"):
+        key = (name, device, hooked_layers, attention_kernels, compile_mode)
         if key not in self.vlas:
             if multiprocessing.parent_process() is not None:
                 # A pool worker: one episode per core, no oversubscription. torch is loaded by
@@ -103,7 +103,11 @@ class RunnerCache:
 
                 torch.set_num_threads(1)
             self.vlas[key] = load_vla(
-                name, device=device, hooked_layers=hooked_layers, attention=attention_kernels
+                name,
+                device=device,
+                hooked_layers=hooked_layers,
+                attention=attention_kernels,
+                compile_mode=compile_mode,
             )
         return self.vlas[key]
 
@@ -117,6 +121,7 @@ class RunnerCache:
         device=None,
         hooked_layers="all",
         attention_kernels: str = "sdpa",
+        compile_mode: str = "none",
     ) -> LeafSystem:
         """The policy as a LeafSystem whose input ports are named after the scene's outputs."""
         if name == "idle":
@@ -124,7 +129,7 @@ class RunnerCache:
         if vla_kind(name) is not None:
             vla = self.vla(
                 name, device=device, hooked_layers=hooked_layers,
-                attention_kernels=attention_kernels,
+                attention_kernels=attention_kernels, compile_mode=compile_mode,
             )  # fmt: skip
             return VlaPolicy(vla, scenario.instruction, actions_per_chunk=actions_per_chunk)
         if name != "expert":
@@ -167,7 +172,7 @@ class RunnerCache:
             actions_per_chunk=options.actions_per_chunk
             or default_actions_per_chunk(options.policy),
             device=options.device, hooked_layers=hooked,
-            attention_kernels=options.attention_kernels,
+            attention_kernels=options.attention_kernels, compile_mode=options.compile_mode,
         )  # fmt: skip
         kwargs = {}
         if spec.filtered:

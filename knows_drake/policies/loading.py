@@ -18,7 +18,7 @@ import json
 import re
 from pathlib import Path
 
-from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
+from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS, PI05_COMPILE_MODES
 from knows_drake.policies.remote import RemotePolicy
 
 VLA_KINDS = ("house", "pi05", "remote")
@@ -91,14 +91,21 @@ def load_vla(
     device: str | None = None,
     hooked_layers="all",
     attention: str = "sdpa",
+    compile_mode: str = "none",
     local_files_only: bool = False,
 ):
     """The Policy that `name` names (see the module docstring); ValueError for a name that is
     none of them. `hooked_layers`: the layers whose inputs each chunk carries (for attention
-    extraction); `attention`: pi0.5's attention implementation ("sdpa" fused, or "eager")."""
+    extraction); `attention`: pi0.5's attention implementation ("sdpa" fused, or "eager");
+    `compile_mode`: pi0.5's compiled inference (PI05_COMPILE_MODES; "none": lerobot's eager
+    path), warmed up before this returns."""
     if attention not in PI05_ATTENTION_KERNELS:
         raise ValueError(f"attention must be one of {PI05_ATTENTION_KERNELS}, got {attention!r}")
+    if compile_mode not in PI05_COMPILE_MODES:
+        raise ValueError(f"compile_mode must be one of {PI05_COMPILE_MODES}, got {compile_mode!r}")
     kind = vla_kind(name)
+    if compile_mode != "none" and kind != "pi05":
+        raise ValueError(f"compile_mode applies to pi0.5 only, not {name!r}")
     if kind == "house":
         from knows_drake.policies.house_vla import load_house_policy  # lazy: torch
 
@@ -119,6 +126,7 @@ def load_vla(
             local_files_only=local_files_only,
             hooked_layers=hooked_layers,
             attention=attention,
+            compile_mode=compile_mode,
         )
     if kind == "remote":
         return RemotePolicy(name)

@@ -35,7 +35,7 @@ from websockets.sync.server import ServerConnection, serve
 
 from knows_drake.policies.interface import ACTION_SIZE, STATE_SIZE, Observation
 from knows_drake.policies.loading import load_vla, vla_kind
-from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS
+from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS, PI05_COMPILE_MODES
 from knows_drake.policies.wire import (
     ACTIONS_KEY,
     ATTENTION_KEY,
@@ -348,6 +348,11 @@ def main(argv=None) -> None:
         help="pi0.5: fused SDPA attention or lerobot's eager attention",
     )  # fmt: skip
     parser.add_argument(
+        "--compile", choices=PI05_COMPILE_MODES, default="none", dest="compile_mode",
+        help="pi0.5: run each chunk compiled (torch.compile modes) or as one CUDA graph "
+        "(cudagraphs, CUDA only), warmed up before serving; none: lerobot's eager path",
+    )  # fmt: skip
+    parser.add_argument(
         "--max-connections", type=int, default=8, help="connections served at a time"
     )
     arguments = parser.parse_args(argv)
@@ -358,6 +363,8 @@ def main(argv=None) -> None:
         parser.error(f"--policy {arguments.policy!r}: not a house-VLA or pi0.5 checkpoint")
     if arguments.attention_kernels != "sdpa" and kind != "pi05":
         parser.error("--attention-kernels applies to pi0.5 only")
+    if arguments.compile_mode != "none" and kind != "pi05":
+        parser.error("--compile applies to pi0.5 only")
     layer, head = arguments.attention_layer, arguments.attention_head
     if kind == "house":
         # lazy: torch, needed only once a model is served
@@ -391,20 +398,34 @@ def main(argv=None) -> None:
                 device=arguments.device,
                 hooked_layers=hooked,
                 attention=arguments.attention_kernels,
+                compile_mode=arguments.compile_mode,
             )
         except (Pi05WeightsError, OSError, ValueError) as error:
             parser.error(f"--policy {checkpoint}: {error}")
+    metadata = {"checkpoint": str(checkpoint)}
+    if kind == "pi05":
+        metadata["compile_mode"] = arguments.compile_mode
     try:
         server = PolicyServer(
             policy,
             host=arguments.host,
             port=arguments.port,
-            metadata={"checkpoint": str(checkpoint)},
+            metadata=metadata,
             attention_unit=(layer, head) if reads_attention else None,
             max_connections=arguments.max_connections,
         )
     except ValueError as error:  # e.g. an attention unit the model does not have
         parser.error(str(error))
+    report = getattr(policy, "compile_report", None)
+    if report is not None and report["compile_mode"] != "none":  # on stderr: stdout's first
+        extraction = ", ".join(f"{s:.1f} s" for s in report["extraction_warmup_s"].values())
+        logger.info(  # line stays "serving on URI"
+            "pi0.5 compiled (%s, %s attention): warm-up %.1f s%s",
+            report["compile_mode"],
+            report["attention"],
+            report["warmup_s"],
+            f", extraction {extraction}" if extraction else "",
+        )
     print(f"serving on {server.uri}", flush=True)
     try:
         server.serve_forever()
