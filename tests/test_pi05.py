@@ -367,13 +367,27 @@ def test_the_latency_benchmark_runs_on_a_tiny_model(tmp_path):
     main = load_script("pi05_latency.py").main
 
     results = tmp_path / "pi05_latency.json"
-    args = ["--size", "tiny", "--device", "cpu", "--dtype", "float32", "--repeats", "1"]
-    assert main([*args, "--warmup", "0", "--results", str(results)]) == 0
-    rows = json.loads(results.read_text())["rows"]
+    args = ["--size", "tiny", "--device", "cpu", "--dtype", "float32", "--steps", "2"]
+    args += ["--repeats", "1", "--warmup", "0", "--extraction-repeats", "1"]
+    args += ["--modes", "eager,sdpa,cudagraphs", "--check-dtype", "bfloat16"]
+    assert main([*args, "--results", str(results)]) == 0
+    recorded = json.loads(results.read_text())
+    rows = recorded["rows"]
+    assert recorded["steps"] == 2 and recorded["check_dtype"] == "bfloat16"
     assert rows["eager"]["max_action_diff_vs_eager"] == 0.0
     assert rows["sdpa"]["max_action_diff_vs_eager"] < 1e-4
-    assert rows["extraction"]["grid_shape"] == [16, 16]
-    assert 0.0 < rows["extraction"]["grid_mass"] <= 1.0 + 1e-6
+    assert rows["eager"]["check"]["max_action_diff"] == 0.0  # eager against itself in bf16
+    assert rows["sdpa"]["check"]["max_action_diff"] < 0.05  # bf16 rounding
     for attention in ("eager", "sdpa"):  # the breakdown: preprocessing, profiled chunk
-        assert 0.0 < rows[attention]["preprocess_ms"] < rows[attention]["profiled_wall_ms"]
-        assert rows[attention]["gpu_kernel_ms"] is None  # on CPU
+        row = rows[attention]
+        assert (row["compile_mode"], row["attention"], row["warmup_s"]) == ("none", attention, None)
+        assert 0.0 < row["preprocess_ms"] < row["profiled_wall_ms"]
+        assert row["gpu_kernel_ms"] is None  # on CPU
+        extraction = row["extraction"]
+        assert extraction["grid_shape"] == [16, 16] and extraction["median_ms"] > 0
+        assert 0.0 < extraction["grid_mass"] <= 1.0 + 1e-6
+        assert extraction["max_grid_diff_vs_eager"] < 1e-6
+    # a mode this device cannot run is a row with its reason; the others still ran
+    assert "captures a CUDA graph" in rows["cudagraphs"]["error"]
+    with pytest.raises(SystemExit, match="2"):
+        main([*args, "--modes", "eager,magic"])

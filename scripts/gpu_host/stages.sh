@@ -14,7 +14,10 @@
 #   bash scripts/gpu_host/stages.sh sweep CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE \
 #     [sweep args, e.g. --actions-per-chunk 8]
 #   bash scripts/gpu_host/stages.sh latency CHECKPOINT    # house VLA, then full-size pi0.5
-#   bash scripts/gpu_host/stages.sh pi05-latency          # full-size pi0.5 only
+#   bash scripts/gpu_host/stages.sh pi05-latency [args]   # full-size pi0.5 only; args go to
+#     benchmarks/pi05_latency.py, e.g. --modes eager,cudagraphs; a later run adds its rows
+#     with --merge (the results live in /tmp/pi05_latency.json, copied to $OUT; PI05_SECONDS,
+#     default 560, bounds the benchmark so that the copy runs within a 600 s device run)
 # /tmp survives between runs of one warm lease, so an interrupted stage resumes (recording
 # keeps finished shards, training resumes from last.pt, result files are appended to).
 # Results are copied under $OUT as they finish.
@@ -70,8 +73,12 @@ case $stage in
     fi
     if [ "$stage" = latency ]; then
       python3 benchmarks/policy_latency.py --checkpoint "$1" 2>&1 | tail -8 | tee "$OUT/latency.txt"
+      shift
     fi
-    python3 benchmarks/pi05_latency.py --device cuda --results "$OUT/pi05_latency.json" 2>&1 |
-      grep -v Warning | tail -14 | tee "$OUT/pi05_latency.txt" ;;
+    # PI05_SECONDS: end before the device run's limit, so that the rows done still come back
+    timeout "${PI05_SECONDS:-560}" python3 benchmarks/pi05_latency.py --device cuda \
+      --results /tmp/pi05_latency.json "$@" 2>&1 |
+      grep -v Warning | tail -40 | tee "$OUT/pi05_latency.txt"
+    cp /tmp/pi05_latency.json "$OUT/" ;;
   *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
