@@ -13,10 +13,14 @@ from knows_drake.sim.robot_body import (
     FINGER_STEP_TRAVEL,
     GRIPPER_PART_BODIES,
     HAND_HALVES,
+    PANDA_HOME_Q,
+    SINGULAR_LINK_MARGIN,
+    SINGULAR_VALUE_FLOOR,
     RobotBodyModel,
     calibrate_gripper_parts,
     gripper_parts,
     half_space_points,
+    panda_model,
     part_geometry_points,
     rotation_vector,
 )
@@ -130,6 +134,29 @@ def test_non_finite_joints_raise(body, bad):
         body.parts(np.zeros(7), (bad, 0.0))
     with pytest.raises(ValueError, match="finite"):
         gripper_parts(np.zeros(3), np.eye(3), (0.0, bad))
+
+
+def test_links_grow_their_margin_near_a_singularity():
+    body = RobotBodyModel(panda_model())
+    # The elbow nearly straight and joints 5 and 7 nearly aligned: E's Jacobian is singular.
+    singular_q = np.array([0.0, 0.177, 0.0, -0.467, 0.0, 0.001, 0.992])
+    sizes = {}
+    for label, q in (("regular", np.array(PANDA_HOME_Q)), ("singular", singular_q)):
+        parts = {part.name: part for part in body.parts(q, np.zeros(2))}
+        sizes[label] = body.end_effector_min_singular_value(), parts
+    (regular_value, regular), (singular_value, singular) = sizes["regular"], sizes["singular"]
+    assert regular_value > SINGULAR_VALUE_FLOOR > singular_value
+    for name, shape in body.link_shapes.items():
+        np.testing.assert_allclose(
+            regular[name].ellipsoid.semi_axes, np.array(shape.semi_axes) + ARM_LINK_MARGIN
+        )
+        np.testing.assert_allclose(
+            singular[name].ellipsoid.semi_axes, np.array(shape.semi_axes) + SINGULAR_LINK_MARGIN
+        )
+    # The gripper's parts are rigid in E: no prediction, no margin to grow.
+    np.testing.assert_allclose(
+        singular["hand1"].ellipsoid.semi_axes, PANDA_GRIPPER_PARTS["hand1"].semi_axes
+    )
 
 
 def test_link_motion_prediction_against_the_osc(spatial_scene, body):
