@@ -103,6 +103,13 @@ class CbfQpFilter(LeafSystem):
     def qp(self) -> CbfQp:
         return self._qp
 
+    def carried_normals(self, root_context) -> dict[str, np.ndarray]:
+        """The virtual normals this filter carries into the tick of `root_context` (the
+        diagram's), from its discrete state: by obstacle name, or "part|obstacle" with a body
+        of parts. The tick refines each at the current pose (FilterStatus.plane_normals)."""
+        context = self.GetMyContextFromRoot(root_context)
+        return self._decode(context.get_discrete_state(self._normals).value())
+
     def _CalcResult(self, context, value):
         X_WE = self._X_WE.Eval(context)
         obstacles = self._obstacles.Eval(context) if self._obstacles.HasValue(context) else ()

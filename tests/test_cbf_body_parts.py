@@ -65,6 +65,23 @@ def test_every_part_gets_its_own_row_and_the_status_names_it():
     assert set(result.normals) == {
         normal_key(part, obstacle) for part in ("hand", "link5") for obstacle in ("box", "far")
     }
+    # The status carries each pair's hyperplane: the plane of the box's barrier is the link's,
+    # halfway between the tangent planes h + margin apart (the spheres 9 cm apart: 1 cm gap).
+    assert status.planes.normals.shape == (4, 3)
+    n, point = status.plane("box")
+    np.testing.assert_allclose(n, [1, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(point, [-0.245, 0, 0], atol=1e-6)
+    assert status.plane_offset("box") == pytest.approx(-0.245, abs=1e-6)
+    assert status.barrier_values[0] == pytest.approx(0.01 - qp.config.safety_margin, abs=1e-6)
+    for part, ellipsoid in (("hand", hand.ellipsoid), ("link5", link.ellipsoid)):
+        for obstacle in (near_link, far):
+            n, point = status.plane(obstacle.name, part)
+            gaps = [np.sqrt(n @ e.shape_matrix @ n) for e in (ellipsoid, obstacle.ellipsoid)]
+            # From the plane to each tangent plane: the same distance, h(n) / 2 >= 0.
+            to_part = n @ (ellipsoid.center - point) - gaps[0]
+            to_obstacle = n @ (point - obstacle.ellipsoid.center) - gaps[1]
+            assert to_part == pytest.approx(to_obstacle, abs=1e-12) and to_part > 0
+    assert status.plane("box", "elbow") is None and status.plane("nothing") is None
 
 
 @pytest.mark.parametrize(

@@ -29,6 +29,12 @@ def _visible(meshcat, path) -> bool:
     return _unpack(meshcat._GetPackedProperty(path, "visible"))["value"]
 
 
+def _plane_drawn(meshcat, path) -> tuple[np.ndarray, np.ndarray]:
+    """(normal, centre) of a plane patch as Meshcat holds it: the patch's z axis and origin."""
+    matrix = np.array(_unpack(meshcat._GetPackedTransform(path))["matrix"]).reshape(4, 4).T
+    return matrix[:3, 2], matrix[:3, 3]
+
+
 @pytest.fixture(scope="module")
 def spatial_level_one():
     """Spatial task 0, level I, episode 0 cut to a few steps, its scene and the scripted
@@ -258,12 +264,13 @@ def test_wilson_interval_and_table1_figure(tmp_path):
 
 
 def test_drawing_shows_each_robot_part_and_the_nearest_parts_plane():
-    """A robot body of several parts draws each one; an obstacle's plane separates it from
-    the part nearest to it, and only while its barrier is within range."""
+    """A robot body of several parts draws each one; an obstacle's plane is the one the
+    filter's status carries for the part nearest to it, drawn only while its barrier is within
+    range (even where it is not the best separating plane: the drawing recomputes nothing)."""
     from pydrake.geometry import Meshcat
     from pydrake.math import RigidTransform
 
-    from knows_drake.cbf import FilterStatus, Obstacle
+    from knows_drake.cbf import FilterStatus, Obstacle, SeparatingPlanes
     from knows_drake.values import RobotBody, RobotPart
     from knows_drake.visualization.meshcat_drawing import MeshcatFilterDrawing
     from knows_drake.visualization.probe import FilterView
@@ -276,15 +283,29 @@ def test_drawing_shows_each_robot_part_and_the_nearest_parts_plane():
     meshcat = Meshcat()
     drawing = MeshcatFilterDrawing(meshcat)
 
-    def view(time, h):
+    # The filter's planes per (part, obstacle): the hand's, and the finger's (nearest), whose
+    # normal is tilted 0.2 rad from the best separating one (+z).
+    tilted = np.array([np.sin(0.2), 0.0, np.cos(0.2)])
+    planes = SeparatingPlanes(
+        normals=np.array([[0.0, 0.0, 1.0], tilted]),
+        part_centers=np.array([hand.center, finger.center]),
+        part_shapes=np.array([hand.shape_matrix, finger.shape_matrix]),
+        obstacle_centers=np.array([mug.ellipsoid.center]),
+        obstacle_shapes=np.array([mug.ellipsoid.shape_matrix]),
+    )
+
+    def view(time, h, with_planes=True):
+        status = FilterStatus(
+            obstacle_names=("mug",), barrier_values=(h,), active_obstacles=("mug",),
+            part_names=("hand", "finger1"), barrier_parts=("finger1",),
+            planes=planes if with_planes else None,
+        )  # fmt: skip
         return FilterView(
             time=time, X_WE=RigidTransform([0.0, 0.0, 0.3]), ee_shape=None,
             nominal_action=np.array([0, 0, -1.0, 0, 0, 0, -1]),
             safe_action=np.array([0, 0, -0.2, 0, 0, 0, -1]),
-            filter_status=FilterStatus(obstacle_names=("mug",), barrier_values=(h,),
-                                       active_obstacles=("mug",)),
-            obstacles=(mug,), tracked_objects=(), target_estimate=None, attention=None,
-            robot_body=body,
+            filter_status=status, obstacles=(mug,), tracked_objects=(), target_estimate=None,
+            attention=None, robot_body=body,
         )  # fmt: skip
 
     drawing.Draw(view(0.0, 0.5))  # far: no plane
@@ -293,11 +314,97 @@ def test_drawing_shows_each_robot_part_and_the_nearest_parts_plane():
     for part in ("hand", "finger1"):
         assert _visible(meshcat, f"/knows/body/{part}/shape/free")
     assert _visible(meshcat, "/knows/planes/mug") and _visible(meshcat, "/knows/planes/mug/active")
-    # Halfway between the finger (bottom at z = 0.18) and the mug (top at z = 0.14).
-    np.testing.assert_allclose(_translation(meshcat, "/knows/planes/mug"), [0, 0, 0.16], atol=1e-4)
+    # Through the midpoint of the support points along it: the finger's (radius 2 cm, at
+    # z = 0.2) and the mug's (radius 4 cm, at z = 0.1).
+    normal, centre = _plane_drawn(meshcat, "/knows/planes/mug")
+    np.testing.assert_allclose(normal, tilted, atol=1e-12)
+    np.testing.assert_allclose(centre, [0, 0, 0.15] + 0.01 * tilted, atol=1e-12)
+    drawing.Draw(view(0.1, 0.04, with_planes=False))  # a status without planes: none drawn
+    assert not _visible(meshcat, "/knows/planes/mug")
     # The filtered arrow is shorter than the nominal one: the scale of its shaft.
     shaft = _unpack(meshcat._GetPackedProperty("/knows/actions/filtered/shaft", "scale"))
     assert shaft["value"][2] == pytest.approx(0.2 * 0.05 * 4.0)
+
+
+def test_meshcat_draws_the_hyperplane_the_filter_carries():
+    """In the filter demo's closed loop (a kinematic end effector steered around two obstacles)
+    with the visualizer in the diagram, each tick's drawn plane is the filter's: the normal it
+    carries into the tick (its discrete state) refined at the current pose, as the filter
+    computes it from that state, through the point halfway between the tangent planes h apart."""
+    from pydrake.common.value import AbstractValue
+    from pydrake.geometry import Meshcat
+    from pydrake.math import RigidTransform
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantValueSource
+
+    from knows_drake.cbf import CbfQp
+    from knows_drake.diagrams.filter_demo import FilterDemoScenario
+    from knows_drake.systems.cbf_qp_filter import CbfQpFilter
+    from knows_drake.systems.kinematic import GoalReachingPolicy, KinematicEndEffector
+    from knows_drake.systems.meshcat_visualizer import EpisodeMeshcatVisualizer
+
+    scenario = FilterDemoScenario()
+    period = scenario.control_period
+    obstacles = tuple(spec.to_obstacle() for spec in scenario.obstacles)
+    builder = DiagramBuilder()
+    source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(obstacles)))
+    end_effector = builder.AddSystem(
+        KinematicEndEffector(RigidTransform(scenario.p_WE0), control_period=period)
+    )
+    policy = builder.AddSystem(GoalReachingPolicy(scenario.p_WG))
+    cbf = builder.AddSystem(CbfQpFilter(scenario.filter, control_period=period))
+    meshcat = Meshcat()
+    visualizer = builder.AddSystem(
+        EpisodeMeshcatVisualizer(meshcat, filter_config=scenario.filter, plane_range=1.0)
+    )
+    X_WE = end_effector.GetOutputPort("X_WE")
+    for port, system, name in (
+        (X_WE, policy, "X_WE"), (X_WE, cbf, "X_WE"), (X_WE, visualizer, "X_WE"),
+        (policy.GetOutputPort("nominal_action"), cbf, "nominal_action"),
+        (policy.GetOutputPort("nominal_action"), visualizer, "nominal_action"),
+        (source.get_output_port(), cbf, "obstacles"),
+        (source.get_output_port(), visualizer, "obstacles"),
+        (cbf.GetOutputPort("safe_action"), end_effector, "action"),
+        (cbf.GetOutputPort("safe_action"), visualizer, "safe_action"),
+        (cbf.GetOutputPort("status"), visualizer, "filter_status"),
+    ):  # fmt: skip
+        builder.Connect(port, system.GetInputPort(name))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    steered = 0
+    for step in range(1, 41):
+        # The publish at this tick has drawn it; its updates (the normals carried on) follow.
+        simulator.AdvanceTo(step * period)
+        context = simulator.get_context()
+        status = cbf.GetOutputPort("status").Eval(cbf.GetMyContextFromRoot(context))
+        carried = cbf.carried_normals(context)
+        assert set(carried) == {o.name for o in obstacles}  # from the ticks before
+        steered += status.certificate != "nominal"
+        # The filter's planes come from the normals it carries: the same inputs and carried
+        # normals give the same planes, bit for bit.
+        X = X_WE.Eval(end_effector.GetMyContextFromRoot(context))
+        nominal = policy.GetOutputPort("nominal_action").Eval(policy.GetMyContextFromRoot(context))
+        replay = CbfQp(scenario.filter).filter(
+            nominal, X.translation(), X.rotation().matrix(), obstacles, carried
+        )
+        np.testing.assert_array_equal(replay.status.planes.normals, status.planes.normals)
+        robot = cbf.qp.end_effector_ellipsoid(X.translation(), X.rotation().matrix())
+        for obstacle in obstacles:
+            n, point = status.plane(obstacle.name)
+            normal, centre = _plane_drawn(meshcat, f"{visualizer.prefix}/planes/{obstacle.name}")
+            np.testing.assert_allclose(normal, n, atol=1e-12)
+            np.testing.assert_allclose(centre, point, atol=1e-12)
+            # The plane lies halfway between the tangent planes, h + margin apart.
+            gap = [np.sqrt(n @ e.shape_matrix @ n) for e in (robot, obstacle.ellipsoid)]
+            h = status.barrier_values[status.obstacle_names.index(obstacle.name)]
+            assert n @ (robot.center - point) - gap[0] == pytest.approx(
+                (h + scenario.filter.safety_margin) / 2, abs=1e-12
+            )
+            assert n @ (point - obstacle.ellipsoid.center) - gap[1] == pytest.approx(
+                (h + scenario.filter.safety_margin) / 2, abs=1e-12
+            )
+    assert steered > 0  # the filter did steer: its planes mattered
 
 
 def test_run_command_watches_episodes_in_its_own_process():

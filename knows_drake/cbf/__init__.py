@@ -9,7 +9,14 @@ from knows_drake.cbf.barrier import (
     max_barrier,
     separating_normal,
 )
-from knows_drake.cbf.qp import CbfQp, CbfQpConfig, FilterResult, FilterStatus, Obstacle
+from knows_drake.cbf.qp import (
+    CbfQp,
+    CbfQpConfig,
+    FilterResult,
+    FilterStatus,
+    Obstacle,
+    SeparatingPlanes,
+)
 from knows_drake.cbf.solvers import available_solver_names, make_solver, solver_names
 
 __all__ = [
@@ -21,6 +28,7 @@ __all__ = [
     "FilterStatus",
     "Obstacle",
     "OscActionScaling",
+    "SeparatingPlanes",
     "available_solver_names",
     "barrier_value",
     "emergency_stop_action",

@@ -208,6 +208,32 @@ class Obstacle:
         object.__setattr__(self, "packed", packed)
 
 
+@dataclass(frozen=True, eq=False)
+class SeparatingPlanes:
+    """One filter step's hyperplanes, one per (part, obstacle) pair, parts outer and obstacles in
+    input order (as FilterResult.decision orders them): each pair's unit normal n, pointing from
+    the obstacle towards the part, is the one that step's row and barrier value use (the normal
+    the filter carried from the previous step, refined at the current pose), and the ellipsoids'
+    centres and shape matrices locate the plane along it. Held as the filter computed them
+    (nothing is copied per step); `point` derives a plane's position when asked."""
+
+    normals: np.ndarray  # (P * m, 3)
+    part_centers: np.ndarray  # (P, 3)
+    part_shapes: np.ndarray  # (P, 3, 3)
+    obstacle_centers: np.ndarray  # (m, 3)
+    obstacle_shapes: np.ndarray  # (m, 3, 3)
+
+    def point(self, k: int) -> np.ndarray:
+        """A point of pair k's hyperplane: halfway between the two ellipsoids' tangent planes
+        along n (the midpoint of their support points), which lie h(n) apart."""
+        m = len(self.obstacle_centers)
+        n = self.normals[k]
+        Q_R, Q_O = self.part_shapes[k // m], self.obstacle_shapes[k % m]
+        support_R = self.part_centers[k // m] - Q_R @ n / math.sqrt(n @ Q_R @ n)
+        support_O = self.obstacle_centers[k % m] + Q_O @ n / math.sqrt(n @ Q_O @ n)
+        return 0.5 * (support_R + support_O)
+
+
 @dataclass(frozen=True)
 class FilterStatus:
     """What the filter did in one step.
@@ -243,6 +269,9 @@ class FilterStatus:
             predicted_barrier_values are each obstacle's smallest over the parts).
         active_parts: the part of each active row, aligned with active_obstacles (an obstacle
             appears once per part whose row is tight).
+        planes: the hyperplane of each (part, obstacle) pair that this step's rows and barrier
+            values use (SeparatingPlanes; `plane` reads one); None where the step had none
+            (no obstacles, or an emergency stop on invalid input). Not compared in ==.
     """
 
     obstacle_names: tuple[str, ...] = ()
@@ -263,10 +292,30 @@ class FilterStatus:
     part_names: tuple[str, ...] = ()
     barrier_parts: tuple[str, ...] = ()
     active_parts: tuple[str, ...] = ()
+    planes: SeparatingPlanes | None = field(default=None, compare=False)
 
     @property
     def min_barrier(self) -> float:
         return min(self.barrier_values, default=float("inf"))
+
+    def plane(self, obstacle: str, part: str | None = None):
+        """(n, point) of the hyperplane {x : n . x = n . point} between `part` (default: the part
+        nearest `obstacle`, its barrier_parts entry) and `obstacle` this step, as (3,) arrays
+        (SeparatingPlanes.normals and .point); None where this status has none."""
+        if self.planes is None or obstacle not in self.obstacle_names:
+            return None
+        j = self.obstacle_names.index(obstacle)
+        if part is None:
+            part = self.barrier_parts[j] if self.barrier_parts else None
+        if part not in self.part_names:
+            return None
+        k = self.part_names.index(part) * len(self.obstacle_names) + j
+        return self.planes.normals[k].copy(), self.planes.point(k)
+
+    def plane_offset(self, obstacle: str, part: str | None = None) -> float | None:
+        """d of the hyperplane n . x = d of `plane(obstacle, part)`."""
+        plane = self.plane(obstacle, part)
+        return None if plane is None else float(plane[0] @ plane[1])
 
     @property
     def min_predicted_barrier(self) -> float:
@@ -771,6 +820,7 @@ class CbfQp:
             barrier_values=barrier_values,
             part_names=body.names,
             barrier_parts=barrier_parts,
+            planes=SeparatingPlanes(n_now, body.c, body.Q, centers, shapes),
         )
 
         def active(slack):

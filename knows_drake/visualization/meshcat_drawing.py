@@ -2,8 +2,9 @@
 
 The LIBERO physics lives in MuJoCo, so Meshcat shows the filter's own world: the end-effector
 ellipsoid R, every tracked (or snapshot) object ellipsoid coloured by its role this tick, the
-separating hyperplane of each barrier near its limit, and the nominal and filtered translation
-actions as arrows from the end effector.
+filter's own hyperplane of each barrier near its limit (the virtual normal it carries, as its
+status reports it), and the nominal and filtered translation actions as arrows from the end
+effector.
 
 Meshcat tree (all under `prefix`, default "/knows"):
     body/<part>/shape/{free,stopped}         the robot body the filter protects (its parts, or
@@ -32,7 +33,6 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.perception import PointCloud
 
 from knows_drake.cbf import CbfQp, CbfQpConfig
-from knows_drake.cbf.barrier import separating_normal
 from knows_drake.geometry import Ellipsoid
 from knows_drake.visualization.probe import FilterView
 from knows_drake.visualization.roles import ROLE_RGBA, ROLES, object_roles
@@ -60,10 +60,13 @@ class MeshcatFilterDrawing:
     obstacle). The task's objects and the scene's shapes are display settings
     (`SetTaskObjects`, `SetSceneGeometry`), like the Meshcat itself.
 
-    Hyperplanes: for every obstacle whose barrier value is below `plane_range` metres, the best
-    separating hyperplane between R and it (what the filter's virtual normal tracks), drawn
-    "active" when its row is tight at the QP's solution. Arrows: the commanded per-step motion
-    times `arrow_scale`.
+    Hyperplanes: for every obstacle whose barrier value is below `plane_range` metres, the
+    hyperplane the filter used this tick between it and the robot part nearest it
+    (FilterStatus.plane: the normal the filter carries for that (part, obstacle) pair, refined
+    at the current pose, through the point halfway between the two tangent planes), drawn
+    "active" when its row is tight at the QP's solution; none where the status carries no plane
+    (an emergency stop on invalid input). Arrows: the commanded per-step motion times
+    `arrow_scale`.
     """
 
     def __init__(
@@ -239,22 +242,15 @@ class MeshcatFilterDrawing:
             self._meshcat.SetProperty(self._path("objects", label), "visible", False, time)
 
         barriers = dict(zip(status.obstacle_names, status.barrier_values, strict=False))
-        by_name = {o.name: o for o in obstacles}
         for label in self._drawn:
             h = barriers.get(label, np.inf)
             path = self._path("planes", label)
-            if not shown or label not in by_name or not h < self._plane_range:
+            # The filter's plane against the part nearest the obstacle (R for one ellipsoid).
+            plane = status.plane(label) if h < self._plane_range else None
+            if plane is None:
                 self._meshcat.SetProperty(path, "visible", False, time)
                 continue
-            obstacle = by_name[label].ellipsoid
-            # Against the body's part nearest the obstacle (R itself for one ellipsoid).
-            part = min(shown.values(), key=lambda e: np.linalg.norm(e.center - obstacle.center))
-            try:
-                n = separating_normal(part, obstacle)
-            except RuntimeError:  # the SOCP failed: no plane to show this tick
-                self._meshcat.SetProperty(path, "visible", False, time)
-                continue
-            p = separating_point(part, obstacle, n)
+            n, p = plane
             self._meshcat.SetProperty(path, "visible", True, time)
             self._meshcat.SetTransform(
                 path, RigidTransform(RotationMatrix.MakeFromOneVector(n, 2), p), time
