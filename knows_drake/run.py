@@ -222,7 +222,9 @@ def add_watch_arguments(parser) -> None:
     parser.add_argument(
         "--video", type=Path, metavar="DIR",
         help="write one MP4 per episode into DIR: agent view and wrist with the ellipsoids, "
-        "the attention and the named target, and a strip of barrier values",
+        "the attention and the named target, and a strip of barrier values; its frames are "
+        "those that keep it within 12 %% of the episode's time (every step where the method "
+        "renders its cameras anyway), played in real time",
     )  # fmt: skip
 
 

@@ -198,6 +198,30 @@ def test_spatial_scene_steps_renders_and_matches_ground_truth(scene):
     assert scene.camera_info(WRIST).K[0, 0] < scene.camera_info(AGENTVIEW).K[0, 0]  # wider fovy
 
 
+def test_frustum_culling_changes_no_pixel(scene):
+    """Renders leave out the geoms out of view (the default): colour, depth and segmentation
+    of both cameras are the same bit for bit as with every geom drawn."""
+    assert scene.frustum_culling
+    rng = np.random.default_rng(3)
+    try:
+        for _ in range(3):
+            scene.step(np.r_[rng.uniform(-1, 1, 6), -1.0])
+            assert not scene.rendered(AGENTVIEW)
+            images = {}
+            for culled in (True, False):
+                scene.frustum_culling = culled
+                images[culled] = [
+                    (scene.rgb(camera), scene.depth(camera), scene.segmentation(camera))
+                    for camera in (AGENTVIEW, WRIST)
+                ]
+                assert scene.rendered(AGENTVIEW) and scene.rendered(WRIST)
+            for culled, unculled in zip(images[True], images[False], strict=True):
+                for a, b in zip(culled, unculled, strict=True):
+                    np.testing.assert_array_equal(a, b)
+    finally:
+        scene.frustum_culling = True
+
+
 @pytest.mark.parametrize("suite", ["libero_object", "libero_goal", "libero_10"])
 def test_each_suite_builds_steps_and_senses(suite):
     with build_scene(suite, cameras=(AGENTVIEW,)) as scene:

@@ -168,14 +168,54 @@ def test_episode_visualization_beside_a_built_diagram_records_html_and_video(
     assert _visible(meshcat, f"{prefix}/objects/{scenario.active_obstacle}/shape/obstacle")
     assert meshcat.HasPath(f"{prefix}/scene/table")
 
+    # The tracker renders both cameras at every tick: every step has its frame within the
+    # budget, from the tracker's images. The episode runs no tick at its last step, but the
+    # Meshcat drawing reads it (drawn before the video): the last frame is free too.
     frames, width, height = read_video(video)
-    assert frames == result.steps == scenario.max_steps
     assert (width, height) == (512, 256 + 80)
+    steps = viz.last_video.frame_steps
+    assert frames == len(steps) and result.steps == scenario.max_steps
+    assert steps[: result.steps - 1] == list(range(1, result.steps))
+    assert viz.last_video.renders == 0
+
+
+@pytest.mark.slow
+def test_video_of_a_method_that_renders_nothing(spatial_level_one, tmp_path):
+    """The naive method renders no camera: by default the video renders only the frames that
+    fit its budget (the first step's among them), stamped with their steps; with stride 1 it
+    renders every step."""
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.visualization import EpisodeVisualization
+    from knows_drake.visualization.video import frame_times, read_video
+
+    scenario, scene, expert = spatial_level_one
+    diagram = MakeSafeLiberoDiagram("naive", scene, expert())
+    runner = _runner_class()("naive", diagram, scene, "expert")
+    qp = diagram.GetSubsystemByName("cbf_qp_filter").qp
+    solve, solves = qp.filter, []
+    qp.filter = lambda *args, **kwargs: solves.append(1) or solve(*args, **kwargs)
+    for options in ({}, {"stride": 1}):
+        viz = EpisodeVisualization(video_dir=tmp_path / str(len(options)), video_options=options)
+        solves.clear()
+        result = viz.run(runner, scenario)
+        assert result.error == "" and viz.errors == []
+        # One filter step per tick the episode runs: the video evaluates none of its own
+        # (not the tick after the last step, which the episode never runs).
+        assert len(solves) == result.steps
+        video = viz.last_video
+        (path,) = viz.written
+        assert read_video(path) == (video.frames, 512, 336)
+        np.testing.assert_allclose(frame_times(path), (np.array(video.frame_steps) - 1) / 20)
+        assert video.frame_steps[0] == 1 and video.renders == 2 * video.frames
+        if options:
+            assert video.frame_steps == list(range(1, result.steps + 1))
+        else:
+            assert video.frames < result.steps
 
 
 def test_video_writer_round_trip(tmp_path):
     """Frames written through EpisodeVideo.write come back with their count and size."""
-    from knows_drake.visualization.video import EpisodeVideo, read_video
+    from knows_drake.visualization.video import EpisodeVideo, frame_times, read_video
 
     class NoDiagram:  # a diagram with none of SafeLIBERO's parts
         def HasSubsystemNamed(self, name):
@@ -195,6 +235,88 @@ def test_video_writer_round_trip(tmp_path):
     video.write(np.zeros((video.height, video.width, 3), np.uint8))
     with av.open(str(video.close())) as container:
         assert container.streams.video[0].average_rate == 5
+
+    # Frames stamped with their control steps play in real time, however they are spaced.
+    video = EpisodeVideo(tmp_path / "t.mp4", NoDiagram(), view_size=64, strip_height=32)
+    for step in (1, 2, 5, 13):
+        video.write(np.zeros((video.height, video.width, 3), np.uint8), step)
+    with pytest.raises(ValueError, match="not after"):
+        video.write(np.zeros((video.height, video.width, 3), np.uint8), 13)
+    path = video.close()
+    assert read_video(path) == (4, 128, 96) and video.frame_steps == [1, 2, 5, 13]
+    np.testing.assert_allclose(frame_times(path), [0.0, 0.05, 0.2, 0.6])
+
+
+class _BusyScene:
+    """A scene stand-in whose renders cost `render_s` of CPU, except at the steps where
+    something rendered its cameras already (`rendered`)."""
+
+    def __init__(self, render_s, prerendered_every):
+        from knows_drake.values import CameraInfo, Pose
+
+        K = np.array([[40.0, 0, 31.5], [0, 40.0, 31.5], [0, 0, 1]])
+        self.info = CameraInfo("c", 64, 64, 77.0, K, Pose(np.zeros(3), np.eye(3)),
+                               Pose(np.zeros(3), np.eye(3)), 0.01, 10.0)  # fmt: skip
+        self.render_s, self.every, self.step = render_s, prerendered_every, 0
+
+    def rendered(self, camera):
+        return self.step % self.every == 0
+
+    def rgb(self, camera):
+        if not self.rendered(camera):
+            _burn(self.render_s)
+        return np.zeros((64, 64, 3), np.uint8)
+
+    def camera_info(self, camera):
+        return self.info
+
+
+def _burn(seconds):
+    import time
+
+    end = time.process_time() + seconds
+    while time.process_time() < end:
+        pass
+
+
+def test_video_frames_fit_the_budget_and_take_the_steps_already_rendered(tmp_path):
+    """By default the video writes a frame where its cost keeps its own time within the budget:
+    the first step, every step whose cameras are rendered already (they cost the overlays
+    alone), and between them as the budget allows; the video plays in real time."""
+    from knows_drake.visualization.video import EpisodeVideo, frame_times, read_video
+
+    class NoDiagram:
+        def HasSubsystemNamed(self, name):
+            return False
+
+    class Context:
+        def get_time(self):
+            return 0.0
+
+    scene = _BusyScene(render_s=0.02, prerendered_every=5)  # 2 renders: 40 ms a frame
+    video = EpisodeVideo(tmp_path / "b.mp4", NoDiagram(), view_size=64, strip_height=32,
+                         budget=0.2)  # fmt: skip
+    steps = 80
+    for step in range(1, steps + 1):
+        scene.step = step
+        _burn(0.01)  # the episode's own step: 10 ms
+        video.on_step(step, scene, Context())
+    path = video.close()
+    assert read_video(path) == (video.frames, 128, 96)
+    np.testing.assert_allclose(frame_times(path), (np.array(video.frame_steps) - 1) / 20)
+    taken = set(video.frame_steps)
+    assert 1 in taken
+    free = {s for s in range(1, steps + 1) if s % 5 == 0}
+    # The first frame's renders are paid for by about step 25 (0.2 x 10 ms a step); from then
+    # on the steps already rendered have their frames (only overlays and encoding to pay),
+    # give or take one that a neighbour's load on the wall clock pushed out.
+    assert len({s for s in free if s >= 40} - taken) <= 1
+    # A frame that renders (40 ms) fits once 0.2 of the episode's time has paid for it.
+    costly = taken - free - {1}
+    assert 0 < len(costly) < 0.3 * (steps - len(free))
+    assert video.renders == 2 * len(taken - free)
+    own = video.cpu_s["rendering"] + video.cpu_s["drawing"] + video.cpu_s["encoding"]
+    assert own <= 0.2 * steps * 0.01 * 1.1 + 0.05  # the budget, give or take the first frame
 
 
 def test_roles_first_match_wins():

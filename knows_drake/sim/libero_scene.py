@@ -28,7 +28,11 @@ Conventions (all quantities in the MuJoCo world frame W, metres, radians):
 Rendering uses MuJoCo's own OpenGL renderer on the raw MjModel/MjData (robosuite's offscreen
 renderer is not created) with cheap settings (no multisampling, shadows or reflections), and
 only when asked: each camera is rendered at most once per step for colour and depth together
-(one pass yields both) and once for segmentation.
+(one pass yields both) and once for segmentation. With those settings each render also leaves
+out the geoms whose bounding spheres lie wholly outside the camera's view (frustum culling):
+`mjr_render` transforms every vertex it is given, seen or not, which on a software renderer
+(Mesa's llvmpipe) is most of a render's cost, and a geom out of view leaves no trace in the
+picture when nothing casts shadows or reflects (the images are the same bit for bit).
 
 Observations are read from a synchronised MjData: after `env.step` MuJoCo's derived quantities
 (body poses, contacts) are one physics substep (2 ms) behind qpos, so the scene runs `mj_forward`
@@ -106,6 +110,10 @@ def _gl_context_class():
     return GLContext
 
 
+_CULL_MARGIN = 1e-3
+"""[m] added to each geom's bounding radius before it is culled (rounding, never a seen pixel)."""
+
+
 class _OffscreenRenderer:
     """MuJoCo's OpenGL renderer with one pass for colour + depth and one for segmentation.
 
@@ -113,10 +121,12 @@ class _OffscreenRenderer:
     `mjr_render` halves the cost when both are wanted. Conversions match mujoco.Renderer's.
     """
 
-    def __init__(self, model, height: int, width: int, *, fast: bool):
+    def __init__(self, model, height: int, width: int, *, fast: bool, cull: bool | None = None):
         import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
 
         self._mujoco = mujoco
+        # Frustum culling leaves the picture unchanged only without shadows and reflections.
+        self.cull = fast if cull is None else bool(cull) and fast
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
             raise ValueError(
                 f"image size {height}x{width} exceeds the model's offscreen buffer "
@@ -163,10 +173,45 @@ class _OffscreenRenderer:
             mujoco.mjtCatBit.mjCAT_ALL,
             self._scene,
         )
+        if self.cull:
+            self._hide_geoms_out_of_view(data, camera_id)
         self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = segmentation
         self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = segmentation
         self._gl.make_current()
         mujoco.mjr_render(self._rect, self._scene, self._context)
+
+    def _hide_geoms_out_of_view(self, data, camera_id: int) -> None:
+        """Marks as mjGEOM_NONE (which mjr_render skips) every model geom of the scene whose
+        bounding sphere (geom_rbound about geom_xpos, as MuJoCo's collision broad phase uses it)
+        lies wholly outside the fixed camera's view frustum, near and far planes included."""
+        mujoco, scene = self._mujoco, self._scene
+        geom_object = mujoco.mjtObj.mjOBJ_GEOM
+        slots, ids = [], []
+        for i in range(scene.ngeom):
+            geom = scene.geoms[i]
+            if geom.objtype == geom_object:
+                slots.append(i)
+                ids.append(geom.objid)
+        if not ids:
+            return
+        ids = np.asarray(ids)
+        radius = self._model.geom_rbound[ids] + _CULL_MARGIN
+        # Centres in MuJoCo's camera frame (x right, y up, looking along -z).
+        R_WC = data.cam_xmat[camera_id].reshape(3, 3)
+        x, y, z = ((data.geom_xpos[ids] - data.cam_xpos[camera_id]) @ R_WC).T
+        depth = -z
+        ty = math.tan(math.radians(float(self._model.cam_fovy[camera_id])) / 2)
+        tx = ty * self._width / self._height
+        outside = (
+            (depth + radius < self.near)
+            | (depth - radius > self.far)
+            | ((np.abs(x) - tx * depth) / math.hypot(1.0, tx) > radius)
+            | ((np.abs(y) - ty * depth) / math.hypot(1.0, ty) > radius)
+        )
+        # rbound 0: a plane (unbounded) or a geom MuJoCo gives no bounding sphere: always drawn.
+        outside &= self._model.geom_rbound[ids] > 0
+        for k in np.flatnonzero(outside):
+            scene.geoms[slots[k]].type = mujoco.mjtGeom.mjGEOM_NONE
 
     def color_and_depth(self, data, camera_id: int) -> tuple[np.ndarray, np.ndarray]:
         self._render(data, camera_id, segmentation=False)
@@ -236,6 +281,7 @@ class LiberoScene:
             raise ValueError(f"image_size must be positive, got {image_size}")
         self._image_height, self._image_width = int(height), int(width)
         self._fast_rendering = fast_rendering
+        self._frustum_culling = True
         # OffScreenRenderEnv minus robosuite's renderer and camera observations: the scene
         # renders itself, only when asked. ignore_done: episode length is the caller's business.
         self._env = ControlEnv(
@@ -717,9 +763,31 @@ class LiberoScene:
     def _ensure_renderer(self) -> _OffscreenRenderer:
         if self._renderer is None:
             self._renderer = _OffscreenRenderer(
-                self._model, self._image_height, self._image_width, fast=self._fast_rendering
-            )
+                self._model, self._image_height, self._image_width, fast=self._fast_rendering,
+                cull=self._frustum_culling,
+            )  # fmt: skip
         return self._renderer
+
+    @property
+    def frustum_culling(self) -> bool:
+        """Whether renders leave out the geoms out of the camera's view (the default with
+        fast_rendering; it changes no pixel, only the cost). Settable, e.g. to measure it."""
+        if self._renderer is not None:
+            return self._renderer.cull
+        return self._frustum_culling and self._fast_rendering
+
+    @frustum_culling.setter
+    def frustum_culling(self, value: bool) -> None:
+        self._frustum_culling = bool(value)
+        if self._renderer is not None:
+            self._renderer.cull = self._frustum_culling and self._fast_rendering
+        # Images are rendered anew from now on (the same pixels: only what they cost differs).
+        self._color_cache, self._segmentation_cache = {}, {}
+
+    def rendered(self, camera: str) -> bool:
+        """Whether `camera`'s colour image of this step is rendered already (reading `rgb`
+        or `depth` now costs no render)."""
+        return self._camera_id(camera) is not None and camera in self._color_cache
 
     def camera_info(self, camera: str) -> CameraInfo:
         """Intrinsics and world pose of `camera` now (the wrist camera moves every step)."""

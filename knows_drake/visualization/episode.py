@@ -96,7 +96,7 @@ class EpisodeVisualization:
                 self._runner.diagram,
                 target=scenario.target_object,
                 destination=scenario.destination,
-                **self._video_options,
+                **{"max_steps": scenario.max_steps, **self._video_options},
             )
 
     def on_step(self, step: int, scene, context) -> None:

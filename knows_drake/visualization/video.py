@@ -6,6 +6,17 @@ intrinsics and pose, on the agent view the policy's attention heat map (KNOWS) a
 target, and below a strip of each obstacle's barrier value h over the last steps (the red line
 is h = 0: the plane no longer certifies the clearance). Written with PyAV (FFmpeg's libx264, the
 writer lerobot's video datasets use).
+
+What a frame costs is mostly its two camera renders (on a software renderer tens of
+milliseconds each, whatever the image size: the meshes' vertices, not the pixels, take the
+time), and those are free where the method reads both cameras at that step anyway (a tracker
+every step, a VLA at each chunk's inference): the scene renders each camera once per step and
+keeps the images. So by default the video chooses its frames to fit a budget: a frame is written
+when its cost (measured so far: renders it would add, overlays, encoding) keeps the video's own
+time within `budget` of the episode's, counted both in process CPU time and in wall time. Where
+the method renders every step that is every frame; where it renders nothing the video plays at
+a lower frame rate. Each frame is stamped with its control step, so the video plays in real
+time whatever frames it holds.
 """
 
 from __future__ import annotations
@@ -81,10 +92,22 @@ class EpisodeVideo:
         view_size: each view's side in the video (the renders are scaled up to it).
         strip_height: the barrier strip's height in pixels; strip_steps: the steps it spans.
         h_range: the barrier values (m) the strip spans, bottom to top.
-        fps: the control rate; stride: a frame every `stride` steps (the video plays at
-            fps / stride, in real time), for methods that render no camera themselves, where
-            the video's renders are most of its cost. The barrier strip keeps every step.
-        crf, preset: libx264's quality and speed.
+        fps: the control rate (frames are stamped with their step: the video plays in real
+            time).
+        stride: a frame every `stride` steps, whatever it costs; None (the default): the
+            frames that fit `budget`.
+        budget: with stride None, the share of the episode's time (CPU and wall, without the
+            video's own) that the video's own work may add: the renders it asks for, its
+            overlays and encoding. Frames whose images the step has rendered already cost only
+            the overlays and encoding, so they fit more often. The first step always has a
+            frame. The barrier strip keeps every step either way. The default leaves room
+            below a 20 % target for what the video slows down without being its own work
+            (benchmarks/RESULTS.md, "Episode video overhead").
+        max_steps: the episode's step limit. At the step an episode ends (this one, or the
+            task done: `scene.success()`) the runner evaluates no further tick, so neither does
+            the video: its last frame shows the previous tick's filter values.
+        crf, preset: libx264's quality and speed (one encoder thread: its time is the
+            video's, and the 2-core CPU is not oversubscribed).
     """
 
     def __init__(
@@ -100,7 +123,9 @@ class EpisodeVideo:
         strip_steps: int = 200,
         h_range: tuple[float, float] = (-0.02, 0.2),
         fps: float = 20.0,
-        stride: int = 1,
+        stride: int | None = None,
+        budget: float = 0.12,
+        max_steps: int | None = None,
         crf: int = 23,
         preset: str = "veryfast",
     ):
@@ -109,6 +134,8 @@ class EpisodeVideo:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._probe = DiagramProbe(diagram)
+        self._tick = None  # the last tick read
+        self._max_steps = max_steps
         self._task = (target, destination)
         self._cameras = cameras
         self._view = int(view_size) // 2 * 2
@@ -119,22 +146,34 @@ class EpisodeVideo:
         self._stops: list[int] = []
         self._grid = None  # the latest attention grid (held between inferences)
         self.frames = 0
-        if int(stride) < 1:
+        self.frame_steps: list[int] = []  # the control step of each frame written
+        if stride is not None and int(stride) < 1:
             raise ValueError(f"EpisodeVideo: stride must be at least 1, got {stride}")
-        self._stride = int(stride)
-        # Process CPU seconds per part: reading the tick (evaluations the diagram shares, and
-        # renders no one else asked for), drawing the overlays, encoding.
-        self.cpu_s = {"inputs": 0.0, "drawing": 0.0, "encoding": 0.0}
+        if not budget > 0:
+            raise ValueError(f"EpisodeVideo: budget must be positive, got {budget}")
+        self._stride = None if stride is None else int(stride)
+        self._budget = float(budget)
+        # Process CPU seconds (and wall seconds) per part: reading the tick (evaluations the
+        # diagram shares: not the video's own), the renders the video asks for (the cameras
+        # the step had not rendered), drawing the overlays, encoding.
+        self.cpu_s = {"reading": 0.0, "rendering": 0.0, "drawing": 0.0, "encoding": 0.0}
+        self.wall_s = dict.fromkeys(self.cpu_s, 0.0)
+        self.renders = 0  # camera renders the video asked for
+        self._start = (time.process_time(), time.perf_counter())
         self.width = self._view * len(cameras)
         self.height = self._view + self._strip_height
+        fps = Fraction(fps).limit_denominator(1000)
+        self._time_base = 1 / fps  # a frame's timestamp: its control step
         self._container = av.open(str(self.path), mode="w")
         self._stream = self._container.add_stream(
             "libx264",
-            rate=Fraction(fps).limit_denominator(1000) / self._stride,
-            options={"crf": str(crf), "preset": preset},
+            rate=fps / (self._stride or 1),
+            options={"crf": str(crf), "preset": preset, "threads": "1"},
         )
         self._stream.width, self._stream.height = self.width, self.height
         self._stream.pix_fmt = "yuv420p"
+        self._stream.codec_context.time_base = self._time_base
+        self._last_pts = -1
         self._av = av
 
     # ------------------------------------------------------------------ drawing
@@ -197,24 +236,75 @@ class EpisodeVideo:
         cv2.putText(strip, "h", (legend + 2, 10), _FONT, 0.3, _WHITE, 1, cv2.LINE_AA)
         return strip
 
+    # ------------------------------------------------------------------ choosing frames
+
+    def _own(self) -> tuple[float, float]:
+        """(CPU, wall) seconds of the video's own work so far."""
+        parts = ("rendering", "drawing", "encoding")
+        return sum(self.cpu_s[k] for k in parts), sum(self.wall_s[k] for k in parts)
+
+    def _fits_budget(self, scene) -> bool:
+        """Whether a frame now keeps the video's own time within the budget (both clocks),
+        its cost estimated from the frames and renders so far."""
+        if not self.frames:
+            return True
+        rendered = getattr(scene, "rendered", None)
+        missing = sum(1 for c in self._cameras if rendered is None or not rendered(c))
+        own = self._own()
+        elapsed = (time.process_time() - self._start[0], time.perf_counter() - self._start[1])
+        for spent, total, part in zip(own, elapsed, (self.cpu_s, self.wall_s), strict=True):
+            per_render = part["rendering"] / self.renders if self.renders else 0.0
+            per_frame = (part["drawing"] + part["encoding"]) / self.frames
+            # A frame that renders keeps one frame's overlays in reserve, so that the next step
+            # already rendered (a VLA's inference) still fits.
+            cost = missing * per_render + per_frame * (2 if missing else 1)
+            if spent + cost > self._budget * (total - spent):
+                return False
+        return True
+
+    def _clock(self, part: str, since: tuple[float, float]) -> tuple[float, float]:
+        now = (time.process_time(), time.perf_counter())
+        self.cpu_s[part] += now[0] - since[0]
+        self.wall_s[part] += now[1] - since[1]
+        return now
+
     # ------------------------------------------------------------------ the hook
 
+    def _ends(self, step: int, scene) -> bool:
+        """Whether the episode ends at this step (its last step, or the task done): the runner
+        stops before the tick at this step."""
+        if self._max_steps is not None and step >= self._max_steps:
+            return True
+        success = getattr(scene, "success", None)  # computed at this step anyway (the runner's)
+        return bool(success()) if success is not None else False
+
     def on_step(self, step: int, scene, context) -> None:
-        start = time.process_time()
-        view = self._probe.read(context)
+        start = (time.process_time(), time.perf_counter())
+        if self._tick is not None and self._ends(step, scene):
+            # The episode never runs this tick: evaluating it (a VLA's inference, the tracker,
+            # the filter) would be the video's work alone. The last frame keeps the last tick's.
+            view = self._tick
+        else:
+            view = self._tick = self._probe.read(context)
+            status = view.filter_status
+            for label, h in zip(status.obstacle_names, status.barrier_values, strict=False):
+                self._history.setdefault(label, []).append((step, float(h)))
+            if status.emergency_stop:
+                self._stops.append(step)
+            if view.attention is not None and view.attention.grid is not None:
+                self._grid = view.attention.grid
         status = view.filter_status
-        for label, h in zip(status.obstacle_names, status.barrier_values, strict=False):
-            self._history.setdefault(label, []).append((step, float(h)))
-        if status.emergency_stop:
-            self._stops.append(step)
-        if view.attention is not None and view.attention.grid is not None:
-            self._grid = view.attention.grid
-        if (step - 1) % self._stride:
-            self.cpu_s["inputs"] += time.process_time() - start
+        if self._stride is not None:
+            take = (step - 1) % self._stride == 0
+        else:
+            take = self._fits_budget(scene)
+        rendering = self._clock("reading", start)
+        if not take:
             return
+        rendered = getattr(scene, "rendered", None)
+        self.renders += sum(1 for c in self._cameras if rendered is None or not rendered(c))
         images = {camera: scene.rgb(camera) for camera in self._cameras}
-        drawing = time.process_time()
-        self.cpu_s["inputs"] += drawing - start
+        drawing = self._clock("rendering", rendering)
         estimate = view.target_estimate
         named_target = estimate.target if estimate is not None else self._task[0]
         ellipsoids = view.ellipsoids()
@@ -239,24 +329,30 @@ class EpisodeVideo:
         if status.emergency_stop:
             caption += "  EMERGENCY STOP"
         cv2.putText(frame, caption, (4, 12), _FONT, 0.38, _WHITE, 1, cv2.LINE_AA)
-        encoding = time.process_time()
-        self.cpu_s["drawing"] += encoding - drawing
-        self.write(frame)
-        self.cpu_s["encoding"] += time.process_time() - encoding
+        encoding = self._clock("drawing", drawing)
+        self.write(frame, step)
+        self._clock("encoding", encoding)
 
-    def write(self, frame: np.ndarray) -> None:
-        """Appends one (height, width, 3) uint8 RGB frame."""
+    def write(self, frame: np.ndarray, step: int | None = None) -> None:
+        """Appends one (height, width, 3) uint8 RGB frame, shown from control step `step`
+        (1 for the first step) until the next frame's; None: `stride` steps after the last."""
+        pts = self._last_pts + (self._stride or 1) if step is None else int(step) - 1
+        if pts <= self._last_pts:
+            raise ValueError(f"EpisodeVideo: step {step} is not after the last frame's")
         video_frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+        video_frame.pts, video_frame.time_base = pts, self._time_base
         for packet in self._stream.encode(video_frame):
             self._container.mux(packet)
+        self._last_pts = pts
         self.frames += 1
+        self.frame_steps.append(pts + 1)
 
     def close(self) -> Path:
-        start = time.process_time()
+        start = (time.process_time(), time.perf_counter())
         for packet in self._stream.encode(None):
             self._container.mux(packet)
         self._container.close()
-        self.cpu_s["encoding"] += time.process_time() - start
+        self._clock("encoding", start)
         return self.path
 
 
@@ -268,3 +364,13 @@ def read_video(path: Path | str) -> tuple[int, int, int]:
         stream = container.streams.video[0]
         frames = sum(1 for _ in container.decode(stream))
         return frames, stream.codec_context.width, stream.codec_context.height
+
+
+def frame_times(path: Path | str) -> list[float]:
+    """Each decoded frame's presentation time in seconds (a video's frames need not be evenly
+    spaced: EpisodeVideo stamps each with its control step)."""
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        return [float(frame.pts * stream.time_base) for frame in container.decode(stream)]
