@@ -29,6 +29,12 @@ def _visible(meshcat, path) -> bool:
     return _unpack(meshcat._GetPackedProperty(path, "visible"))["value"]
 
 
+def _plane_drawn(meshcat, path) -> tuple[np.ndarray, np.ndarray]:
+    """(normal, centre) of a plane patch as Meshcat holds it: the patch's z axis and origin."""
+    matrix = np.array(_unpack(meshcat._GetPackedTransform(path))["matrix"]).reshape(4, 4).T
+    return matrix[:3, 2], matrix[:3, 3]
+
+
 @pytest.fixture(scope="module")
 def spatial_level_one():
     """Spatial task 0, level I, episode 0 cut to a few steps, its scene and the scripted
@@ -162,14 +168,54 @@ def test_episode_visualization_beside_a_built_diagram_records_html_and_video(
     assert _visible(meshcat, f"{prefix}/objects/{scenario.active_obstacle}/shape/obstacle")
     assert meshcat.HasPath(f"{prefix}/scene/table")
 
+    # The tracker renders both cameras at every tick: every step has its frame within the
+    # budget, from the tracker's images. The episode runs no tick at its last step, but the
+    # Meshcat drawing reads it (drawn before the video): the last frame is free too.
     frames, width, height = read_video(video)
-    assert frames == result.steps == scenario.max_steps
     assert (width, height) == (512, 256 + 80)
+    steps = viz.last_video.frame_steps
+    assert frames == len(steps) and result.steps == scenario.max_steps
+    assert steps[: result.steps - 1] == list(range(1, result.steps))
+    assert viz.last_video.renders == 0
+
+
+@pytest.mark.slow
+def test_video_of_a_method_that_renders_nothing(spatial_level_one, tmp_path):
+    """The naive method renders no camera: by default the video renders only the frames that
+    fit its budget (the first step's among them), stamped with their steps; with stride 1 it
+    renders every step."""
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.visualization import EpisodeVisualization
+    from knows_drake.visualization.video import frame_times, read_video
+
+    scenario, scene, expert = spatial_level_one
+    diagram = MakeSafeLiberoDiagram("naive", scene, expert())
+    runner = _runner_class()("naive", diagram, scene, "expert")
+    qp = diagram.GetSubsystemByName("cbf_qp_filter").qp
+    solve, solves = qp.filter, []
+    qp.filter = lambda *args, **kwargs: solves.append(1) or solve(*args, **kwargs)
+    for options in ({}, {"stride": 1}):
+        viz = EpisodeVisualization(video_dir=tmp_path / str(len(options)), video_options=options)
+        solves.clear()
+        result = viz.run(runner, scenario)
+        assert result.error == "" and viz.errors == []
+        # One filter step per tick the episode runs: the video evaluates none of its own
+        # (not the tick after the last step, which the episode never runs).
+        assert len(solves) == result.steps
+        video = viz.last_video
+        (path,) = viz.written
+        assert read_video(path) == (video.frames, 512, 336)
+        np.testing.assert_allclose(frame_times(path), (np.array(video.frame_steps) - 1) / 20)
+        assert video.frame_steps[0] == 1 and video.renders == 2 * video.frames
+        if options:
+            assert video.frame_steps == list(range(1, result.steps + 1))
+        else:
+            assert video.frames < result.steps
 
 
 def test_video_writer_round_trip(tmp_path):
     """Frames written through EpisodeVideo.write come back with their count and size."""
-    from knows_drake.visualization.video import EpisodeVideo, read_video
+    from knows_drake.visualization.video import EpisodeVideo, frame_times, read_video
 
     class NoDiagram:  # a diagram with none of SafeLIBERO's parts
         def HasSubsystemNamed(self, name):
@@ -189,6 +235,88 @@ def test_video_writer_round_trip(tmp_path):
     video.write(np.zeros((video.height, video.width, 3), np.uint8))
     with av.open(str(video.close())) as container:
         assert container.streams.video[0].average_rate == 5
+
+    # Frames stamped with their control steps play in real time, however they are spaced.
+    video = EpisodeVideo(tmp_path / "t.mp4", NoDiagram(), view_size=64, strip_height=32)
+    for step in (1, 2, 5, 13):
+        video.write(np.zeros((video.height, video.width, 3), np.uint8), step)
+    with pytest.raises(ValueError, match="not after"):
+        video.write(np.zeros((video.height, video.width, 3), np.uint8), 13)
+    path = video.close()
+    assert read_video(path) == (4, 128, 96) and video.frame_steps == [1, 2, 5, 13]
+    np.testing.assert_allclose(frame_times(path), [0.0, 0.05, 0.2, 0.6])
+
+
+class _BusyScene:
+    """A scene stand-in whose renders cost `render_s` of CPU, except at the steps where
+    something rendered its cameras already (`rendered`)."""
+
+    def __init__(self, render_s, prerendered_every):
+        from knows_drake.values import CameraInfo, Pose
+
+        K = np.array([[40.0, 0, 31.5], [0, 40.0, 31.5], [0, 0, 1]])
+        self.info = CameraInfo("c", 64, 64, 77.0, K, Pose(np.zeros(3), np.eye(3)),
+                               Pose(np.zeros(3), np.eye(3)), 0.01, 10.0)  # fmt: skip
+        self.render_s, self.every, self.step = render_s, prerendered_every, 0
+
+    def rendered(self, camera):
+        return self.step % self.every == 0
+
+    def rgb(self, camera):
+        if not self.rendered(camera):
+            _burn(self.render_s)
+        return np.zeros((64, 64, 3), np.uint8)
+
+    def camera_info(self, camera):
+        return self.info
+
+
+def _burn(seconds):
+    import time
+
+    end = time.process_time() + seconds
+    while time.process_time() < end:
+        pass
+
+
+def test_video_frames_fit_the_budget_and_take_the_steps_already_rendered(tmp_path):
+    """By default the video writes a frame where its cost keeps its own time within the budget:
+    the first step, every step whose cameras are rendered already (they cost the overlays
+    alone), and between them as the budget allows; the video plays in real time."""
+    from knows_drake.visualization.video import EpisodeVideo, frame_times, read_video
+
+    class NoDiagram:
+        def HasSubsystemNamed(self, name):
+            return False
+
+    class Context:
+        def get_time(self):
+            return 0.0
+
+    scene = _BusyScene(render_s=0.02, prerendered_every=5)  # 2 renders: 40 ms a frame
+    video = EpisodeVideo(tmp_path / "b.mp4", NoDiagram(), view_size=64, strip_height=32,
+                         budget=0.2)  # fmt: skip
+    steps = 80
+    for step in range(1, steps + 1):
+        scene.step = step
+        _burn(0.01)  # the episode's own step: 10 ms
+        video.on_step(step, scene, Context())
+    path = video.close()
+    assert read_video(path) == (video.frames, 128, 96)
+    np.testing.assert_allclose(frame_times(path), (np.array(video.frame_steps) - 1) / 20)
+    taken = set(video.frame_steps)
+    assert 1 in taken
+    free = {s for s in range(1, steps + 1) if s % 5 == 0}
+    # The first frame's renders are paid for by about step 25 (0.2 x 10 ms a step); from then
+    # on the steps already rendered have their frames (only overlays and encoding to pay),
+    # give or take one that a neighbour's load on the wall clock pushed out.
+    assert len({s for s in free if s >= 40} - taken) <= 1
+    # A frame that renders (40 ms) fits once 0.2 of the episode's time has paid for it.
+    costly = taken - free - {1}
+    assert 0 < len(costly) < 0.3 * (steps - len(free))
+    assert video.renders == 2 * len(taken - free)
+    own = video.cpu_s["rendering"] + video.cpu_s["drawing"] + video.cpu_s["encoding"]
+    assert own <= 0.2 * steps * 0.01 * 1.1 + 0.05  # the budget, give or take the first frame
 
 
 def test_roles_first_match_wins():
@@ -258,12 +386,13 @@ def test_wilson_interval_and_table1_figure(tmp_path):
 
 
 def test_drawing_shows_each_robot_part_and_the_nearest_parts_plane():
-    """A robot body of several parts draws each one; an obstacle's plane separates it from
-    the part nearest to it, and only while its barrier is within range."""
+    """A robot body of several parts draws each one; an obstacle's plane is the one the
+    filter's status carries for the part nearest to it, drawn only while its barrier is within
+    range (even where it is not the best separating plane: the drawing recomputes nothing)."""
     from pydrake.geometry import Meshcat
     from pydrake.math import RigidTransform
 
-    from knows_drake.cbf import FilterStatus, Obstacle
+    from knows_drake.cbf import FilterStatus, Obstacle, SeparatingPlanes
     from knows_drake.values import RobotBody, RobotPart
     from knows_drake.visualization.meshcat_drawing import MeshcatFilterDrawing
     from knows_drake.visualization.probe import FilterView
@@ -276,15 +405,29 @@ def test_drawing_shows_each_robot_part_and_the_nearest_parts_plane():
     meshcat = Meshcat()
     drawing = MeshcatFilterDrawing(meshcat)
 
-    def view(time, h):
+    # The filter's planes per (part, obstacle): the hand's, and the finger's (nearest), whose
+    # normal is tilted 0.2 rad from the best separating one (+z).
+    tilted = np.array([np.sin(0.2), 0.0, np.cos(0.2)])
+    planes = SeparatingPlanes(
+        normals=np.array([[0.0, 0.0, 1.0], tilted]),
+        part_centers=np.array([hand.center, finger.center]),
+        part_shapes=np.array([hand.shape_matrix, finger.shape_matrix]),
+        obstacle_centers=np.array([mug.ellipsoid.center]),
+        obstacle_shapes=np.array([mug.ellipsoid.shape_matrix]),
+    )
+
+    def view(time, h, with_planes=True):
+        status = FilterStatus(
+            obstacle_names=("mug",), barrier_values=(h,), active_obstacles=("mug",),
+            part_names=("hand", "finger1"), barrier_parts=("finger1",),
+            planes=planes if with_planes else None,
+        )  # fmt: skip
         return FilterView(
             time=time, X_WE=RigidTransform([0.0, 0.0, 0.3]), ee_shape=None,
             nominal_action=np.array([0, 0, -1.0, 0, 0, 0, -1]),
             safe_action=np.array([0, 0, -0.2, 0, 0, 0, -1]),
-            filter_status=FilterStatus(obstacle_names=("mug",), barrier_values=(h,),
-                                       active_obstacles=("mug",)),
-            obstacles=(mug,), tracked_objects=(), target_estimate=None, attention=None,
-            robot_body=body,
+            filter_status=status, obstacles=(mug,), tracked_objects=(), target_estimate=None,
+            attention=None, robot_body=body,
         )  # fmt: skip
 
     drawing.Draw(view(0.0, 0.5))  # far: no plane
@@ -293,11 +436,97 @@ def test_drawing_shows_each_robot_part_and_the_nearest_parts_plane():
     for part in ("hand", "finger1"):
         assert _visible(meshcat, f"/knows/body/{part}/shape/free")
     assert _visible(meshcat, "/knows/planes/mug") and _visible(meshcat, "/knows/planes/mug/active")
-    # Halfway between the finger (bottom at z = 0.18) and the mug (top at z = 0.14).
-    np.testing.assert_allclose(_translation(meshcat, "/knows/planes/mug"), [0, 0, 0.16], atol=1e-4)
+    # Through the midpoint of the support points along it: the finger's (radius 2 cm, at
+    # z = 0.2) and the mug's (radius 4 cm, at z = 0.1).
+    normal, centre = _plane_drawn(meshcat, "/knows/planes/mug")
+    np.testing.assert_allclose(normal, tilted, atol=1e-12)
+    np.testing.assert_allclose(centre, [0, 0, 0.15] + 0.01 * tilted, atol=1e-12)
+    drawing.Draw(view(0.1, 0.04, with_planes=False))  # a status without planes: none drawn
+    assert not _visible(meshcat, "/knows/planes/mug")
     # The filtered arrow is shorter than the nominal one: the scale of its shaft.
     shaft = _unpack(meshcat._GetPackedProperty("/knows/actions/filtered/shaft", "scale"))
     assert shaft["value"][2] == pytest.approx(0.2 * 0.05 * 4.0)
+
+
+def test_meshcat_draws_the_hyperplane_the_filter_carries():
+    """In the filter demo's closed loop (a kinematic end effector steered around two obstacles)
+    with the visualizer in the diagram, each tick's drawn plane is the filter's: the normal it
+    carries into the tick (its discrete state) refined at the current pose, as the filter
+    computes it from that state, through the point halfway between the tangent planes h apart."""
+    from pydrake.common.value import AbstractValue
+    from pydrake.geometry import Meshcat
+    from pydrake.math import RigidTransform
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantValueSource
+
+    from knows_drake.cbf import CbfQp
+    from knows_drake.diagrams.filter_demo import FilterDemoScenario
+    from knows_drake.systems.cbf_qp_filter import CbfQpFilter
+    from knows_drake.systems.kinematic import GoalReachingPolicy, KinematicEndEffector
+    from knows_drake.systems.meshcat_visualizer import EpisodeMeshcatVisualizer
+
+    scenario = FilterDemoScenario()
+    period = scenario.control_period
+    obstacles = tuple(spec.to_obstacle() for spec in scenario.obstacles)
+    builder = DiagramBuilder()
+    source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(obstacles)))
+    end_effector = builder.AddSystem(
+        KinematicEndEffector(RigidTransform(scenario.p_WE0), control_period=period)
+    )
+    policy = builder.AddSystem(GoalReachingPolicy(scenario.p_WG))
+    cbf = builder.AddSystem(CbfQpFilter(scenario.filter, control_period=period))
+    meshcat = Meshcat()
+    visualizer = builder.AddSystem(
+        EpisodeMeshcatVisualizer(meshcat, filter_config=scenario.filter, plane_range=1.0)
+    )
+    X_WE = end_effector.GetOutputPort("X_WE")
+    for port, system, name in (
+        (X_WE, policy, "X_WE"), (X_WE, cbf, "X_WE"), (X_WE, visualizer, "X_WE"),
+        (policy.GetOutputPort("nominal_action"), cbf, "nominal_action"),
+        (policy.GetOutputPort("nominal_action"), visualizer, "nominal_action"),
+        (source.get_output_port(), cbf, "obstacles"),
+        (source.get_output_port(), visualizer, "obstacles"),
+        (cbf.GetOutputPort("safe_action"), end_effector, "action"),
+        (cbf.GetOutputPort("safe_action"), visualizer, "safe_action"),
+        (cbf.GetOutputPort("status"), visualizer, "filter_status"),
+    ):  # fmt: skip
+        builder.Connect(port, system.GetInputPort(name))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    steered = 0
+    for step in range(1, 41):
+        # The publish at this tick has drawn it; its updates (the normals carried on) follow.
+        simulator.AdvanceTo(step * period)
+        context = simulator.get_context()
+        status = cbf.GetOutputPort("status").Eval(cbf.GetMyContextFromRoot(context))
+        carried = cbf.carried_normals(context)
+        assert set(carried) == {o.name for o in obstacles}  # from the ticks before
+        steered += status.certificate != "nominal"
+        # The filter's planes come from the normals it carries: the same inputs and carried
+        # normals give the same planes, bit for bit.
+        X = X_WE.Eval(end_effector.GetMyContextFromRoot(context))
+        nominal = policy.GetOutputPort("nominal_action").Eval(policy.GetMyContextFromRoot(context))
+        replay = CbfQp(scenario.filter).filter(
+            nominal, X.translation(), X.rotation().matrix(), obstacles, carried
+        )
+        np.testing.assert_array_equal(replay.status.planes.normals, status.planes.normals)
+        robot = cbf.qp.end_effector_ellipsoid(X.translation(), X.rotation().matrix())
+        for obstacle in obstacles:
+            n, point = status.plane(obstacle.name)
+            normal, centre = _plane_drawn(meshcat, f"{visualizer.prefix}/planes/{obstacle.name}")
+            np.testing.assert_allclose(normal, n, atol=1e-12)
+            np.testing.assert_allclose(centre, point, atol=1e-12)
+            # The plane lies halfway between the tangent planes, h + margin apart.
+            gap = [np.sqrt(n @ e.shape_matrix @ n) for e in (robot, obstacle.ellipsoid)]
+            h = status.barrier_values[status.obstacle_names.index(obstacle.name)]
+            assert n @ (robot.center - point) - gap[0] == pytest.approx(
+                (h + scenario.filter.safety_margin) / 2, abs=1e-12
+            )
+            assert n @ (point - obstacle.ellipsoid.center) - gap[1] == pytest.approx(
+                (h + scenario.filter.safety_margin) / 2, abs=1e-12
+            )
+    assert steered > 0  # the filter did steer: its planes mattered
 
 
 def test_run_command_watches_episodes_in_its_own_process():
