@@ -46,11 +46,11 @@ ARM_LINK_MARGIN = 0.003  # m added to each link's semi-axes: the one-step predic
 # against LIBERO's OSC, p99 over expert and noisy-expert episodes (benchmarks/arm_prediction.py)
 SINGULAR_LINK_MARGIN = 0.005  # m, instead, below SINGULAR_VALUE_FLOOR: the error's largest there
 
-# [m per rad] Below this smallest singular value of E's Jacobian (the wrist singularity, joints 5
-# and 7 aligned) the links' one-step prediction does not hold: the joint motion that tracks an
-# end-effector step grows without bound and jumps (a 0.54 rad turn of joint 5 for a 15 mm step,
-# seen at 0.008). The arm body's guarantee is for configurations above it; how often real
-# episodes come below it is measured by benchmarks/arm_prediction.py.
+# [m per rad] Below this smallest singular value of E's Jacobian (near a singular configuration:
+# joints 5 and 7 aligned, or the elbow straight) the links' one-step prediction does not hold:
+# the joint motion that tracks an end-effector step grows without bound and jumps. The arm
+# body's guarantee is for configurations above it; benchmarks/arm_prediction.py measures how
+# often episodes come below it and how large the prediction's error is there.
 SINGULAR_VALUE_FLOOR = 0.03
 
 ARM_JOINTS = tuple(f"robot0_joint{i}" for i in range(1, 8))
