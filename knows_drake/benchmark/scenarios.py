@@ -26,7 +26,7 @@ from __future__ import annotations
 import functools
 import os
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,6 +83,7 @@ __all__ = [
     "ObstacleMotion",
     "default_safelibero_root",
     "episode_scenarios",
+    "layout_scenarios",
     "make_scene",
     "original_episode_scenarios",
     "reset_scene",
@@ -352,10 +353,35 @@ def episode_scenarios(
     episodes: Iterable[int] | None = None,
 ) -> tuple[EpisodeScenario, ...]:
     """Our own benchmark's episodes of a task and level ("I", "II" or "III")."""
+    task = _our_task(normalise_suite(suite), task_index, _check_level(level, LEVELS))
+    chosen = _check_episodes(episodes)
+    states = load_init_states(task_init_states_file(task.libero_suite, task.name))
+    return layout_scenarios(
+        suite, task_index, level, {episode: states[episode] for episode in chosen}
+    )
+
+
+def layout_scenarios(
+    suite: str,
+    task_index: int,
+    level: str,
+    standard_rows: Mapping[int, np.ndarray],
+) -> tuple[EpisodeScenario, ...]:
+    """Our benchmark's obstacles on given layouts of the standard task, by the same rules.
+
+    `standard_rows` maps an episode number to a state row of the standard LIBERO task (as its
+    init file stores them; e.g. a layout LIBERO's placement sampler drew). The number seeds the
+    obstacle's draws and names the scenario; 0..49 with the init file's rows are
+    `episode_scenarios`, the evaluation's episodes, so layouts for training take others.
+    """
     suite_name = normalise_suite(suite)
     level_name = _check_level(level, LEVELS)
     task = _our_task(suite_name, task_index, level_name)
-    chosen = _check_episodes(episodes)
+    rows = {int(episode): np.asarray(row, dtype=float) for episode, row in standard_rows.items()}
+    if any(episode < 0 for episode in rows):
+        raise ValueError(f"episode numbers must be >= 0, got {sorted(rows)}")
+    if len({row.shape for row in rows.values()}) > 1:
+        raise ValueError("the standard rows differ in size")
     spec = layout_spec()
     task_layout = spec.task(suite_name, task_index)
     obstacles = suite_obstacle_models(suite_name)
@@ -363,8 +389,10 @@ def episode_scenarios(
     task_file = write_benchmark_bddl(task.libero_suite, task.name, obstacles, pedestal)
     standard_bddl = task_bddl_file(task.libero_suite, task.name)
     problem = parse_bddl(standard_bddl)
-    states = load_init_states(task_init_states_file(task.libero_suite, task.name))
-    fixture_dofs = StateLayout.for_state_size(problem, states.shape[1]).fixture_dofs
+    if not rows:
+        return ()
+    state_size = next(iter(rows.values())).shape[0]
+    fixture_dofs = StateLayout.for_state_size(problem, state_size).fixture_dofs
     standard_blocks = StateLayout(problem.object_names, fixture_dofs)
     added = (*task_file.obstacle_names, *((task_file.pedestal,) if task_file.pedestal else ()))
     our_blocks = StateLayout((*problem.object_names, *added), fixture_dofs)
@@ -383,8 +411,7 @@ def episode_scenarios(
     present = tuple(name for name in problem.object_names if name not in removed)
 
     scenarios = []
-    for episode in chosen:
-        row = states[episode]
+    for episode, row in rows.items():
         target_xy = _standard_xy(row, standard_blocks, target)
         motion = None
         if level_name == "III":

@@ -61,11 +61,14 @@ class EpisodeRunner:
             else None
         )
 
-    def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
+    def run(
+        self, scenario, *, on_step=None, on_start=None, spare: str | None = None
+    ) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
 
         `on_step(step, scene, context)`, if given, is called after every control step (e.g. for
-        video, or to read a subsystem through `context`). `spare` (one of
+        video, or to read a subsystem through `context`); `on_start(scene, context)` once the
+        episode is set up, before the first step. `spare` (one of
         knows_drake.benchmark.methods.SPARE_MODES) overrides what a tracked method spares, for
         benchmarks that study KNOWS' estimator on episodes it does not steer. Any exception
         inside the episode ends it as errored, with the reason; the caller's sweep goes on.
@@ -111,6 +114,8 @@ class EpisodeRunner:
             if self.spec.filtered:
                 status_port = self.diagram.GetOutputPort("filter_status")
             self.simulator.Initialize()
+            if on_start is not None:
+                on_start(self.scene_system.SyncScene(context), context)
             for step in range(1, scenario.max_steps + 1):
                 if self.spec.filtered:  # the filter's verdict on the action taken at this tick
                     status = status_port.Eval(context)

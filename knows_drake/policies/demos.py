@@ -446,13 +446,14 @@ def record_shard(job: _ShardJob) -> tuple[int, int]:
 
 
 def fingerprint(root) -> str:
-    """sha256 over the dataset's data and metadata files (names and bytes), images excluded."""
+    """sha256 over the dataset's data and metadata files (names and bytes), images and the
+    recorders' own reports (knows_drake_*) excluded."""
     digest = hashlib.sha256()
     root = Path(root)
     for path in sorted(
         p for p in root.rglob("*") if p.is_file() and p.suffix in (".parquet", ".json", ".jsonl")
     ):
-        if path.name == "knows_drake_demos.json":
+        if path.name.startswith("knows_drake_"):
             continue
         digest.update(str(path.relative_to(root)).encode())
         digest.update(path.read_bytes())

@@ -28,6 +28,16 @@ returns the action and the next state, where the state is a small float vector, 
 LeafSystem can keep it as discrete state (`knows_drake.systems.scripted_expert`). `act()` is a
 stateful convenience wrapper for plain Python loops.
 
+States the expert did not reach itself (another policy drove the arm, a safety filter pushed
+it, the object was dropped): `ScriptedExpert.reenter` derives a state from the observation
+alone (is an object held, is it lifted, is it placed, is the hand in the descent corridor
+above the grasp or low beside something; the rule is in its docstring), and
+`ScriptedExpert.inconsistency` says when a remembered state no longer fits what is observed.
+`ExpertLabeller` combines them to label every state of someone else's episode with the action
+the expert would take from there (DAgger, `knows_drake.evaluation.dagger`): it keeps stepping
+its own state and re-enters only where that state stops fitting, so along the expert's own
+path its labels are the expert's actions exactly.
+
 Grasp geometry (measured in MuJoCo on the LIBERO assets, see `OBJECT_MODELS`): the black bowl
 and the mugs are grasped on the rim wall, one finger inside and one outside (closing at the
 bowl's centre lifts nothing: it is hollow); boxes, cans and bottles at the top, fingers across
@@ -456,6 +466,21 @@ class ExpertConfig:
     phase_timeout: int = 60
     retreat_timeout: int = 20
     home_timeout: int = 40
+    # Re-entry (ScriptedExpert.reenter, .inconsistency): what an observation says about the task.
+    held_max_opening: float = 0.072  # wider than this the fingers hold nothing (open: 7.9 cm)
+    hold_margin: float = 0.015  # held: the grip site within the object's box grown by this
+    opening_speed: float = 0.001  # fingers parting faster than this (m per tick) hold nothing
+    placed_xy_tolerance: float = 0.03  # placed: object origin this near the destination's x y
+    placed_z_tolerance: float = 0.03  # and its bottom at most this above the resting surface
+    reentry_lower_radius: float = 0.02  # a held object this near the destination: LOWER
+    descend_radius: float = 0.015  # hand this near the grasp's x y (and between it and hover)
+    descend_keep_radius: float = 0.03  # a DESCEND or CLOSE the hand has left by more: re-enter
+    descend_yaw_tolerance: float = math.radians(15.0)
+    low_margin: float = 0.02  # "low": the hand this far below the hover point
+    beside_distance: float = 0.05  # "beside": the hand's x y this near an object's box
+    home_radius: float = 0.15  # hand this near the previous destination: back HOME first
+    replan_distance: float = 0.02  # APPROACH: the grasp a fresh plan gives moved by more
+    replan_yaw: float = math.radians(20.0)
     scaling: OscActionScaling = field(default_factory=OscActionScaling)
 
 
@@ -510,6 +535,22 @@ def _rectangle_overlaps_box(centre, u, half_length, half_width, lo, hi) -> bool:
         if abs(d @ axis) > half + box_half @ np.abs(axis):
             return False
     return True
+
+
+def _xy_distance_to_box(p, lo, hi) -> float:
+    """Horizontal distance from point p to the x-y extent of the box (lo, hi); 0 inside."""
+    gap = np.maximum(np.maximum(lo[:2] - p[:2], p[:2] - hi[:2]), 0.0)
+    return float(np.linalg.norm(gap))
+
+
+def _opening(gripper_qpos) -> float:
+    gripper_qpos = np.asarray(gripper_qpos, dtype=float)
+    return float(gripper_qpos[0] - gripper_qpos[1])
+
+
+def _opening_rate(state, opening: float) -> float:
+    """How fast the fingers part (m per tick) since the tick `state` remembers (0: none)."""
+    return float(opening - state[_OPENING_PREV]) if state[_HAVE_PREV] > 0 else 0.0
 
 
 def _yaw_of(axis_W) -> float:
@@ -612,6 +653,10 @@ class ScriptedExpert:
         return int(state[_STEP])
 
     @staticmethod
+    def ticks_in_phase(state) -> int:
+        return int(state[_TICKS])
+
+    @staticmethod
     def attempts(state) -> int:
         """Failed grasps (or drops) so far in the current step."""
         return int(state[_ATTEMPTS])
@@ -640,6 +685,277 @@ class ScriptedExpert:
         """One 20 Hz tick with the internally kept state (call reset() per episode)."""
         action, self._state = self.step(self._state, X_WE, gripper_qpos, object_poses)
         return action
+
+    # ------------------------------------------------------------------ re-entry
+
+    def reenter(
+        self,
+        X_WE,
+        gripper_qpos,
+        object_poses: Mapping,
+        *,
+        state=None,
+        rest_z: Mapping[str, float] | None = None,
+    ) -> np.ndarray:
+        """A state from which `step` carries on from what is observed now, whatever led there.
+
+        For states the expert did not reach itself (a learned policy drove the arm, a filter
+        pushed it, something was dropped). The fingers hold a plan object when they are partly
+        closed (opening between `min_opening` and `held_max_opening`), not parting faster than
+        `opening_speed`, and the grip site is within its box grown by `hold_margin` (of several,
+        the nearest box). The plan step is that object's, else the first whose object does not
+        rest on its destination; then, in this order:
+
+        - the fingers hold an object that rests on its destination: RELEASE;
+        - the fingers hold the step's object: not lifted (its origin less than `min_lift` above
+          `rest_z`, or no `rest_z` for it): CLOSE, which tightens the grip before LIFT; lifted:
+          LOWER if it is within `reentry_lower_radius` of the destination's x y and not above
+          the carry height, else LIFT below the carry height, else CARRY. The grasp kept is the
+          one observed (grip site in the object frame, the fingers' current yaw), the carry
+          height is LIFT's for an object that rested at `rest_z`;
+        - the hand is low beside the object of the step before (below its top plus
+          `retreat_height`, within `beside_distance` of its box): RETREAT from that placement
+          (then HOME, or DONE after the last step);
+        - every object is placed: DONE;
+        - otherwise a grasp is planned afresh: fingers open (or parting) and the hand in the
+          descent corridor (within `descend_radius` of the grasp's x y, from `low_margin` below
+          the grasp to `low_margin` above the hover point, fingers within
+          `descend_yaw_tolerance`): DESCEND;
+        - the hand more than `low_margin` below the hover point and within `beside_distance` of
+          any object's box: RETREAT (straight up to the hover height, the gripper opening), then
+          APPROACH with a fresh grasp; a straight line to the hover point would sweep through it;
+        - a later step with the hand within `home_radius` of the step before's destination:
+          HOME (as the expert does between two objects);
+        - else APPROACH.
+
+        `state` lends what an observation cannot tell: where the episode started (HOME) and
+        the previous tick's hand position and opening (stall detection, and whether the
+        fingers are parting: without it they are taken as still); grasp attempts start
+        again from zero. `rest_z` gives each object's origin height where it last rested (the
+        ExpertLabeller tracks it); without it a held object is taken as not yet lifted.
+        """
+        cfg = self.config
+        p_WE, R_WE = _pose_parts(X_WE)
+        opening = _opening(gripper_qpos)
+        rest_z = rest_z or {}
+        steps = self.plan.steps
+        new = self.initial_state()
+        rate = 0.0
+        if state is not None:
+            state = np.asarray(state, dtype=float)
+            for memory in (_P_PREV, _OPENING_PREV, _HAVE_PREV, _HOME, _HOME_YAW, _HAVE_HOME):
+                new[memory] = state[memory]
+            rate = _opening_rate(state, opening)
+
+        def enter(phase: Phase, index: int, *, grasp=None, z_close=0.0, z_target=0.0, placed=0):
+            new[_STEP], new[_PHASE] = index, phase
+            new[_Z_CLOSE], new[_Z_TARGET], new[_PLACED] = z_close, z_target, placed
+            if grasp is not None:
+                new[_P_OG], new[_YAW], new[_HAVE_GRASP] = grasp[0], grasp[1], 1
+            return new
+
+        held_index = self._held_step(p_WE, opening, object_poses, rate)
+        if held_index is not None and self._at_destination(steps[held_index], object_poses):
+            return enter(Phase.RELEASE, held_index)
+        first = self._current_step(held_index, object_poses)
+        held = held_index is not None
+        if first > 0 and not held:
+            previous = steps[first - 1]
+            p_WP, R_WP = _pose_parts(object_poses[previous.object_name])
+            lo_W, hi_W = _world_box(OBJECT_MODELS[previous.object_type], p_WP, R_WP)
+            if (
+                p_WE[2] < hi_W[2] + cfg.retreat_height
+                and _xy_distance_to_box(p_WE, lo_W, hi_W) < cfg.beside_distance
+            ):
+                return enter(
+                    Phase.RETREAT, first - 1, z_target=p_WE[2] + cfg.retreat_height, placed=1
+                )
+        if first == len(steps):
+            return enter(Phase.DONE, first)
+        step = steps[first]
+        model = OBJECT_MODELS[step.object_type]
+        p_WO, R_WO = _pose_parts(object_poses[step.object_name])
+        if held:
+            grasp = (R_WO.T @ (p_WE - p_WO), _yaw_of(R_WE[:, 0]))
+            rest = rest_z.get(step.object_name)
+            if rest is None or p_WO[2] - rest < cfg.min_lift:
+                return enter(Phase.CLOSE, first, grasp=grasp)
+            carry_bottom = self._carry_bottom(step, object_poses, rest)
+            bottom_z = _world_box(model, p_WO, R_WO)[0][2]
+            target_xy, _, _ = self._destination(step, object_poses)
+            over = np.linalg.norm(p_WO[:2] - target_xy) < cfg.reentry_lower_radius
+            if over and bottom_z < carry_bottom + cfg.position_tolerance:
+                return enter(Phase.LOWER, first, grasp=grasp, z_close=rest)
+            if bottom_z < carry_bottom - cfg.position_tolerance:
+                return enter(Phase.LIFT, first, grasp=grasp, z_close=rest)
+            return enter(Phase.CARRY, first, grasp=grasp, z_close=rest, z_target=carry_bottom)
+        p_OG, f_O = self._plan_grasp(step, p_WO, R_WO, R_WE, object_poses)
+        grasp = (p_OG, self._grasp_yaw(R_WE, R_WO @ f_O))
+        p_WG = p_WO + R_WO @ p_OG
+        hover_z = p_WG[2] + cfg.hover_height
+        fingers_open = opening > cfg.held_max_opening or rate > cfg.opening_speed
+        if fingers_open and self._in_descent(p_WE, R_WE, p_WG, grasp[1], cfg.descend_radius):
+            return enter(Phase.DESCEND, first, grasp=grasp)
+        if p_WE[2] < hover_z - cfg.low_margin and self._beside_an_object(p_WE, object_poses):
+            return enter(Phase.RETREAT, first, z_target=hover_z)
+        if first > 0 and new[_HAVE_HOME]:
+            target_xy, _, _ = self._destination(steps[first - 1], object_poses)
+            if np.linalg.norm(p_WE[:2] - target_xy) < cfg.home_radius:
+                return enter(Phase.HOME, first)
+        return enter(Phase.APPROACH, first, grasp=grasp)
+
+    def inconsistency(
+        self,
+        state,
+        X_WE,
+        gripper_qpos,
+        object_poses: Mapping,
+        *,
+        rest_z: Mapping[str, float] | None = None,
+    ) -> str | None:
+        """Why `state` no longer fits what is observed (then `reenter`), or None if it does.
+
+        Looser than `reenter`'s choice, so that the expert's own path never trips it: the
+        remembered plan step must be the one `reenter` would work on (or the one before it,
+        while releasing or retreating from its placement; DONE: all placed); APPROACH and
+        HOME must not hold the step's object; APPROACH must not be low beside an object outside
+        the descent corridor, and its grasp must be within `replan_distance` and `replan_yaw`
+        of a fresh plan; DESCEND must not close the fingers on the object and must keep the
+        hand within `descend_keep_radius` of the grasp's x y (not more than `low_margin` below
+        it); CLOSE must be within `descend_keep_radius` of the grasp; LIFT, CARRY and LOWER
+        must hold the object; RETREAT must not carry it off (held and lifted), and after a
+        placement the object must still be at its destination.
+        """
+        cfg = self.config
+        p_WE, R_WE = _pose_parts(X_WE)
+        opening = _opening(gripper_qpos)
+        rest_z = rest_z or {}
+        phase, index = self.phase(state), self.step_index(state)
+        rate = _opening_rate(state, opening)
+        held_index = self._held_step(p_WE, opening, object_poses, rate)
+        first = self._current_step(held_index, object_poses)
+        if phase == Phase.DONE:
+            return None if first == len(self.plan.steps) else f"plan step {first} is undone"
+        placing = phase == Phase.RELEASE or (phase == Phase.RETREAT and state[_PLACED] > 0)
+        if first != index and not (placing and first == index + 1):
+            return f"plan step {first} is the first undone, not {index}"
+        step = self.plan.steps[index]
+        p_WO, R_WO = _pose_parts(object_poses[step.object_name])
+        holds = held_index == index
+        rest = rest_z.get(step.object_name)
+        lifted = holds and rest is not None and p_WO[2] - rest >= cfg.min_lift
+        planned = self.planned_grasp(state)
+        if planned is not None:
+            p_WG, yaw = p_WO + R_WO @ planned[0], planned[1]
+        elif phase in (Phase.DESCEND, Phase.CLOSE):
+            return "no grasp planned"
+        if phase in (Phase.APPROACH, Phase.HOME):
+            if holds:
+                return "the fingers hold the object"
+            if phase == Phase.APPROACH:
+                p_OG, f_O = self._plan_grasp(step, p_WO, R_WO, R_WE, object_poses)
+                fresh_yaw = self._grasp_yaw(R_WE, R_WO @ f_O)
+                if planned is None:  # planned at the next step: this is the plan
+                    p_WG, yaw = p_WO + R_WO @ p_OG, fresh_yaw
+                turned = abs(_wrap(2.0 * (fresh_yaw - yaw))) / 2.0  # the gripper's half turn
+                if (
+                    np.linalg.norm(p_WO + R_WO @ p_OG - p_WG) > cfg.replan_distance
+                    or turned > cfg.replan_yaw
+                ):
+                    return "the planned grasp moved"
+                low = p_WE[2] < p_WG[2] + cfg.hover_height - cfg.low_margin
+                if (
+                    low
+                    and not self._in_descent(p_WE, R_WE, p_WG, yaw, cfg.descend_keep_radius)
+                    and self._beside_an_object(p_WE, object_poses)
+                ):
+                    return "the hand is low beside an object"
+        elif phase == Phase.DESCEND:
+            if holds:
+                return "the fingers close on the object"
+            if not self._in_descent(p_WE, R_WE, p_WG, yaw, cfg.descend_keep_radius):
+                return "the hand left the descent"
+        elif phase == Phase.CLOSE:
+            if np.linalg.norm(p_WE - p_WG) > cfg.descend_keep_radius:
+                return "the hand left the grasp"
+        elif phase in (Phase.LIFT, Phase.CARRY, Phase.LOWER):
+            if not holds:
+                return "the fingers lost the object"
+        elif phase == Phase.RETREAT:
+            if lifted:
+                return "the fingers carry the object off"
+            if (
+                state[_PLACED] > 0
+                and first == index
+                and not self._at_destination(step, object_poses)
+            ):
+                return "the placed object left its destination"
+        return None
+
+    def _held_step(self, p_WE, opening: float, object_poses, opening_rate: float) -> int | None:
+        """The plan step whose object the fingers close on, if any: partly closed and not
+        parting (`opening_rate`, m per tick, at most opening_speed), the grip site in the
+        object's box grown by hold_margin (of several, the box whose centre is nearest)."""
+        cfg = self.config
+        if not cfg.min_opening < opening < cfg.held_max_opening or opening_rate > cfg.opening_speed:
+            return None
+        held, nearest = None, np.inf
+        for index, step in enumerate(self.plan.steps):
+            lo_W, hi_W = _world_box(
+                OBJECT_MODELS[step.object_type], *_pose_parts(object_poses[step.object_name])
+            )
+            inside = np.all(p_WE > lo_W - cfg.hold_margin) and np.all(p_WE < hi_W + cfg.hold_margin)
+            distance = np.linalg.norm(p_WE - (lo_W + hi_W) / 2.0)
+            if inside and distance < nearest:
+                held, nearest = index, distance
+        return held
+
+    def _at_destination(self, step: PickPlaceStep, object_poses) -> bool:
+        """Whether the step's object is over its destination and down on it (held or not)."""
+        cfg = self.config
+        p_WO, R_WO = _pose_parts(object_poses[step.object_name])
+        lo_W, _ = _world_box(OBJECT_MODELS[step.object_type], p_WO, R_WO)
+        target_xy, support_z, _ = self._destination(step, object_poses)
+        return bool(
+            np.linalg.norm(p_WO[:2] - target_xy) < cfg.placed_xy_tolerance
+            and lo_W[2] < support_z + cfg.placed_z_tolerance
+        )
+
+    def _current_step(self, held_index: int | None, object_poses) -> int:
+        """The plan step to work on: the one whose object the fingers hold, else the first whose
+        object is not on its destination (len(plan.steps): every object is)."""
+        if held_index is not None:
+            return held_index
+        for index, step in enumerate(self.plan.steps):
+            if not self._at_destination(step, object_poses):
+                return index
+        return len(self.plan.steps)
+
+    def _in_descent(self, p_WE, R_WE, p_WG, yaw: float, radius: float) -> bool:
+        """The hand within `radius` of the grasp's x y, between `low_margin` below the grasp and
+        `low_margin` above the hover point, fingers within descend_yaw_tolerance."""
+        cfg = self.config
+        yaw_error = abs(_rotation_vector(_rotation_down(yaw) @ R_WE.T)[2])
+        return bool(
+            np.linalg.norm(p_WE[:2] - p_WG[:2]) < radius
+            and p_WG[2] - cfg.low_margin < p_WE[2] < p_WG[2] + cfg.hover_height + cfg.low_margin
+            and yaw_error < cfg.descend_yaw_tolerance
+        )
+
+    def _beside_an_object(self, p_WE, object_poses) -> bool:
+        """Whether the hand is within beside_distance (x y) of a known object's box and lower
+        than its top plus hover_height."""
+        cfg = self.config
+        for name, X_WO in object_poses.items():
+            model = OBJECT_MODELS.get(_type_of(name))
+            if model is None:
+                continue
+            lo_W, hi_W = _world_box(model, *_pose_parts(X_WO))
+            if p_WE[2] < hi_W[2] + cfg.hover_height and (
+                _xy_distance_to_box(p_WE, lo_W, hi_W) < cfg.beside_distance
+            ):
+                return True
+        return False
 
     # ------------------------------------------------------------------ geometry
 
@@ -774,6 +1090,23 @@ class ScriptedExpert:
         # LIBERO's On/In compare body origins; the region of the basket is centred on it.
         return np.array(p_WD[:2]), lo_W[2] + model.support_height, hi_W[2]
 
+    def _carry_bottom(self, step: PickPlaceStep, object_poses, z_close: float) -> float:
+        """The height LIFT raises the object's bottom to (and CARRY keeps it at), for an object
+        whose origin was at `z_close` when the fingers closed: clear the destination, rise
+        lift_height above the lower of the start and the destination, and at least lift_off
+        above the start (an object picked from up high, a cabinet top or a stove, is not hoisted
+        further into the arm's awkward reach)."""
+        cfg = self.config
+        p_WO, R_WO = _pose_parts(object_poses[step.object_name])
+        bottom_z = _world_box(OBJECT_MODELS[step.object_type], p_WO, R_WO)[0][2]
+        _, support_z, clear_z = self._destination(step, object_poses)
+        start_bottom = z_close + (bottom_z - p_WO[2])
+        return max(
+            clear_z + cfg.carry_clearance,
+            min(start_bottom, support_z) + cfg.lift_height,
+            start_bottom + cfg.lift_off,
+        )
+
     # ------------------------------------------------------------------ control
 
     def _translation(self, error, speed) -> np.ndarray:
@@ -838,7 +1171,7 @@ class ScriptedExpert:
         p_WG = p_WO + R_WO @ p_OG
         R_target = _rotation_down(yaw)
         yaw_error = abs(_rotation_vector(R_target @ R_WE.T)[2])
-        target_xy, support_z, clear_z = self._destination(step, object_poses)
+        target_xy, support_z, _ = self._destination(step, object_poses)
         lo_W, _ = _world_box(model, p_WO, R_WO)
         bottom_z = lo_W[2]
 
@@ -883,15 +1216,7 @@ class ScriptedExpert:
                 go(Phase.LIFT)
         elif phase == Phase.LIFT:
             gripper = GRIPPER_CLOSE
-            # Clear the destination, rise lift_height above the lower of the start and the
-            # destination, and at least lift_off above the start: an object picked from up high
-            # (cabinet top, stove) is not hoisted further into the arm's awkward reach.
-            start_bottom = state[_Z_CLOSE] + (bottom_z - p_WO[2])
-            carry_bottom = max(
-                clear_z + cfg.carry_clearance,
-                min(start_bottom, support_z) + cfg.lift_height,
-                start_bottom + cfg.lift_off,
-            )
+            carry_bottom = self._carry_bottom(step, object_poses, state[_Z_CLOSE])
             p_target = np.array([p_WE[0], p_WE[1], p_WE[2] + (carry_bottom - bottom_z)])
             risen = p_WO[2] - state[_Z_CLOSE]
             if ticks >= 3 and (opening < cfg.min_opening or (ticks >= 8 and risen < cfg.min_lift)):
@@ -972,3 +1297,68 @@ class ScriptedExpert:
         action[3:6] = self._rotation(R_target, R_WE)
         action[GRIPPER_INDEX] = gripper
         return action, nxt
+
+
+class ExpertLabeller:
+    """The scripted expert as the labeller of states it did not reach itself (DAgger).
+
+    Fed every tick of an episode that something else drives (a learned policy, through a
+    safety filter), `label` gives the action the expert would take from the observed state.
+    It keeps the expert's state along the episode as if the expert had acted, and re-enters
+    (`ScriptedExpert.reenter`) whenever `ScriptedExpert.inconsistency` finds that state no
+    longer fits the observation: on the expert's own path it never does, so the labels are the
+    expert's own actions. Besides the expert's state it remembers where each object last rested
+    (its origin height while not held and not moving by more than `rest_speed` per tick), so
+    that re-entry can tell a lifted object from one on the table. `reentry=False` starts from
+    the initial state and keeps the remembered state whatever happens (the plain expert,
+    stepped along someone else's path).
+    """
+
+    def __init__(self, expert: ScriptedExpert, *, reentry: bool = True, rest_speed: float = 0.002):
+        self.expert = expert
+        self.reentry = reentry
+        self.rest_speed = rest_speed
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode: the next `label` re-enters from what it observes."""
+        self.state: np.ndarray | None = None
+        self.rest_z: dict[str, float] = {}
+        self.reentries = 0  # re-entries after the first tick
+        self.reasons: list[str] = []  # why, one per re-entry
+        self.labelled_phase: Phase | None = None  # the phase the last label was taken in
+        self._z_prev: dict[str, float] = {}
+
+    def label(self, X_WE, gripper_qpos, object_poses: Mapping) -> np.ndarray:
+        """The expert's action for this observation (one 20 Hz tick)."""
+        expert = self.expert
+        p_WE, _ = _pose_parts(X_WE)
+        opening = _opening(gripper_qpos)
+        rate = 0.0 if self.state is None else _opening_rate(self.state, opening)
+        held = expert._held_step(p_WE, opening, object_poses, rate)
+        for index, step in enumerate(expert.plan.steps):
+            name = step.object_name
+            z = float(_pose_parts(object_poses[name])[0][2])
+            still = name in self._z_prev and abs(z - self._z_prev[name]) < self.rest_speed
+            if (still or name not in self.rest_z) and index != held:
+                self.rest_z[name] = z
+            self._z_prev[name] = z
+        if self.state is None:
+            self.state = (
+                expert.reenter(X_WE, gripper_qpos, object_poses, rest_z=self.rest_z)
+                if self.reentry
+                else expert.initial_state()
+            )
+        elif self.reentry:
+            reason = expert.inconsistency(
+                self.state, X_WE, gripper_qpos, object_poses, rest_z=self.rest_z
+            )
+            if reason is not None:
+                self.reentries += 1
+                self.reasons.append(f"{expert.phase(self.state).name}: {reason}")
+                self.state = expert.reenter(
+                    X_WE, gripper_qpos, object_poses, state=self.state, rest_z=self.rest_z
+                )
+        self.labelled_phase = expert.phase(self.state)
+        action, self.state = expert.step(self.state, X_WE, gripper_qpos, object_poses)
+        return action

@@ -13,6 +13,10 @@
 #   bash scripts/gpu_host/stages.sh success CHECKPOINTS SECONDS TASKS FIRST_EPISODE
 #   bash scripts/gpu_host/stages.sh sweep CHECKPOINT SECONDS CELLS METHODS EPISODES FIRST_EPISODE \
 #     [sweep args, e.g. --actions-per-chunk 8]
+#   bash scripts/gpu_host/stages.sh dagger CHECKPOINT SECONDS OUT [dagger args]  # -> OUT
+#     (one DAgger round: the checkpoint through the filters on training layouts, labelled by
+#     the scripted expert, knows_drake.evaluation.dagger; train on it beside the demos with
+#     `... train ... --data OUT --init-from CHECKPOINT`, RUN= a new run folder per round)
 #   bash scripts/gpu_host/stages.sh latency CHECKPOINT    # house VLA, then full-size pi0.5
 #   bash scripts/gpu_host/stages.sh pi05-latency          # full-size pi0.5 only
 #   bash scripts/gpu_host/stages.sh ray SECONDS [ray_throughput args]  # Ray's wheels: README.md
@@ -64,6 +68,14 @@ case $stage in
       --cells "$cells" --methods "$methods" --episodes "$episodes" --first-episode "$first" \
       --workers 16 --chunk 1 --results "${RESULTS:-/tmp/sweep.jsonl}" "$@" 2>&1 | quiet | tail -30
     cp "${RESULTS:-/tmp/sweep.jsonl}" "$OUT/" ;;
+  dagger)  # CHECKPOINT SECONDS OUT [dagger args, e.g. --episodes 4 --first-layout 1000]
+    checkpoint=$1; seconds=$2; dagger=$3; shift 3
+    timeout "$seconds" python3 -m knows_drake.evaluation.dagger --policy "$checkpoint" \
+      --out "$dagger" --workers "${WORKERS:-16}" "$@" 2>&1 | quiet | tail -40
+    name=$(basename "$dagger")
+    cp "$dagger/knows_drake_dagger.json" "$OUT/$name.json" 2>/dev/null
+    cp "$dagger/knows_drake_dagger_results.jsonl" "$OUT/${name}_results.jsonl" 2>/dev/null
+    du -sh "$dagger"* ;;
   ray)  # SECONDS [ray_throughput args]; Ray's wheels joined into .raywhl/ (chunks.sh)
     if [ ! -d /tmp/raysite/ray ]; then
       mkdir -p /tmp/raywhl && tar xf .raywhl/ray-wheels.tar -C /tmp/raywhl &&
