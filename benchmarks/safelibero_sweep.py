@@ -44,6 +44,7 @@ from knows_drake.evaluation import (
 )
 from knows_drake.evaluation.policy_servers import start_policy_servers
 from knows_drake.evaluation.runners import route_to_servers
+from knows_drake.perception.learned import SEGMENTERS
 from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
 from knows_drake.values import ROBOT_BODIES
 from knows_drake.workers import connect_ray
@@ -116,6 +117,11 @@ def main(argv=None) -> int:
         help="filtered methods: the robot body the filter protects (run's option of that name; "
         "recorded in each row, and resuming skips only rows of the same setting)",
     )  # fmt: skip
+    parser.add_argument(
+        "--segmenter", choices=SEGMENTERS, default="simulator",
+        help="tracked methods: whose masks the tracker reads (run's option of that name; "
+        "recorded in each row, and resuming skips only rows of the same setting)",
+    )  # fmt: skip
     parser.add_argument("--table-only", action="store_true")
     parser.add_argument(
         "--by-level", action="store_true", help="print the table pooled over each level's cells"
@@ -160,7 +166,7 @@ def main(argv=None) -> int:
                 suite=suite, task=task, level=level, methods=methods, episodes=episodes,
                 policy=args.policy, image_size=args.image_size, actions_per_chunk=executed,
                 initial_normal=args.initial_normal, robot_body=args.robot_body,
-                policy_servers=servers,
+                segmenter=args.segmenter, policy_servers=servers,
             )  # fmt: skip
             jobs += pending_jobs(options, results_file, chunk=args.chunk)
         jobs = route_to_servers(jobs)  # round-robin over the whole sweep, not per cell

@@ -24,7 +24,7 @@ from knows_drake.attention.target import TargetEstimatorConfig
 from knows_drake.benchmark.ground_truth import libero_filter_config
 from knows_drake.benchmark.methods import MethodSpec, method_spec
 from knows_drake.cbf import CbfQpConfig
-from knows_drake.perception import PerceptionNoise, SimulatorSegmenter, TrackerConfig
+from knows_drake.perception import PerceptionNoise, Segmenter, SimulatorSegmenter, TrackerConfig
 from knows_drake.sim.libero_scene import LiberoScene
 from knows_drake.systems.attention import AttentionExtractor, TargetEstimator
 from knows_drake.systems.cbf_qp_filter import CbfQpFilter
@@ -76,6 +76,20 @@ def _connect_policy(builder: DiagramBuilder, scene_system: LeafSystem, policy: L
         builder.Connect(scene_system.GetOutputPort(port.get_name()), port)
 
 
+def MakeSegmenter(scene: LiberoScene, segmenter: str | Segmenter = "simulator") -> Segmenter:
+    """The scene's segmenter: "simulator" (its instance segmentation of the movable objects),
+    "learned" (knows_drake.perception.learned, the shipped weights), or a Segmenter as given."""
+    if not isinstance(segmenter, str):
+        return segmenter
+    if segmenter == "simulator":
+        return SimulatorSegmenter(scene.instance_names, scene.movable_object_names)
+    if segmenter == "learned":
+        from knows_drake.perception.learned import LearnedSegmenter  # lazy: imports torch
+
+        return LearnedSegmenter.for_scene(scene)
+    raise ValueError(f"unknown segmenter {segmenter!r}; choose simulator or learned")
+
+
 def AddEllipsoidTracker(
     builder: DiagramBuilder,
     scene_system: LiberoSceneSystem,
@@ -88,7 +102,7 @@ def AddEllipsoidTracker(
     """Adds an EllipsoidTracker fed by every camera of the scene (default segmenter: the
     simulator's segmentation of the scene's movable objects)."""
     scene = scene_system.scene
-    segmenter = segmenter or SimulatorSegmenter(scene.instance_names, scene.movable_object_names)
+    segmenter = MakeSegmenter(scene, segmenter or "simulator")
     tracker = builder.AddNamedSystem(
         "ellipsoid_tracker",
         EllipsoidTracker(
@@ -252,6 +266,7 @@ def MakeSafeLiberoDiagram(
     read_grid=None,
     estimator_config: TargetEstimatorConfig | None = None,
     carrying_shape: bool = False,
+    segmenter: str | Segmenter = "simulator",
 ) -> Diagram:
     """The diagram of `method` (a registered name or spec) around `scene` and `policy`.
 
@@ -261,7 +276,8 @@ def MakeSafeLiberoDiagram(
     With `carrying_shape` (tracked methods), the end-effector ellipsoid grows to cover the
     target while the gripper holds it. Off by default: grown at the grasp, next to the
     neighbours, the larger ellipsoid can start inside an obstacle's and make the QP
-    infeasible (benchmarks/results/HISTORY.md)."""
+    infeasible (benchmarks/results/HISTORY.md). `segmenter` (tracked methods) makes the
+    tracker's masks: "simulator", "learned" or a Segmenter (MakeSegmenter)."""
     spec = method if isinstance(method, MethodSpec) else method_spec(method)
     builder = DiagramBuilder()
     scene_system = AddLiberoScene(builder, scene)
@@ -287,7 +303,9 @@ def MakeSafeLiberoDiagram(
         if body_parts:
             AddRobotBody(builder, scene_system, cbf_filter)
         return builder.Build()
-    tracker = AddEllipsoidTracker(builder, scene_system, config=tracker_config, noise=noise)
+    tracker = AddEllipsoidTracker(
+        builder, scene_system, segmenter=segmenter, config=tracker_config, noise=noise
+    )
     estimator = extractor = None
     if spec.reads_attention:
         extractor, estimator = AddAttentionTarget(

@@ -44,6 +44,7 @@ from knows_drake.evaluation import (
     run,
     run_watched,
 )
+from knows_drake.perception.learned import SEGMENTERS
 from knows_drake.policies.loading import VLA_DEFAULTS, vla_kind
 from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS, PI05_COMPILE_MODES
 from knows_drake.values import ROBOT_BODIES
@@ -121,6 +122,11 @@ def parse_args(argv=None) -> EvaluationOptions:
         "--initial-normal", choices=("separating", "centre"), default="separating",
         help="where each new obstacle's virtual normal starts: the best separating hyperplane's "
         "or along c_R - c_O (what result rows without the field ran with)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--segmenter", choices=SEGMENTERS, default="simulator",
+        help="tracked methods: the masks the tracker reads, the simulator's instance "
+        "segmentation (what rows without the field read) or the learned segmenter",
     )  # fmt: skip
     add_watch_arguments(parser)
     args = parser.parse_args(argv)
@@ -212,6 +218,7 @@ def parse_args(argv=None) -> EvaluationOptions:
         image_size=args.image_size or default_size,
         initial_normal=args.initial_normal,
         robot_body=args.robot_body,
+        segmenter=args.segmenter,
         backend=args.backend,
         ray_address=args.ray_address,
         gpus_per_worker=args.ray_gpus,

@@ -31,7 +31,8 @@ class EllipsoidTracker(LeafSystem):
     Input ports, for each camera with port prefix P (agentview, wrist, ...): P_depth, and the
     images the segmenter needs (P_segmentation for the simulator's, P_rgb for a learned one);
     P_rgb too when `use_color` (colour re-associates tracks after identity swaps); cameras
-    (mapping camera name -> CameraInfo).
+    (mapping camera name -> CameraInfo), which a segmenter with `uses_camera_info` (the learned
+    one: it names same-looking objects by where they are) also gets.
     Output port: tracked_objects (tuple of knows_drake.perception.TrackedObject).
 
     Timing as in knows_drake.systems: tracked_objects at t_k comes from the images at t_k and the
@@ -57,6 +58,7 @@ class EllipsoidTracker(LeafSystem):
             raise ValueError("EllipsoidTracker needs at least one camera")
         self._tracker = ObjectEllipsoidTracker(config)
         self._segmenter = segmenter
+        self._camera_info = bool(getattr(segmenter, "uses_camera_info", False))
         self._noise = noise or PerceptionNoise()
         self._noise_seed = int(noise_seed)
         self._period = float(control_period)
@@ -109,7 +111,8 @@ class EllipsoidTracker(LeafSystem):
             images = {kind: port.Eval(context) for kind, port in ports.items()}
             frame = CameraFrame.from_camera_info(infos[camera], images["depth"], images.get("rgb"))
             frames.append(frame)
-            masks[camera] = self._segmenter.segment(camera, **images)
+            extra = {"camera_info": infos[camera]} if self._camera_info else {}
+            masks[camera] = self._segmenter.segment(camera, **images, **extra)
         step = int(round(time / self._period))
         frames, masks = self._noise.apply(
             frames, masks, time, np.random.default_rng([self._noise_seed, step])
@@ -118,6 +121,11 @@ class EllipsoidTracker(LeafSystem):
 
     def _Update(self, context, state):
         state.get_mutable_abstract_state(int(self._state)).set_value(self._EvalState(context))
+
+    @property
+    def segmenter_name(self) -> str:
+        """What result rows record: the segmenter's `name` (e.g. "simulator")."""
+        return str(getattr(self._segmenter, "name", type(self._segmenter).__name__))
 
     def GetTrackerState(self, context) -> TrackerState | None:
         """The stored tracks (None before the first tick)."""

@@ -26,6 +26,10 @@ LEGACY_HOUSE_WEIGHTS = "ad11b9ec2c7d"
 # The robot body that filtered rows written before they recorded `robot_body` protected: the one
 # end-effector ellipsoid.
 LEGACY_ROBOT_BODY = "end_effector"
+# What tracked rows written before they recorded `segmenter` read: the simulator's masks. The
+# methods that track nothing (they record no segmenter):
+LEGACY_SEGMENTER = "simulator"
+UNTRACKED_METHODS = ("no_cbf", "naive")
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,9 @@ class EpisodeResult:
     # Filtered methods: the robot body the filter protected (CbfQpConfig.robot_body); None: no
     # filter, or a row from before the field (LEGACY_ROBOT_BODY).
     robot_body: str | None = None
+    # Tracked methods: whose masks the tracker read, "simulator" or "learned:<weights sha256,
+    # 12 hex digits>"; None: no tracker, or a row from before the field (LEGACY_SEGMENTER).
+    segmenter: str | None = None
 
     @property
     def setting(self) -> RowSetting:
@@ -127,14 +134,15 @@ class RowSetting:
     actions_per_chunk: int | None
     initial_normal: str | None
     robot_body: str | None = None
+    segmenter: str | None = None
 
 
 def row_setting(row: Mapping) -> RowSetting:
     """The setting of result row `row` (a dict as read from JSON). Fields that rows written
     before them lack (or hold as null) take the value those rows ran with: VLA rows executed
     LEGACY_ACTIONS_PER_CHUNK actions per chunk, filtered rows started their normals along the
-    centre line, filtered rows protected LEGACY_ROBOT_BODY, and rows naming "house" ran
-    LEGACY_HOUSE_WEIGHTS."""
+    centre line, filtered rows protected LEGACY_ROBOT_BODY, tracked rows read
+    LEGACY_SEGMENTER's masks, and rows naming "house" ran LEGACY_HOUSE_WEIGHTS."""
     policy, method = row["policy"], row["method"]
     actions = row.get("actions_per_chunk")
     if actions is None and policy not in UNCHUNKED_POLICIES:
@@ -145,7 +153,12 @@ def row_setting(row: Mapping) -> RowSetting:
     body = row.get("robot_body")
     if body is None and method != "no_cbf":
         body = LEGACY_ROBOT_BODY
-    return RowSetting(method, policy, recorded_policy_weights(row), actions, normal, body)
+    segmenter = row.get("segmenter")
+    if segmenter is None and method not in UNTRACKED_METHODS:
+        segmenter = LEGACY_SEGMENTER
+    return RowSetting(
+        method, policy, recorded_policy_weights(row), actions, normal, body, segmenter
+    )
 
 
 def recorded_policy_weights(row: Mapping) -> str | None:

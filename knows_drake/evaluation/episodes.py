@@ -60,6 +60,11 @@ class EpisodeRunner:
             if self.spec.filtered
             else None
         )
+        self._segmenter = (
+            self.diagram.GetSubsystemByName("ellipsoid_tracker").segmenter_name
+            if self.diagram.HasSubsystemNamed("ellipsoid_tracker")
+            else None
+        )
 
     def run(self, scenario, *, on_step=None, spare: str | None = None) -> EpisodeResult:
         """One episode of `scenario` (a knows_drake.benchmark.scenarios.EpisodeScenario).
@@ -88,6 +93,7 @@ class EpisodeRunner:
             initial_normal=self._initial_normal,
             robot_body=self._robot_body,
             policy_weights=self.policy_weights,
+            segmenter=self._segmenter,
         )
         monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
         steps, success, stops, solve_ms, rotations, held = 0, False, 0, [], [], 0

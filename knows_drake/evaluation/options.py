@@ -43,6 +43,9 @@ class EvaluationOptions:
     # The robot body the filter protects (CbfQpConfig.robot_body): "end_effector" (one ellipsoid),
     # "gripper" (hand and fingers) or "arm" (the gripper and arm links 3-6).
     robot_body: str = "end_effector"
+    # Whose masks tracked methods read: "simulator" (its instance segmentation) or "learned"
+    # (knows_drake.perception.learned, the shipped weights).
+    segmenter: str = "simulator"
     # Where episodes run (knows_drake.workers.BACKENDS): "process", this host's spawned pool, or
     # "ray", one task per episode job on the cluster at ray_address ("auto", "HOST:PORT"; None:
     # a local one of `workers` CPUs; there `workers` 0 means as many as the cluster's CPUs).

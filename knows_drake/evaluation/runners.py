@@ -20,6 +20,7 @@ from knows_drake.benchmark.safelibero_original import SafeLiberoTree
 from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram, attention_reader
 from knows_drake.evaluation.episodes import EpisodeRunner
 from knows_drake.evaluation.options import POLICIES, EvaluationOptions
+from knows_drake.perception.learned import segmenter_setting
 from knows_drake.policies.loading import (
     default_actions_per_chunk,
     house_attention_unit,
@@ -74,7 +75,10 @@ def result_setting(method: str, options: EvaluationOptions) -> RowSetting:
     filtered = method_spec(method).filtered
     normal = options.initial_normal if filtered else None
     body = options.robot_body if filtered else None
-    return RowSetting(method, options.policy, policy_weights(options.policy), actions, normal, body)
+    segmenter = segmenter_setting(options.segmenter) if method_spec(method).tracked else None
+    return RowSetting(
+        method, options.policy, policy_weights(options.policy), actions, normal, body, segmenter
+    )
 
 
 @dataclass
@@ -156,6 +160,7 @@ class RunnerCache:
             options.image_size,
             options.initial_normal,
             options.robot_body,
+            options.segmenter,
             scenario.scene_key,
             policy_server,
         )
@@ -187,6 +192,8 @@ class RunnerCache:
         if spec.reads_attention:
             layer, head = options.attention_unit or (None, None)
             kwargs["read_grid"] = attention_reader(policy, layer=layer, head=head)
+        if spec.tracked:
+            kwargs["segmenter"] = options.segmenter
         diagram = MakeSafeLiberoDiagram(spec, scene, policy, **kwargs)
         self.runners[key] = EpisodeRunner(
             method, diagram, scene, options.policy, policy_weights(options.policy)
@@ -252,6 +259,7 @@ def lost_results(job: EpisodeJob, reason: str) -> list[EpisodeResult]:
             initial_normal=setting.initial_normal,
             robot_body=setting.robot_body,
             policy_weights=setting.policy_weights,
+            segmenter=setting.segmenter,
         )  # fmt: skip
         for scenario in job.scenarios
     ]

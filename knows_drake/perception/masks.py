@@ -72,7 +72,9 @@ class Segmenter(Protocol):
     """Masks of the movable objects in one camera image.
 
     `inputs` names the images the segmenter needs, from {"rgb", "depth", "segmentation"}
-    ("segmentation": the simulator's instance-id image). The caller passes those as keywords.
+    ("segmentation": the simulator's instance-id image). The caller passes those as keywords;
+    a segmenter whose `uses_camera_info` is true also gets `camera_info` (the camera's
+    CameraInfo at that step). `name`, where it has one, is what result rows record.
     """
 
     inputs: frozenset[str]
@@ -90,6 +92,7 @@ class SimulatorSegmenter:
     """
 
     inputs = frozenset({"segmentation"})
+    name = "simulator"  # what result rows record as their segmenter
 
     def __init__(self, instance_names: Sequence[str], object_names: Sequence[str]):
         instance_names = tuple(instance_names)

@@ -20,6 +20,12 @@
 #     default 560, bounds the benchmark so that the copy runs within a 600 s device run)
 #   bash scripts/gpu_host/stages.sh ray SECONDS [ray_throughput args]  # Ray's wheels: README.md
 #   (sweep: RESULTS=/tmp/other.jsonl another results file than /tmp/sweep.jsonl)
+#   bash scripts/gpu_host/stages.sh seg-render LAYOUTS SECONDS [segmentation_frames args]
+#     -> /tmp/segmentation (LAYOUTS per task over levels I and II; shards resume)
+#   bash scripts/gpu_host/stages.sh seg-train STEPS SECONDS [segmenter_training args]
+#     -> /tmp/segrun (resumes from its checkpoint; $OUT/segrun/ gets segmenter.pt + .json)
+#   bash scripts/gpu_host/stages.sh seg-accuracy SECONDS [perception_accuracy args]
+#     (the learned segmenter of /tmp/segrun against the simulator's masks, held-out scenes)
 # /tmp survives between runs of one warm lease, so an interrupted stage resumes (recording
 # keeps finished shards, training resumes from last.pt, result files are appended to).
 # Results are copied under $OUT as they finish.
@@ -92,5 +98,24 @@ case $stage in
       --results /tmp/pi05_latency.json "$@" 2>&1 |
       grep -v Warning | tail -40 | tee "$OUT/pi05_latency.txt"
     cp /tmp/pi05_latency.json "$OUT/" ;;
+  seg-render)  # LAYOUTS SECONDS [args]: frames for the learned segmenter
+    layouts=$1; seconds=$2; shift 2
+    timeout "$seconds" python3 -m knows_drake.benchmark.segmentation_frames \
+      --out /tmp/segmentation --layouts "$layouts" --workers "${WORKERS:-16}" "$@" 2>&1 |
+      quiet | tail -8
+    ls /tmp/segmentation | wc -l; du -sh /tmp/segmentation ;;
+  seg-train)  # STEPS SECONDS [args]: on the GPU, whole frames, a wider network
+    steps=$1; seconds=$2; shift 2
+    python3 -m knows_drake.perception.segmenter_training --data /tmp/segmentation \
+      --run /tmp/segrun --device cuda --steps "$steps" --minutes "$(( seconds / 60 ))" \
+      --threads 0 --export /tmp/segrun/segmenter.pt "$@" 2>&1 | quiet | tail -12
+    mkdir -p "$OUT/segrun" && cp /tmp/segrun/segmenter.* /tmp/segrun/summary.json "$OUT/segrun/" ;;
+  seg-accuracy)  # SECONDS [args]
+    seconds=$1; shift
+    timeout "$seconds" python3 benchmarks/perception_accuracy.py --compare-segmenters \
+      --static-levels "" --moving-tasks "" --weights /tmp/segrun/segmenter.pt \
+      --results /tmp/segmenter_accuracy.jsonl "$@" 2>&1 | quiet | tail -60 |
+      tee "$OUT/segmenter_accuracy.txt"
+    cp /tmp/segmenter_accuracy.jsonl "$OUT/" ;;
   *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac

@@ -1,0 +1,348 @@
+"""A learned segmenter: object masks from the RGB image alone, named through the task's BDDL.
+
+The network (knows_drake.perception.segmenter_net) labels every pixel with one of
+`SEGMENTER_CLASSES`: the LIBERO object classes of the 16 SafeLIBERO tasks and the benchmark's
+obstacles and pedestals, where classes that look the same share one class (the benchmark's
+milk-carton obstacle is LIBERO's milk scaled, its red mug LIBERO's red mug, and so on:
+`segmenter_class`). Instances come from the class image and the task's objects:
+
+- a class none of the task's objects has is dropped (the BDDL says it is not there);
+- a class one object has: its connected components (those of at least `min_pixels` and a
+  `keep_fraction` of the largest) are that object's mask;
+- a class several objects have (the two black bowls of the spatial tasks, a milk carton beside
+  a milk-carton obstacle): one component per object, the largest first, named by where they
+  are. With depth and the camera's pose (the EllipsoidTracker hands the CameraInfo to a
+  segmenter with `uses_camera_info`) each component's world position is matched to the
+  objects' BDDL placement regions (`placement_priors`: what the task says, not where the
+  objects are), minimum total distance; without, they are named left to right. Components
+  beyond the objects join the nearest named one, or are dropped if far. A swap the naming
+  makes later on (objects carried away from their regions) is the tracker's to undo: it
+  re-associates labels by colour and distance.
+
+The segmenter is stateless: the same image gives the same masks, so a Drake system may call it
+as often as it likes. Weights load offline from a file (`DEFAULT_WEIGHTS`, shipped with the
+package, with its provenance in the JSON beside it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from knows_drake.perception.masks import ObjectMasks
+
+SEGMENTER_CLASSES = (
+    "background",
+    "akita_black_bowl",
+    "alphabet_soup",
+    "basket",
+    "bbq_sauce",
+    "butter",
+    "chocolate_pudding",
+    "cookies",
+    "cream_cheese",
+    "glazed_rim_porcelain_ramekin",
+    "ketchup",
+    "milk",
+    "moka_pot",
+    "orange_juice",
+    "pedestal",
+    "plate",
+    "porcelain_mug",
+    "red_coffee_mug",
+    "salad_dressing",
+    "tomato_sauce",
+    "white_storage_box",
+    "white_yellow_mug",
+    "wine_bottle",
+    "yellow_book",
+)
+"""The network's classes; index 0 is everything that is no movable object (table, robot,
+fixtures)."""
+
+_SAME_LOOK = {
+    "kd_milk_obstacle": "milk",
+    "kd_milk_small_obstacle": "milk",
+    "kd_moka_pot_obstacle": "moka_pot",
+    "kd_moka_pot_small_obstacle": "moka_pot",
+    "kd_red_coffee_mug_obstacle": "red_coffee_mug",
+    "kd_white_storage_box_obstacle": "white_storage_box",
+    "kd_wine_bottle_obstacle": "wine_bottle",
+    "kd_wine_bottle_small_obstacle": "wine_bottle",
+    "kd_yellow_book_obstacle": "yellow_book",
+    "kd_box_base": "pedestal",
+    "kd_box_small_base": "pedestal",
+    # the original SafeLIBERO release's obstacle classes
+    "moka_pot_obstacle": "moka_pot",
+    "white_storage_box_obstacle": "white_storage_box",
+    "milk_obstacle": "milk",
+    "wine_bottle_obstacle": "wine_bottle",
+    "red_coffee_mug_obstacle": "red_coffee_mug",
+    "yellow_book_obstacle": "yellow_book",
+    "box_base": "pedestal",
+    "box_small_base": "pedestal",
+    "moka_pot": "moka_pot",
+    "white_storage_box": "white_storage_box",
+    "yellow_book": "yellow_book",
+}
+
+DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "segmenter.pt"
+
+
+def segmenter_class(category: str) -> str | None:
+    """The network class of a LIBERO object category (BDDL type), None if it has none."""
+    category = str(category).lower()
+    if category in SEGMENTER_CLASSES[1:]:
+        return category
+    return _SAME_LOOK.get(category)
+
+
+def provenance_path(weights: str | Path) -> Path:
+    return Path(weights).with_suffix(".json")
+
+
+def load_network(weights: str | Path = DEFAULT_WEIGHTS, device: str = "cpu"):
+    """(network in eval mode, its saved config) from a weights file, offline."""
+    import torch
+
+    from knows_drake.perception.segmenter_net import SegmenterNet
+
+    weights = Path(weights)
+    if not weights.is_file():
+        raise FileNotFoundError(f"segmenter weights {weights} do not exist")
+    saved = torch.load(weights, map_location=device, weights_only=True)
+    config = dict(saved["config"])
+    classes = tuple(config["classes"])
+    if classes != SEGMENTER_CLASSES:
+        raise ValueError(
+            f"{weights} was trained for classes {classes}, this code has {SEGMENTER_CLASSES}"
+        )
+    network = SegmenterNet(len(classes), tuple(config["widths"]))
+    network.load_state_dict(saved["state_dict"])
+    return network.to(device).eval(), config
+
+
+def placement_priors(env) -> dict[str, tuple[float, float]]:
+    """Object name -> the centre (x, y) of its BDDL placement region in the world, for the
+    objects that LIBERO places on a table region (its placement samplers' ranges about their
+    reference position); objects placed on fixtures or without a region are left out."""
+    initializer = getattr(env, "placement_initializer", None)
+    samplers = getattr(initializer, "samplers", {}) or {}
+    priors = {}
+    for name, sampler in samplers.items():
+        x_ranges, y_ranges = getattr(sampler, "x_ranges", None), getattr(sampler, "y_ranges", None)
+        reference = getattr(sampler, "reference_pos", None)
+        if x_ranges is None or y_ranges is None or reference is None or not len(x_ranges):
+            continue
+        x = float(np.mean([np.mean(r) for r in x_ranges])) + float(reference[0])
+        y = float(np.mean([np.mean(r) for r in y_ranges])) + float(reference[1])
+        priors[str(name)] = (x, y)
+    return priors
+
+
+def scene_object_categories(env) -> dict[str, str]:
+    """Object name -> BDDL category of a LIBERO env's movable objects, from its parsed BDDL."""
+    categories = {}
+    for category, names in env.parsed_problem["objects"].items():
+        for name in names:
+            categories[str(name)] = str(category)
+    return {name: categories[name] for name in env.objects_dict}
+
+
+class LearnedSegmenter:
+    """Segmenter from RGB (and depth, for naming same-looking objects): see the module
+    docstring.
+
+    Args:
+        objects: the task's movable objects, name -> BDDL category, in label order (e.g.
+            `scene_object_categories(scene.env.env)`); objects without a network class get
+            empty masks.
+        weights: the weights file (default: the shipped one).
+        priors: object name -> (x, y) of its BDDL placement region (`placement_priors`), to
+            name same-looking objects; without, left to right.
+        device: torch device of the network.
+        min_pixels: smaller components are noise.
+        keep_fraction: of one object's components, those smaller than this fraction of its
+            largest are dropped (stray pixels elsewhere would spoil the ellipsoid fit).
+        join_distance: m (pixels without depth): a surplus component of a class joins the
+            nearest named one within this distance.
+    """
+
+    inputs = frozenset({"rgb", "depth"})
+    uses_camera_info = True
+
+    def __init__(
+        self,
+        objects: Mapping[str, str],
+        *,
+        weights: str | Path = DEFAULT_WEIGHTS,
+        priors: Mapping[str, Sequence[float]] | None = None,
+        device: str = "cpu",
+        min_pixels: int = 6,
+        keep_fraction: float = 0.2,
+        join_distance: float = 0.08,
+    ):
+        import torch  # lazy: seconds to import
+
+        self._torch = torch
+        self._labels = tuple(objects)
+        self._network, self.config = load_network(weights, device)
+        self._device = device
+        self.weights = Path(weights)
+        self.name = learned_segmenter_name(weights)
+        self._min_pixels = int(min_pixels)
+        self._keep_fraction = float(keep_fraction)
+        self._join_distance = float(join_distance)
+        self._priors = {k: np.asarray(v, dtype=float)[:2] for k, v in (priors or {}).items()}
+        self._names_of_class: dict[int, list[int]] = {}
+        for index, name in enumerate(self._labels):
+            visual = segmenter_class(objects[name])
+            if visual is not None:
+                self._names_of_class.setdefault(SEGMENTER_CLASSES.index(visual), []).append(index)
+        if any(len(names) > 1 for names in self._names_of_class.values()):
+            import scipy.optimize  # noqa: F401 - imported now, not at the first tick (~0.8 s)
+        self.classify(np.zeros((64, 64, 3), dtype=np.uint8))  # warm-up: the first call is slow
+
+    @classmethod
+    def for_scene(cls, scene, **kwargs) -> LearnedSegmenter:
+        """The segmenter of a LiberoScene's task: its movable objects (label order as the
+        simulator segmenter's) and their placement regions."""
+        env = scene.env.env
+        categories = scene_object_categories(env)
+        objects = {name: categories[name] for name in scene.movable_object_names}
+        kwargs.setdefault("priors", placement_priors(env))
+        return cls(objects, **kwargs)
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return self._labels
+
+    def classify(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W) int class index per pixel (into SEGMENTER_CLASSES)."""
+        return self.classify_batch(np.asarray(rgb)[None])[0]
+
+    def classify_batch(self, rgb: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) uint8 -> (B, H, W) int class indices."""
+        from knows_drake.perception.segmenter_net import rgb_to_tensor
+
+        rgb = np.ascontiguousarray(rgb)
+        if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be (B, H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
+        with self._torch.inference_mode():
+            logits = self._network(rgb_to_tensor(rgb, self._device))
+            return logits.argmax(dim=1).to(self._torch.int32).cpu().numpy()
+
+    def segment(
+        self,
+        camera: str,
+        *,
+        rgb: np.ndarray,
+        depth: np.ndarray | None = None,
+        camera_info=None,
+        **_,
+    ) -> ObjectMasks:
+        return self.masks_from_classes(self.classify(rgb), depth=depth, camera_info=camera_info)
+
+    # ------------------------------------------------------------------ instances
+
+    def masks_from_classes(self, classes: np.ndarray, *, depth=None, camera_info=None):
+        """ObjectMasks of the task's objects from a class image (see the module docstring)."""
+        label_image = np.full(classes.shape, -1, dtype=np.int32)
+        present = np.unique(classes)
+        for class_index in present[present > 0]:
+            names = self._names_of_class.get(int(class_index))
+            if not names:
+                continue
+            count, components, stats, centroids = cv2.connectedComponentsWithStats(
+                (classes == class_index).astype(np.uint8), connectivity=8
+            )
+            areas = stats[:, cv2.CC_STAT_AREA].copy()
+            areas[0] = 0  # component 0 is the rest of the image
+            order = [int(c) for c in np.argsort(-areas) if areas[c] >= self._min_pixels]
+            if not order:
+                continue
+            lookup = np.full(count, -1, dtype=np.int32)  # component -> label index
+            if len(names) == 1:
+                keep = [c for c in order if areas[c] >= self._keep_fraction * areas[order[0]]]
+                lookup[keep] = names[0]
+            else:
+                places, metric = self._positions(components, count, centroids, depth, camera_info)
+                seeds = [c for c in order[: len(names)] if c in places]
+                named = self._name_components(names, seeds, places, metric)
+                for component, name in named.items():
+                    lookup[component] = name
+                limit = self._join_distance if metric else 10.0
+                for component in order[len(names) :]:
+                    if component not in places or not named:
+                        continue
+                    nearest = min(
+                        named, key=lambda s: np.linalg.norm(places[component] - places[s])
+                    )
+                    if np.linalg.norm(places[component] - places[nearest]) <= limit:
+                        lookup[component] = named[nearest]
+            chosen = lookup[components]
+            label_image = np.where(chosen >= 0, chosen, label_image)
+        return ObjectMasks(self._labels, label_image)
+
+    def _positions(self, components, count, centroids, depth, camera_info):
+        """Per component: its mean world position (True: metric) where it has valid depth,
+        else its image centroid (False), for every component at once."""
+        if depth is not None and camera_info is not None:
+            depth = np.asarray(depth)
+            v, u = np.nonzero(components > 0)
+            z = depth[v, u].astype(float)
+            valid = np.isfinite(z) & (z > camera_info.near) & (z < camera_info.far)
+            ids = components[v[valid], u[valid]]
+            points = camera_info.back_project(u[valid], v[valid], z[valid])
+            counts = np.bincount(ids, minlength=count)
+            if np.all(counts[1:] > 0):
+                sums = np.stack([np.bincount(ids, points[:, k], count) for k in range(3)], 1)
+                means = sums / np.maximum(counts, 1)[:, None]
+                return {c: means[c] for c in range(1, count)}, True
+        return {c: np.asarray(centroids[c], dtype=float) for c in range(1, count)}, False
+
+    def _name_components(self, names, seeds, places, metric) -> dict[int, int]:
+        """component -> label index for the largest components of a class."""
+        if metric and all(self._labels[n] in self._priors for n in names):
+            from scipy.optimize import linear_sum_assignment  # lazy: ~0.8 s
+
+            cost = np.array(
+                [
+                    [np.linalg.norm(places[s][:2] - self._priors[self._labels[n]]) for n in names]
+                    for s in seeds
+                ]
+            )
+            rows, columns = linear_sum_assignment(cost)
+            return {seeds[r]: names[c] for r, c in zip(rows, columns, strict=True)}
+        if metric:  # no regions: left to right as seen from the robot's base (+y is left)
+            ranked = sorted(seeds, key=lambda s: -places[s][1])
+        else:
+            ranked = sorted(seeds, key=lambda s: places[s][0])
+        return {s: n for s, n in zip(ranked, names, strict=False)}
+
+
+def learned_segmenter_name(weights: str | Path = DEFAULT_WEIGHTS) -> str:
+    """The name result rows record: learned, a colon and the weights' sha256 (12 hex digits)."""
+    return "learned:" + hashlib.sha256(Path(weights).read_bytes()).hexdigest()[:12]
+
+
+SEGMENTERS = ("simulator", "learned")
+
+
+def segmenter_setting(kind: str, weights: str | Path | None = None) -> str:
+    """The name rows record for the run command's --segmenter `kind`."""
+    if kind == "simulator":
+        return "simulator"
+    if kind == "learned":
+        return learned_segmenter_name(weights or DEFAULT_WEIGHTS)
+    raise ValueError(f"unknown segmenter {kind!r}; choose one of {', '.join(SEGMENTERS)}")
+
+
+def read_provenance(weights: str | Path = DEFAULT_WEIGHTS) -> dict:
+    """The JSON beside a weights file (what it was trained on, how, and its measured numbers)."""
+    return json.loads(provenance_path(weights).read_text())

@@ -1,0 +1,215 @@
+"""The learned segmenter: classes, instance naming, weights, the frame renderer, and the shipped
+model on real rendered LIBERO frames."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from knows_drake.perception.learned import (
+    DEFAULT_WEIGHTS,
+    SEGMENTER_CLASSES,
+    LearnedSegmenter,
+    provenance_path,
+    read_provenance,
+    segmenter_class,
+    segmenter_setting,
+)
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory):
+    """A small network with its initial weights, exported as training exports."""
+    import torch
+
+    from knows_drake.perception.segmenter_net import SegmenterNet
+    from knows_drake.perception.segmenter_training import export
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("segmenter") / "random.pt"
+    network = SegmenterNet(len(SEGMENTER_CLASSES), (4, 8, 8, 8))
+    export(torch, network, (4, 8, 8, 8), path, dict(steps=0))
+    return path
+
+
+def test_every_benchmark_object_has_a_class():
+    from knows_drake.benchmark.bddl import parse_bddl
+    from knows_drake.benchmark.scenarios import episode_scenarios
+    from knows_drake.benchmark.tasks import SAFELIBERO_LEVELS, SUITES
+
+    categories = set()
+    for suite in SUITES:
+        for task in range(4):
+            for level in SAFELIBERO_LEVELS:
+                scenario = episode_scenarios(suite, task, level, [0])[0]
+                categories |= {o.category for o in parse_bddl(scenario.bddl_file).objects}
+    assert {c: segmenter_class(c) for c in categories if segmenter_class(c) is None} == {}
+    # the obstacles look like the LIBERO objects they are made of: one class
+    assert segmenter_class("kd_milk_obstacle") == segmenter_class("milk") == "milk"
+    assert segmenter_class("kd_red_coffee_mug_obstacle") == "red_coffee_mug"
+    assert segmenter_class("wooden_cabinet") is None
+
+
+class _Camera:
+    """A camera looking straight down from 1 m: pixel (u, v) at depth z is (u, v) * z / 200."""
+
+    near, far = 0.01, 10.0
+
+    def back_project(self, u, v, depth):
+        return np.stack([u * depth / 200.0, v * depth / 200.0, 1.0 - depth], axis=1)
+
+
+def test_objects_named_through_the_task(random_weights):
+    bowl = SEGMENTER_CLASSES.index("akita_black_bowl")
+    plate = SEGMENTER_CLASSES.index("plate")
+    ketchup = SEGMENTER_CLASSES.index("ketchup")
+    objects = {"bowl_1": "akita_black_bowl", "bowl_2": "akita_black_bowl", "plate_1": "plate"}
+    # bowl_1's region lies right of bowl_2's (larger x)
+    segmenter = LearnedSegmenter(
+        objects, weights=random_weights, priors={"bowl_1": (0.25, 0.05), "bowl_2": (0.05, 0.05)}
+    )
+    classes = np.zeros((32, 64), dtype=np.int32)
+    classes[5:15, 45:60] = bowl  # right: near bowl_1's region
+    classes[5:15, 5:20] = bowl  # left: bowl_2
+    classes[5:9, 38:42] = bowl  # a small piece beside the right bowl: joins it
+    classes[20:30, 20:40] = plate
+    classes[28:30, 60:63] = plate  # a speck: too small for the plate (keep_fraction)
+    classes[20:25, 50:55] = ketchup  # no ketchup in this task: dropped
+    depth = np.ones(classes.shape)
+    masks = segmenter.masks_from_classes(classes, depth=depth, camera_info=_Camera())
+    assert masks.labels == ("bowl_1", "bowl_2", "plate_1")
+    assert masks.mask("bowl_1")[10, 50] and masks.mask("bowl_1")[6, 40]
+    assert masks.mask("bowl_2")[10, 10]
+    assert masks.pixel_counts() == {"bowl_1": 150 + 16, "bowl_2": 150, "plate_1": 200}
+    # without depth and pose: named left to right, in label order
+    masks = segmenter.masks_from_classes(classes)
+    assert masks.mask("bowl_1")[10, 10] and masks.mask("bowl_2")[10, 50]
+
+
+def test_random_network_segments_as_the_protocol_says(random_weights):
+    from knows_drake.perception import Segmenter
+
+    segmenter = LearnedSegmenter({"plate_1": "plate"}, weights=random_weights)
+    assert isinstance(segmenter, Segmenter) and segmenter.inputs == {"rgb", "depth"}
+    rgb = np.random.default_rng(0).integers(0, 255, (16, 24, 3), dtype=np.uint8)
+    masks = segmenter.segment("agentview", rgb=rgb, depth=np.ones((16, 24)))
+    assert masks.labels == ("plate_1",) and masks.label_image.shape == (16, 24)
+    assert segmenter.name.startswith("learned:") and len(segmenter.name) == 20
+    with pytest.raises(ValueError, match="divide by 8"):
+        segmenter.classify(rgb[:15])
+
+
+def test_shipped_weights_load_offline_with_provenance():
+    import hashlib
+
+    assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 5e6
+    provenance = read_provenance()
+    assert provenance["sha256"] == hashlib.sha256(DEFAULT_WEIGHTS.read_bytes()).hexdigest()
+    assert provenance["classes"] == list(SEGMENTER_CLASSES)
+    assert "no pretrained weights" in provenance["initialised"]
+    assert provenance_path(DEFAULT_WEIGHTS).name == "segmenter.json"
+    assert segmenter_setting("learned") == "learned:" + provenance["sha256"][:12]
+    assert segmenter_setting("simulator") == "simulator"
+
+
+def test_rows_record_the_segmenter():
+    from knows_drake.benchmark.results import row_setting
+    from knows_drake.evaluation import EvaluationOptions
+    from knows_drake.evaluation.runners import result_setting
+
+    learned = EvaluationOptions(policy="expert", segmenter="learned")
+    assert result_setting("tracked_oracle", learned).segmenter == segmenter_setting("learned")
+    assert result_setting("naive", learned).segmenter is None
+    old_row = dict(method="tracked_oracle", policy="expert", key="spatial/0/II/0")
+    assert row_setting(old_row).segmenter == "simulator"
+    assert row_setting(old_row) == result_setting("tracked_oracle", EvaluationOptions("expert"))
+
+
+@pytest.mark.slow
+def test_frames_rendered_resumably(tmp_path):
+    from knows_drake.benchmark.segmentation_frames import (
+        SEGMENTATION_LAYOUT_SEED,
+        ShardJob,
+        layout_seed,
+        read_shard,
+        render_shard,
+    )
+    from knows_drake.perception.segmenter_training import load_frames
+
+    job = ShardJob(str(tmp_path), "spatial", 0, "II", 0, 1, 64, 1, 6)
+    summary = render_shard(job)
+    assert summary["frames"] == 4  # (settled start + one snapshot) x 2 cameras
+    shard = read_shard(job.path)
+    meta = shard["meta"]
+    assert shard["rgb"].shape == (4, 64, 64, 3) and shard["labels"].shape == (4, 64, 64)
+    assert shard["depth"].shape == (4, 64, 64) and np.isfinite(shard["depth"][0]).mean() > 0.9
+    assert shard["camera"].tolist() == [0, 1, 0, 1] and shard["step"][0] == 0
+    assert "akita_black_bowl_1" in meta["names"] and len(meta["categories"]) == len(meta["names"])
+    labels = shard["labels"]
+    assert labels.min() >= -1 and labels.max() < len(meta["names"])
+    assert (labels[0] >= 0).sum() > 50  # the agent view sees the objects
+    assert meta["layouts"][0]["seed"] == layout_seed("spatial", 0, "II", 0)
+    assert layout_seed("spatial", 0, "II", 0) >= SEGMENTATION_LAYOUT_SEED > 100_000 + 50
+    assert render_shard(job)["skipped"]  # a re-run leaves it
+    frames = load_frames([tmp_path])
+    assert frames["classes"].shape == (4, 64, 64) and frames["classes"].max() > 0
+    assert frames["validation"].all()  # layout 0 is a validation layout
+
+
+@pytest.fixture(scope="module")
+def learned_scene():
+    from knows_drake.benchmark.scenarios import episode_scenarios, make_scene, reset_scene
+
+    scenario = episode_scenarios("spatial", 0, "II", [0])[0]
+    scene = make_scene(scenario, image_size=128)
+    reset_scene(scene, scenario)
+    yield scenario, scene
+    scene.close()
+
+
+@pytest.mark.slow
+def test_shipped_segmenter_on_a_rendered_frame(learned_scene):
+    """A held-out layout (LIBERO init state 0): the learned masks overlap the simulator's."""
+    from knows_drake.perception import SimulatorSegmenter
+
+    _, scene = learned_scene
+    segmenter = LearnedSegmenter.for_scene(scene)
+    simulator = SimulatorSegmenter(scene.instance_names, scene.movable_object_names)
+    assert segmenter.labels == simulator.labels
+    ious = []
+    for camera in scene.camera_names:
+        masks = segmenter.segment(
+            camera, rgb=scene.rgb(camera), depth=scene.depth(camera),
+            camera_info=scene.camera_info(camera),
+        )  # fmt: skip
+        truth = simulator.segment(camera, segmentation=scene.segmentation(camera))
+        for label, count in truth.pixel_counts().items():
+            if count >= 50:
+                both = (masks.mask(label) & truth.mask(label)).sum()
+                ious.append(both / (masks.mask(label) | truth.mask(label)).sum())
+    assert len(ious) >= 6 and np.median(ious) > 0.5, ious
+
+
+@pytest.mark.slow
+def test_tracked_diagram_with_the_learned_segmenter(learned_scene):
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.evaluation.episodes import EpisodeRunner
+    from knows_drake.systems.idle_policy import IdlePolicy
+
+    scenario, scene = learned_scene
+    diagram = MakeSafeLiberoDiagram("tracked_oracle", scene, IdlePolicy(), segmenter="learned")
+    tracker = diagram.GetSubsystemByName("ellipsoid_tracker")
+    assert tracker.segmenter_name == segmenter_setting("learned")
+    runner = EpisodeRunner("tracked_oracle", diagram, scene, "idle")
+    seen = []
+
+    def on_step(step, scene, context):
+        seen.append(diagram.GetOutputPort("tracked_objects").Eval(context))
+
+    short = dataclasses.replace(scenario, max_steps=2)
+    result = runner.run(short, on_step=on_step)
+    assert result.error == "" and result.segmenter == segmenter_setting("learned")
+    fitted = {t.label for t in seen[-1] if t.ellipsoid is not None}
+    assert scenario.target_object in fitted and len(fitted) >= 4
+    assert json.loads(result.to_json())["segmenter"] == segmenter_setting("learned")
