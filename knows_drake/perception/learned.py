@@ -7,15 +7,18 @@ milk-carton obstacle is LIBERO's milk scaled, its red mug LIBERO's red mug, and 
 `segmenter_class`). Instances come from the class image and the task's objects:
 
 - a class none of the task's objects has is dropped (the BDDL says it is not there);
-- a class one object has: its connected components (those of at least `min_pixels` and a
-  `keep_fraction` of the largest) are that object's mask;
+- pixels the network is unsure of (top class probability below `min_confidence`) are none;
+- a class one object has: its largest connected component, and those others of at least
+  `min_pixels` that lie within `join_distance` of it (back-projected; without depth and pose:
+  those of a `keep_fraction` of its size), are that object's mask;
 - a class several objects have (the two black bowls of the spatial tasks, a milk carton beside
-  a milk-carton obstacle): one component per object, the largest first, named by where they
-  are. With depth and the camera's pose (the EllipsoidTracker hands the CameraInfo to a
-  segmenter with `uses_camera_info`) each component's world position is matched to the
-  objects' BDDL placement regions (`placement_priors`: what the task says, not where the
-  objects are), minimum total distance; without, they are named left to right. Components
-  beyond the objects join the nearest named one, or are dropped if far. A swap the naming
+  a milk-carton obstacle): one component per object. With depth and the camera's pose (the
+  EllipsoidTracker hands the CameraInfo to a segmenter with `uses_camera_info`) the
+  components' world positions are matched to the objects' BDDL placement regions
+  (`placement_priors`: what the task says, not where the objects are) at minimum total
+  distance; an object whose region is a parking place (an obstacle not in use) or that has
+  none takes the largest component left; without depth, components are named left to right.
+  Further components join the nearest named one, or are dropped if far. A swap the naming
   makes later on (objects carried away from their regions) is the tracker's to undo: it
   re-associates labels by colour and distance.
 
@@ -92,6 +95,7 @@ _SAME_LOOK = {
 }
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "segmenter.pt"
+WORKSPACE_RADIUS = 2.0  # m about the world origin: placement regions farther off are parking
 
 
 def segmenter_class(category: str) -> str | None:
@@ -167,10 +171,13 @@ class LearnedSegmenter:
             name same-looking objects; without, left to right.
         device: torch device of the network.
         min_pixels: smaller components are noise.
-        keep_fraction: of one object's components, those smaller than this fraction of its
-            largest are dropped (stray pixels elsewhere would spoil the ellipsoid fit).
-        join_distance: m (pixels without depth): a surplus component of a class joins the
-            nearest named one within this distance.
+        min_confidence: pixels whose top class probability is lower are no object.
+        keep_fraction: without depth and pose, an object's components smaller than this
+            fraction of its largest are dropped (stray pixels elsewhere spoil the fit).
+        join_distance: m: a further component of a class joins the nearest named one within
+            this distance (without depth and pose: 10 pixels), else it is dropped.
+        seed_fraction: of a class several objects have, a component smaller than this
+            fraction of the class's largest names no object by itself (it may join one).
     """
 
     inputs = frozenset({"rgb", "depth"})
@@ -183,9 +190,11 @@ class LearnedSegmenter:
         weights: str | Path = DEFAULT_WEIGHTS,
         priors: Mapping[str, Sequence[float]] | None = None,
         device: str = "cpu",
-        min_pixels: int = 6,
+        min_pixels: int = 10,
+        min_confidence: float = 0.7,
         keep_fraction: float = 0.2,
         join_distance: float = 0.08,
+        seed_fraction: float = 0.05,
     ):
         import torch  # lazy: seconds to import
 
@@ -196,8 +205,10 @@ class LearnedSegmenter:
         self.weights = Path(weights)
         self.name = learned_segmenter_name(weights)
         self._min_pixels = int(min_pixels)
+        self._min_confidence = float(min_confidence)
         self._keep_fraction = float(keep_fraction)
         self._join_distance = float(join_distance)
+        self._seed_fraction = float(seed_fraction)
         self._priors = {k: np.asarray(v, dtype=float)[:2] for k, v in (priors or {}).items()}
         self._names_of_class: dict[int, list[int]] = {}
         for index, name in enumerate(self._labels):
@@ -235,7 +246,9 @@ class LearnedSegmenter:
             raise ValueError(f"rgb must be (B, H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
         with self._torch.inference_mode():
             logits = self._network(rgb_to_tensor(rgb, self._device))
-            return logits.argmax(dim=1).to(self._torch.int32).cpu().numpy()
+            probability, classes = logits.float().softmax(dim=1).max(dim=1)
+            classes[probability < self._min_confidence] = 0
+            return classes.to(self._torch.int32).cpu().numpy()
 
     def segment(
         self,
@@ -267,18 +280,18 @@ class LearnedSegmenter:
             if not order:
                 continue
             lookup = np.full(count, -1, dtype=np.int32)  # component -> label index
-            if len(names) == 1:
+            places, metric = self._positions(components, count, centroids, depth, camera_info)
+            if len(names) == 1 and not metric:
                 keep = [c for c in order if areas[c] >= self._keep_fraction * areas[order[0]]]
                 lookup[keep] = names[0]
             else:
-                places, metric = self._positions(components, count, centroids, depth, camera_info)
-                seeds = [c for c in order[: len(names)] if c in places]
-                named = self._name_components(names, seeds, places, metric)
+                seeds = [c for c in order if areas[c] >= self._seed_fraction * areas[order[0]]]
+                named = self._name_components(names, seeds, places, metric, areas)
                 for component, name in named.items():
                     lookup[component] = name
                 limit = self._join_distance if metric else 10.0
-                for component in order[len(names) :]:
-                    if component not in places or not named:
+                for component in order:
+                    if component in named or component not in places or not named:
                         continue
                     nearest = min(
                         named, key=lambda s: np.linalg.norm(places[component] - places[s])
@@ -306,23 +319,29 @@ class LearnedSegmenter:
                 return {c: means[c] for c in range(1, count)}, True
         return {c: np.asarray(centroids[c], dtype=float) for c in range(1, count)}, False
 
-    def _name_components(self, names, seeds, places, metric) -> dict[int, int]:
-        """component -> label index for the largest components of a class."""
-        if metric and all(self._labels[n] in self._priors for n in names):
+    def _name_components(self, names, seeds, places, metric, areas) -> dict[int, int]:
+        """component -> label index for a class's candidate components (`seeds`, largest
+        first): with positions and regions, minimum total cost, where the cost of naming a
+        component after an object is its distance (m) to the object's region, or, for an object
+        whose region lies outside the workspace (a parked obstacle) or that has none, a
+        preference for larger components (1 minus its area over the largest's); else left to
+        right, one component per object, largest first."""
+        if metric:
             from scipy.optimize import linear_sum_assignment  # lazy: ~0.8 s
 
-            cost = np.array(
-                [
-                    [np.linalg.norm(places[s][:2] - self._priors[self._labels[n]]) for n in names]
-                    for s in seeds
-                ]
-            )
+            largest = float(areas[seeds[0]])
+            cost = np.empty((len(seeds), len(names)))
+            for column, n in enumerate(names):
+                prior = self._priors.get(self._labels[n])
+                for row, s in enumerate(seeds):
+                    if prior is not None and np.linalg.norm(prior) < WORKSPACE_RADIUS:
+                        cost[row, column] = np.linalg.norm(places[s][:2] - prior)
+                    else:
+                        cost[row, column] = 1.0 - areas[s] / largest
             rows, columns = linear_sum_assignment(cost)
             return {seeds[r]: names[c] for r, c in zip(rows, columns, strict=True)}
-        if metric:  # no regions: left to right as seen from the robot's base (+y is left)
-            ranked = sorted(seeds, key=lambda s: -places[s][1])
-        else:
-            ranked = sorted(seeds, key=lambda s: places[s][0])
+        seeds = seeds[: len(names)]
+        ranked = sorted(seeds, key=lambda s: places[s][0])
         return {s: n for s, n in zip(ranked, names, strict=False)}
 
 

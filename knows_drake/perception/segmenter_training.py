@@ -93,7 +93,8 @@ def class_weights(classes: np.ndarray, cap: float = 10.0) -> np.ndarray:
 
 
 def _batch(data, indices, crop: int, rng: np.random.Generator):
-    """Crops (random, half of them centred on an object pixel) and flips, as arrays."""
+    """Crops (random; half of them centred on a pixel of an object class drawn uniformly from
+    those in the frame, so that small and rare classes are seen as often) and flips."""
     rgb, classes = data["rgb"], data["classes"]
     height, width = rgb.shape[1:3]
     if not crop or crop >= min(height, width):
@@ -104,7 +105,11 @@ def _batch(data, indices, crop: int, rng: np.random.Generator):
         for row, index in enumerate(indices):
             top, left = rng.integers(0, height - crop + 1), rng.integers(0, width - crop + 1)
             if rng.uniform() < 0.5:
-                v, u = np.nonzero(classes[index])
+                present = np.unique(classes[index])
+                present = present[present > 0]
+                v = u = ()
+                if len(present):
+                    v, u = np.nonzero(classes[index] == rng.choice(present))
                 if len(v):
                     pick = rng.integers(len(v))
                     top = int(np.clip(v[pick] - crop // 2, 0, height - crop))
