@@ -121,9 +121,16 @@ def test_rows_record_the_segmenter():
     learned = EvaluationOptions(policy="expert", segmenter="learned")
     assert result_setting("tracked_oracle", learned).segmenter == segmenter_setting("learned")
     assert result_setting("naive", learned).segmenter is None
-    old_row = dict(method="tracked_oracle", policy="expert", key="spatial/0/II/0")
+    old_row = dict(
+        method="tracked_oracle", policy="expert", initial_normal="separating",
+        robot_body="end_effector",
+    )  # fmt: skip
+    simulator = EvaluationOptions(policy="expert")
+    assert row_setting(old_row) == result_setting("tracked_oracle", simulator)
     assert row_setting(old_row).segmenter == "simulator"
-    assert row_setting(old_row) == result_setting("tracked_oracle", EvaluationOptions("expert"))
+    assert row_setting(dict(old_row, segmenter=segmenter_setting("learned"))) == result_setting(
+        "tracked_oracle", learned
+    )
 
 
 @pytest.mark.slow

@@ -79,6 +79,7 @@ def episode_result(
     initial_normal=None,
     robot_body=None,
     policy_weights=None,
+    segmenter=None,
     added_rotations_rad=(),
     held_rotation_steps=None,
 ) -> EpisodeResult:
@@ -110,6 +111,7 @@ def episode_result(
         initial_normal=initial_normal,
         robot_body=robot_body,
         policy_weights=policy_weights,
+        segmenter=segmenter,
         filter_added_rotation_mean=float(rotations.mean()) if rotations.size else float("nan"),
         filter_added_rotation_max=float(rotations.max()) if rotations.size else float("nan"),
         filter_held_rotation_steps=held_rotation_steps,

@@ -178,6 +178,7 @@ class LearnedSegmenter:
             this distance (without depth and pose: 10 pixels), else it is dropped.
         seed_fraction: of a class several objects have, a component smaller than this
             fraction of the class's largest names no object by itself (it may join one).
+        erode_px: masks are eroded by this many pixels (their edges are the least sure).
     """
 
     inputs = frozenset({"rgb", "depth"})
@@ -195,6 +196,7 @@ class LearnedSegmenter:
         keep_fraction: float = 0.2,
         join_distance: float = 0.08,
         seed_fraction: float = 0.05,
+        erode_px: int = 0,
     ):
         import torch  # lazy: seconds to import
 
@@ -209,6 +211,11 @@ class LearnedSegmenter:
         self._keep_fraction = float(keep_fraction)
         self._join_distance = float(join_distance)
         self._seed_fraction = float(seed_fraction)
+        self._erosion = (
+            cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * erode_px + 1,) * 2)
+            if erode_px > 0
+            else None
+        )
         self._priors = {k: np.asarray(v, dtype=float)[:2] for k, v in (priors or {}).items()}
         self._names_of_class: dict[int, list[int]] = {}
         for index, name in enumerate(self._labels):
@@ -300,6 +307,10 @@ class LearnedSegmenter:
                         lookup[component] = named[nearest]
             chosen = lookup[components]
             label_image = np.where(chosen >= 0, chosen, label_image)
+        if self._erosion is not None:  # boundary pixels are the least sure
+            for label in np.unique(label_image[label_image >= 0]):
+                mask = (label_image == label).astype(np.uint8)
+                label_image[(mask > 0) & (cv2.erode(mask, self._erosion) == 0)] = -1
         return ObjectMasks(self._labels, label_image)
 
     def _positions(self, components, count, centroids, depth, camera_info):
