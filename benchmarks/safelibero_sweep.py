@@ -38,15 +38,14 @@ from knows_drake.evaluation import (
     EpisodeProgress,
     EvaluationOptions,
     add_backend_arguments,
+    add_filter_setting_arguments,
     missing_attention_unit,
     pending_jobs,
     run_episodes,
 )
 from knows_drake.evaluation.policy_servers import start_policy_servers
 from knows_drake.evaluation.runners import route_to_servers
-from knows_drake.perception.learned import SEGMENTERS
 from knows_drake.policies.loading import default_actions_per_chunk, vla_kind
-from knows_drake.values import ROBOT_BODIES
 from knows_drake.workers import connect_ray
 
 
@@ -107,21 +106,7 @@ def main(argv=None) -> int:
         "--actions-per-chunk", type=int, default=None,
         help="VLA policies: actions executed per chunk (default: the backend's, as in run)",
     )  # fmt: skip
-    parser.add_argument(
-        "--initial-normal", choices=("separating", "centre"), default="separating",
-        help="filtered methods: where a new obstacle's normal starts (run's option of that "
-        "name; recorded in each row, and resuming skips only rows of the same setting)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--robot-body", choices=ROBOT_BODIES, default="end_effector",
-        help="filtered methods: the robot body the filter protects (run's option of that name; "
-        "recorded in each row, and resuming skips only rows of the same setting)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--segmenter", choices=SEGMENTERS, default="simulator",
-        help="tracked methods: whose masks the tracker reads (run's option of that name; "
-        "recorded in each row, and resuming skips only rows of the same setting)",
-    )  # fmt: skip
+    add_filter_setting_arguments(parser)
     parser.add_argument("--table-only", action="store_true")
     parser.add_argument(
         "--by-level", action="store_true", help="print the table pooled over each level's cells"

@@ -39,15 +39,14 @@ from knows_drake.evaluation import (
     POLICIES,
     EvaluationOptions,
     add_backend_arguments,
+    add_filter_setting_arguments,
     episode_list,
     missing_attention_unit,
     run,
     run_watched,
 )
-from knows_drake.perception.learned import SEGMENTERS
 from knows_drake.policies.loading import VLA_DEFAULTS, vla_kind
 from knows_drake.policies.pi05_config import PI05_ATTENTION_KERNELS, PI05_COMPILE_MODES
-from knows_drake.values import ROBOT_BODIES
 from knows_drake.visualization import EpisodeVisualization
 
 
@@ -112,22 +111,7 @@ def parse_args(argv=None) -> EvaluationOptions:
     parser.add_argument(
         "--image-size", type=int, help="rendered camera size (default: 128 house, 224 pi0.5)"
     )
-    parser.add_argument(
-        "--robot-body", choices=ROBOT_BODIES, default="end_effector",
-        help="filtered methods: what the filter keeps away from obstacles: one end-effector "
-        "ellipsoid (what result rows without the field ran), the gripper's hand and fingers, "
-        "or the gripper and arm links 3-6",
-    )  # fmt: skip
-    parser.add_argument(
-        "--initial-normal", choices=("separating", "centre"), default="separating",
-        help="where each new obstacle's virtual normal starts: the best separating hyperplane's "
-        "or along c_R - c_O (what result rows without the field ran with)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--segmenter", choices=SEGMENTERS, default="simulator",
-        help="tracked methods: the masks the tracker reads, the simulator's instance "
-        "segmentation (what rows without the field read) or the learned segmenter",
-    )  # fmt: skip
+    add_filter_setting_arguments(parser)
     add_watch_arguments(parser)
     args = parser.parse_args(argv)
 

@@ -13,6 +13,7 @@ from knows_drake.evaluation.options import (
     POLICIES,
     EvaluationOptions,
     add_backend_arguments,
+    add_filter_setting_arguments,
     episode_list,
 )
 from knows_drake.evaluation.runners import (
@@ -38,6 +39,7 @@ __all__ = [
     "EvaluationOptions",
     "RunnerCache",
     "add_backend_arguments",
+    "add_filter_setting_arguments",
     "episode_list",
     "episode_runner",
     "missing_attention_unit",

@@ -65,6 +65,30 @@ class EvaluationOptions:
         return Path("results") / f"{source}{self.suite}_{self.task}_{self.level}.jsonl"
 
 
+def add_filter_setting_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that set up the filter and the tracker, recorded in every result row (rows
+    without a field ran with its default; resuming skips only rows of the same setting), shared
+    by the run command and the sweep."""
+    from knows_drake.perception.learned import SEGMENTERS  # lazy: torch
+    from knows_drake.values import ROBOT_BODIES
+
+    parser.add_argument(
+        "--robot-body", choices=ROBOT_BODIES, default="end_effector",
+        help="filtered methods: what the filter keeps away from obstacles: one end-effector "
+        "ellipsoid, the gripper's hand and fingers, or the gripper and arm links 3-6",
+    )  # fmt: skip
+    parser.add_argument(
+        "--initial-normal", choices=("separating", "centre"), default="separating",
+        help="filtered methods: where each new obstacle's virtual normal starts: the best "
+        "separating hyperplane's or along c_R - c_O",
+    )  # fmt: skip
+    parser.add_argument(
+        "--segmenter", choices=SEGMENTERS, default="simulator",
+        help="tracked methods: the masks the tracker reads, the simulator's instance "
+        "segmentation or the learned segmenter",
+    )  # fmt: skip
+
+
 def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     """The options that choose where episodes run (knows_drake.workers), shared by the run
     command and the sweep."""
