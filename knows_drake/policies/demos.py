@@ -11,10 +11,13 @@ poses while both cameras are rendered at the policy's resolution. Only successfu
 kept (unless asked otherwise). Frames: `observation.images.image`
 (agent view) and `observation.images.wrist_image` (upright, uint8), `observation.state`
 (end-effector position, axis-angle, two finger positions: 8), `action` (7), `task` (the LIBERO
-instruction), at 20 fps. Episodes are written as they finish.
+instruction), at 20 fps; with `--grounding`, also `observation.grounding`, each object's
+projected position in both cameras (knows_drake.policies.grounding; the object lists go into
+knows_drake_demos.json). Episodes are written as they finish.
 
     python -m knows_drake.policies.demos --out data/demos --episodes 20 --image-size 128
     python -m knows_drake.policies.demos --out data/demos --episodes 70 --layouts sampled
+    python -m knows_drake.policies.demos --out data/grounded --episodes 20 --grounding
 """
 
 from __future__ import annotations
@@ -47,6 +50,13 @@ from knows_drake.policies.deflection import (
     InvisibleObstacleFilter,
     sample_invisible_obstacle,
 )
+from knows_drake.policies.grounding import (
+    DEMOS_RECORD,
+    GROUNDING_KEY,
+    grounding_feature,
+    grounding_labels,
+    grounding_objects,
+)
 from knows_drake.policies.interface import Observation
 from knows_drake.policies.scripted_expert import (
     ScriptedExpert,
@@ -77,7 +87,7 @@ def demo_tasks() -> list[tuple[str, str, str]]:
     return list(seen.values())
 
 
-def features(image_size: int, video: bool = False) -> dict:
+def features(image_size: int, video: bool = False, grounding: bool = False) -> dict:
     image = {
         "dtype": "video" if video else "image",
         "shape": (image_size, image_size, 3),
@@ -88,6 +98,7 @@ def features(image_size: int, video: bool = False) -> dict:
         IMAGE_KEYS["wrist"]: dict(image),
         "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
         "action": {"dtype": "float32", "shape": (7,), "names": None},
+        **({GROUNDING_KEY: grounding_feature()} if grounding else {}),
     }
 
 
@@ -181,6 +192,7 @@ def record_episode(
     layouts: str = "libero",
     action_noise: float = 0.0,
     invisible_obstacle: bool = False,
+    grounding: bool = False,
 ) -> tuple[bool, list[dict]]:
     """One expert episode of a standard LIBERO task: (success, frames).
 
@@ -191,7 +203,9 @@ def record_episode(
     With `invisible_obstacle` the executed action also passes a CBF-QP filter that avoids one
     obstacle which is not in the scene (knows_drake.policies.deflection, seeded by the
     episode); labels stay the expert's own actions, so the frames show it carrying on after a
-    safety filter has pushed it off its path."""
+    safety filter has pushed it off its path.
+    With `grounding` each frame also carries the objects' projected positions (GROUNDING_KEY,
+    taken with the images, before the step)."""
     scene, init_states = task_scene(libero_suite, name, image_size)
     reset_task_scene(scene, init_states, episode, layouts)
     plan = derive_plan(task_bddl_file(libero_suite, name))
@@ -199,6 +213,7 @@ def record_episode(
     frames = []
     noise = np.random.default_rng([NOISE_SEED, episode])
     deflect = invisible_obstacle_filter(scene, plan, episode) if invisible_obstacle else None
+    objects = grounding_objects(task_bddl_file(libero_suite, name)) if grounding else None
 
     def act():
         action = expert.act(scene.X_WE(), scene.gripper_qpos(), scene.object_poses())
@@ -210,6 +225,7 @@ def record_episode(
                 "observation.state": observation.state,
                 "action": np.asarray(action, dtype=np.float32),
                 "task": instruction,
+                **({GROUNDING_KEY: grounding_labels(scene, objects)} if grounding else {}),
             }
         )
         if action_noise > 0.0:
@@ -273,6 +289,7 @@ def record_demonstrations(
     action_noise: float = 0.0,
     invisible_obstacle: bool = False,
     video: bool = False,
+    grounding: bool = False,
     workers: int = 1,
     episodes_per_shard: int = 5,
     repo_id: str = "knows-drake/expert-demos",
@@ -287,7 +304,8 @@ def record_demonstrations(
     `invisible_obstacle` deflects the expert round one obstacle that only a CBF filter sees
     (record_episode). `video` stores the images as AV1 videos (lerobot's encoder) instead of
     PNGs, 12-13 times smaller at 128 px (lossy): for a dataset that must travel, e.g. to a GPU
-    host.
+    host. `grounding` adds each object's projected position to every frame (GROUNDING_KEY) and
+    the tasks' object lists (instruction -> names, queries, roles) to knows_drake_demos.json.
     Finished shards are kept in `<root>.shards` until the end, so a killed run that is started
     again with the same arguments records only the shards it had not finished.
     """
@@ -309,6 +327,7 @@ def record_demonstrations(
         shutil.rmtree(root)  # an aggregation cut short: its shards are all still there
     stats = DemoStats()
     jobs = []
+    grounded = {}  # instruction -> the objects its grounding labels are about
     for libero_suite, name, instruction in tasks:
         try:
             derive_plan(task_bddl_file(libero_suite, name))
@@ -318,6 +337,10 @@ def record_demonstrations(
             stats.skipped[name] = str(error)
             continue
         stats.per_task[name] = [0, episodes]
+        if grounding:
+            objects = grounding_objects(task_bddl_file(libero_suite, name)).to_json()
+            if grounded.setdefault(instruction, objects) != objects:
+                raise ValueError(f"two tasks say {instruction!r} about different objects")
         for first in range(0, episodes, episodes_per_shard):
             shard = shards_root / f"{len(jobs):04d}"
             episode_range = range(
@@ -327,7 +350,7 @@ def record_demonstrations(
                 _ShardJob(
                     shard, repo_id, libero_suite, name, instruction, tuple(episode_range),
                     image_size, max_steps, keep_failures, layouts, action_noise, video,
-                    invisible_obstacle,
+                    invisible_obstacle, grounding,
                 )
             )  # fmt: skip
     bar = tqdm(total=len(jobs), unit="shard", disable=not progress)
@@ -359,7 +382,7 @@ def record_demonstrations(
         raise ValueError("no episode was kept: nothing to write")
     aggregate_datasets([repo_id] * len(kept_shards), repo_id, roots=kept_shards, aggr_root=root)
     shutil.rmtree(shards_root, ignore_errors=True)
-    (root / "knows_drake_demos.json").write_text(
+    (root / DEMOS_RECORD).write_text(
         json.dumps(
             {
                 **stats.__dict__,
@@ -368,6 +391,7 @@ def record_demonstrations(
                 "action_noise": action_noise,
                 "invisible_obstacle": invisible_obstacle,
                 "video": video,
+                **({"grounding": grounded} if grounding else {}),
                 "fingerprint": fingerprint(root),
             }
         )
@@ -390,6 +414,7 @@ class _ShardJob:
     action_noise: float = 0.0
     video: bool = False
     invisible_obstacle: bool = False
+    grounding: bool = False
 
 
 _SHARD_DONE = "knows_drake_shard.json"
@@ -409,7 +434,8 @@ def _finished_shard(job: _ShardJob) -> tuple[int, int] | None:
 def _job_key(job: _ShardJob) -> list:
     return [job.libero_suite, job.name, list(job.episodes), job.image_size, job.max_steps,
             job.keep_failures, job.layouts, job.action_noise, job.video,
-            *([True] if job.invisible_obstacle else [])]  # fmt: skip
+            *([True] if job.invisible_obstacle else []),
+            *(["grounding"] if job.grounding else [])]  # fmt: skip
 
 
 def record_shard(job: _ShardJob) -> tuple[int, int]:
@@ -423,13 +449,13 @@ def record_shard(job: _ShardJob) -> tuple[int, int]:
     for episode in job.episodes:
         success, frames = record_episode(
             job.libero_suite, job.name, job.instruction, episode, job.image_size, job.max_steps,
-            job.layouts, job.action_noise, job.invisible_obstacle,
+            job.layouts, job.action_noise, job.invisible_obstacle, job.grounding,
         )  # fmt: skip
         if not (success or job.keep_failures):
             continue
         if dataset is None:
             dataset = LeRobotDataset.create(
-                job.repo_id, fps=FPS, features=features(job.image_size, job.video),
+                job.repo_id, fps=FPS, features=features(job.image_size, job.video, job.grounding),
                 root=job.shard, use_videos=job.video, robot_type="panda", image_writer_threads=4,
             )  # fmt: skip
         for frame in frames:
@@ -495,6 +521,12 @@ def main(argv=None) -> int:
         action="store_true",
         help="store the images as AV1 videos (12-13x smaller, lossy) instead of PNGs",
     )
+    parser.add_argument(
+        "--grounding",
+        action="store_true",
+        help="also record each object's projected position in both cameras "
+        "(observation.grounding), for grounding co-training",
+    )
     parser.add_argument("--workers", type=int, default=1, help="spawned rendering processes")
     args = parser.parse_args(argv)
     tasks = demo_tasks()
@@ -514,6 +546,7 @@ def main(argv=None) -> int:
         action_noise=args.action_noise,
         invisible_obstacle=args.invisible_obstacle,
         video=args.video,
+        grounding=args.grounding,
         workers=args.workers,
     )
     print(

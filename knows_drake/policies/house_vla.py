@@ -11,6 +11,14 @@ structure as pi0.5's Gemma layers is what lets one extraction routine serve both
 Language: a word vocabulary of our own, built from the instructions the model is trained on
 (the 16 SafeLIBERO tasks have fixed LIBERO instruction strings), with an unknown-word token. It
 needs no download and no large package; the cost is that unseen phrasings map to <unk>.
+
+Grounding (config.grounding, off by default): the same layers also answer "where is <object>"
+(HouseVla.locate). A grounding sample is the same prefix with the instruction's words replaced
+by a query naming one object ("akita black bowl"), followed by one readout token per camera in
+place of the action queries; each readout is decoded to the object's point, box and
+visibility in its camera (knows_drake.policies.grounding's LABEL_FIELDS). Co-training on it
+shapes the shared layers; the action path (forward) is the same computation with or without
+it, and no loss touches attention weights.
 """
 
 from __future__ import annotations
@@ -34,6 +42,8 @@ if TYPE_CHECKING:
     import numpy as np
 
 PAD, UNK = 0, 1
+GROUNDING_CAMERAS = 2  # readout tokens: agent view, then wrist (grounding.CAMERAS)
+GROUNDING_OUTPUTS = 7  # per camera: u, v, u_min, v_min, u_max, v_max, in-view logit
 
 
 @dataclass
@@ -58,6 +68,9 @@ class HouseVlaConfig:
     # is a rotation of about pi, where a small turn makes the axis-angle vector jump to its
     # antipode; the rotation matrix stays continuous (see encode_state).
     state_encoding: str = "axis_angle"
+    # Whether the model has the grounding readout (HouseVla.locate); off: the weights and the
+    # actions are those of a model without it.
+    grounding: bool = False
 
     def __post_init__(self):
         if self.width % self.heads or self.heads % self.kv_heads:
@@ -223,6 +236,9 @@ class HouseVla(nn.Module):
         self.layers = nn.ModuleList(Layer(config) for _ in range(config.layers))
         self.final_norm = RMSNorm(w)
         self.action_head = nn.Linear(w, 7)
+        if config.grounding:  # created after the action path's weights: its init is unchanged
+            self.grounding_queries = nn.Parameter(torch.randn(GROUNDING_CAMERAS, w) * 0.02)
+            self.grounding_head = nn.Linear(w, GROUNDING_OUTPUTS)
 
     def tokenize(self, instructions) -> torch.Tensor:
         index = {word: i for i, word in enumerate(self.config.vocabulary)}
@@ -232,11 +248,26 @@ class HouseVla(nn.Module):
             ids[row, : len(tokens)] = torch.tensor(tokens, dtype=torch.long)
         return ids
 
-    def attention_mask(self, word_ids: torch.Tensor) -> torch.Tensor:
+    def query_ids(self, queries) -> torch.Tensor:
+        """Word ids of grounding queries (object names); ValueError for a query with a word the
+        vocabulary lacks (an object the model was not trained to find)."""
+        known = set(self.config.vocabulary)
+        for query in queries:
+            unknown = [w for w in words(query) if w not in known]
+            if unknown or not words(query):
+                raise ValueError(
+                    f"cannot ground {query!r}: the model knows no object by the words "
+                    f"{unknown or [query]}"
+                )
+        return self.tokenize(queries)
+
+    def attention_mask(self, word_ids: torch.Tensor, queries: int | None = None) -> torch.Tensor:
         """(B, 1, L, L) bool, True = may attend: the prefix attends to the prefix (minus padded
-        words); action queries attend to the prefix (minus padding) and to every query."""
+        words); the `queries` tokens after it (default: the H action queries) attend to the
+        prefix (minus padding) and to every query."""
         b = word_ids.shape[0]
-        length = self.config.prefix_length + self.config.chunk
+        queries = self.config.chunk if queries is None else queries
+        length = self.config.prefix_length + queries
         keys = torch.ones(b, length, dtype=torch.bool, device=word_ids.device)
         start = self.config.grid("agentview") ** 2 + self.config.grid("wrist") ** 2
         keys[:, start : start + self.config.max_words] = word_ids != PAD
@@ -245,7 +276,9 @@ class HouseVla(nn.Module):
         mask[:, :, :prefix, prefix:] = False  # the prefix never sees the queries
         return mask
 
-    def forward(self, agentview, wrist, word_ids, state):
+    def _readout(self, agentview, wrist, word_ids, state, queries: torch.Tensor):
+        """The final-normed outputs (B, Q, width) of the `queries` (Q, width) tokens after the
+        prefix of these images, words and state."""
         b = agentview.shape[0]
         a = self.agentview_patches(agentview).flatten(2).transpose(1, 2) + self.camera_embedding[0]
         v = self.wrist_patches(wrist).flatten(2).transpose(1, 2) + self.camera_embedding[1]
@@ -255,16 +288,29 @@ class HouseVla(nn.Module):
                 v,
                 self.word_embedding(word_ids),
                 self.state_projection(encode_state(state, self.config.state_encoding))[:, None],
-                self.action_queries[None].expand(b, -1, -1),
+                queries[None].expand(b, -1, -1),
             ],
             1,
         )
         positions = torch.arange(tokens.shape[1], device=tokens.device)
-        mask = self.attention_mask(word_ids)
+        mask = self.attention_mask(word_ids, len(queries))
         for layer in self.layers:
             tokens = layer(tokens, positions, mask)
-        queries = self.final_norm(tokens[:, self.config.prefix_length :])
-        return self.action_head(queries)
+        return self.final_norm(tokens[:, self.config.prefix_length :])
+
+    def forward(self, agentview, wrist, word_ids, state):
+        return self.action_head(
+            self._readout(agentview, wrist, word_ids, state, self.action_queries)
+        )
+
+    def locate(self, agentview, wrist, query_ids, state):
+        """Where the objects named by `query_ids` (B, max_words; query_ids()) are: (B, 2, 7),
+        per camera (agent view, wrist) [u, v, u_min, v_min, u_max, v_max] in normalised image
+        coordinates and the logit of the object being in view."""
+        if not self.config.grounding:
+            raise ValueError("this model has no grounding readout (config.grounding is off)")
+        readout = self._readout(agentview, wrist, query_ids, state, self.grounding_queries)
+        return self.grounding_head(readout)
 
 
 # ------------------------------------------------------------------ checkpoints
@@ -328,7 +374,9 @@ def warm_start(model: HouseVla, directory) -> list[str]:
       keep their fresh initialisation);
     - from "axis_angle" to "rotation_6d" the state projection keeps its position, finger and
       bias weights, and its six rotation-matrix columns start at zero, so the warm-started model
-      first ignores the orientation (whose axis-angle sign flips it should not have read)."""
+      first ignores the orientation (whose axis-angle sign flips it should not have read);
+    - a grounding readout (config.grounding) that the source lacks starts fresh; one that the
+      source has and `model` lacks is left out."""
     from safetensors.torch import load_file
 
     directory = Path(directory)
@@ -345,7 +393,9 @@ def warm_start(model: HouseVla, directory) -> list[str]:
     adapted = []
     with torch.no_grad():
         for name, tensor in state.items():
-            if name == "word_embedding.weight":
+            if name not in weights and name.startswith("grounding_"):
+                adapted.append(name)  # a grounding readout the source lacks: fresh
+            elif name == "word_embedding.weight":
                 rows = {w: i for i, w in enumerate(source.vocabulary)}
                 for i, word in enumerate(model.config.vocabulary):
                     if word in rows:
