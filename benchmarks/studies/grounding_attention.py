@@ -7,7 +7,9 @@ Attention: for every frame before the expert first closes the gripper (reaching)
 queries' agent-view grid of every (layer, head) (attention.extraction.all_grids) is summed
 over the grid cells whose centres lie in the target's projected box (the task's first target).
 Chance is the box's share of the grid: a unit that spreads its attention evenly gets that much.
-Reported per checkpoint: the best unit's mean mass, the mean over units, and chance.
+Reported per checkpoint: the best unit's mean mass, the mean over units, and chance; and the
+action chunks' L1 error against the expert's labels (training.chunk_errors), to see what the
+grounding objective costs the actions.
 
     python benchmarks/studies/grounding_attention.py --data data/grounded_heldout \\
         --checkpoint runs/grounded/policy --checkpoint runs/plain/policy
@@ -78,7 +80,7 @@ def run(*, checkpoints: list[str], data: Path) -> list[dict]:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from knows_drake.policies.house_vla import load_house_policy
-    from knows_drake.policies.training import PreloadedFrames, grounding_accuracy
+    from knows_drake.policies.training import PreloadedFrames, chunk_errors, grounding_accuracy
 
     dataset = LeRobotDataset("knows-drake/expert-demos", root=data)
     objects = recorded_grounding_objects(data)
@@ -87,10 +89,12 @@ def run(*, checkpoints: list[str], data: Path) -> list[dict]:
         policy = load_house_policy(checkpoint, hooked_layers="all")
         model = policy.model
         row = {"checkpoint": checkpoint, "grounding": model.config.grounding}
+        grounding = objects if model.config.grounding else None
+        frames = PreloadedFrames(
+            dataset, model, model.config.chunk, torch.device("cpu"), grounding=grounding
+        )
+        row["action_l1"] = chunk_errors(model, frames)["l1"]
         if model.config.grounding:
-            frames = PreloadedFrames(
-                dataset, model, model.config.chunk, torch.device("cpu"), grounding=objects
-            )
             row["grounding_accuracy"] = grounding_accuracy(model, frames)
         row["target_attention"] = target_attention(policy, dataset, objects)
         rows.append(row)
@@ -108,7 +112,7 @@ def main(argv=None) -> int:
         attention = row["target_attention"]
         accuracy = row.get("grounding_accuracy", {})
         print(
-            f"{row['checkpoint']}: grounding point accuracy "
+            f"{row['checkpoint']}: action L1 {row['action_l1']:.4f}, grounding point accuracy "
             f"{accuracy.get('point_accuracy', 'n/a')} (per role {accuracy.get('per_role', {})}); "
             f"target mass while reaching: best unit {attention['best_unit']} "
             f"{attention['best_mass']:.3f}, mean {attention['mean_mass']:.3f}, "
