@@ -172,7 +172,9 @@ class PreloadedFrames:
                 columns["words"].append(model.tokenize(list(batch["task"])))
                 if grounding:
                     columns["labels"].append(unflatten(batch[GROUNDING_KEY].float()))
-                    columns["task"].append(torch.tensor([tasks.index(t) for t in batch["task"]]))
+                    columns["task"].append(
+                        torch.tensor([_task_row(tasks, t) for t in batch["task"]])
+                    )
             first_episode += dataset.num_episodes
         data = {k: torch.cat(v).to(device) for k, v in columns.items() if v}
         self.images, self.wrist = data["image"], data["wrist"]
@@ -268,6 +270,12 @@ class PreloadedFrames:
             "candidates": self.same_name[task, chosen] & present,
             "role": role[rows, chosen],
         }
+
+
+def _task_row(tasks: list[str], task: str) -> int:
+    if task not in tasks:
+        raise ValueError(f"no grounding objects were recorded for the task {task!r}")
+    return tasks.index(task)
 
 
 def _shifted(images, shift: int, generator, offsets: bool = False):
