@@ -4,6 +4,7 @@
     python -m knows_drake.train --data data/demos --out runs/house_vla --steps 20000
     python -m knows_drake.train --data data/clean --data data/dart05 --out runs/mixed
     python -m knows_drake.train --data data/demos --out runs/tiny --steps 200 --width 64
+    python -m knows_drake.train --data data/grounded --out runs/grounded --grounding-fraction 0.5
 """
 
 from __future__ import annotations
