@@ -213,3 +213,37 @@ def test_grounding_needs_a_recording_with_labels(tmp_path):
     config = TrainConfig(data=root, out=tmp_path / "run", steps=1, grounding_fraction=0.5)
     with pytest.raises(ValueError, match="record it with --grounding"):
         train(config, progress=False)
+
+
+def test_the_action_path_is_the_computation_it_was_before_grounding():
+    """forward against the action path written out as it was before the grounding readout,
+    on the shipped checkpoint: the same tokens, positions, mask and layers, bit for bit."""
+    import torch
+
+    from knows_drake.policies.house_vla import SHIPPED_CHECKPOINT, encode_state, load_checkpoint
+
+    model, _ = load_checkpoint(SHIPPED_CHECKPOINT)
+    config, size = model.config, model.config.image_size
+    generator = torch.Generator().manual_seed(0)
+    agentview, wrist = torch.rand(2, 2, 3, size, size, generator=generator)
+    state = torch.randn(2, 8, generator=generator)
+    words = model.tokenize([BOWL_TASK[2], "put the bowl on the stove"])
+    with torch.no_grad():
+        a = model.agentview_patches(agentview).flatten(2).transpose(1, 2)
+        v = model.wrist_patches(wrist).flatten(2).transpose(1, 2)
+        tokens = torch.cat(
+            [
+                a + model.camera_embedding[0],
+                v + model.camera_embedding[1],
+                model.word_embedding(words),
+                model.state_projection(encode_state(state, config.state_encoding))[:, None],
+                model.action_queries[None].expand(2, -1, -1),
+            ],
+            1,
+        )
+        positions = torch.arange(tokens.shape[1])
+        mask = model.attention_mask(words)
+        for layer in model.layers:
+            tokens = layer(tokens, positions, mask)
+        expected = model.action_head(model.final_norm(tokens[:, config.prefix_length :]))
+        torch.testing.assert_close(model(agentview, wrist, words, state), expected, rtol=0, atol=0)
