@@ -91,9 +91,9 @@ def parse_args(argv=None) -> EvaluationOptions:
     )  # fmt: skip
     parser.add_argument(
         "--compile", choices=PI05_COMPILE_MODES, default="none", dest="compile_mode",
-        help="pi0.5: run each chunk compiled (torch.compile modes) or as one CUDA graph "
-        "(cudagraphs, CUDA only), warmed up once when the policy loads; none: lerobot's eager "
-        "path. Extraction works under all",
+        help="house VLA and pi0.5: run each chunk compiled (torch.compile modes) or as one "
+        "CUDA graph (cudagraphs, CUDA only), warmed up once when the policy loads; none: the "
+        "eager path. Extraction works under all",
     )  # fmt: skip
     parser.add_argument(
         "--workers", type=int, default=1,
@@ -152,9 +152,9 @@ def parse_args(argv=None) -> EvaluationOptions:
         attention_unit = (layer, head)
     if args.attention_kernels != "sdpa" and kind != "pi05":
         fail(f"--attention-kernels applies to pi0.5 only, not --policy {args.policy}")
-    if args.compile_mode != "none" and kind != "pi05":
+    if args.compile_mode != "none" and kind not in ("house", "pi05"):
         fail(
-            f"--compile applies to pi0.5 in this process only, not --policy {args.policy} (a "
+            f"--compile applies to a VLA in this process only, not --policy {args.policy} (a "
             "policy server takes its own --compile)"
         )
     if reads_attention and kind == "pi05" and attention_unit is None:

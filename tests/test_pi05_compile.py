@@ -110,8 +110,8 @@ def test_unknown_modes_and_cudagraphs_without_cuda_are_refused():
     Pi05Policy(lerobot_policy, preprocessor, postprocessor).close()
     from knows_drake.policies.loading import load_vla
 
-    with pytest.raises(ValueError, match="compile_mode applies to pi0.5 only, not 'house'"):
-        load_vla("house", compile_mode="default")
+    with pytest.raises(ValueError, match="applies to the house VLA and pi0.5 only, not 'expert'"):
+        load_vla("expert", compile_mode="default")
 
 
 # ------------------------------------------------------------------ compiled (CPU: "default")

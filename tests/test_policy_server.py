@@ -394,7 +394,7 @@ def test_the_cli_serves_a_checkpoint_and_a_killed_server_errors_the_episode(poli
         process.wait(5)
 
 
-def test_the_cli_refuses_attention_kernels_and_compile_for_the_house_vla(capsys):
+def test_the_cli_refuses_attention_kernels_and_a_cpu_cuda_graph_for_the_house_vla(capsys):
     with pytest.raises(SystemExit) as stopped:
         server_main(["--policy", "house", "--attention-kernels", "eager", "--port", "0"])
     assert stopped.value.code == 2
@@ -402,4 +402,6 @@ def test_the_cli_refuses_attention_kernels_and_compile_for_the_house_vla(capsys)
     with pytest.raises(SystemExit) as stopped:
         server_main(["--policy", "house", "--compile", "cudagraphs", "--port", "0"])
     assert stopped.value.code == 2
-    assert "--compile applies to pi0.5 only" in capsys.readouterr().err
+    assert "--compile cudagraphs: compile mode 'cudagraphs' captures a CUDA graph" in (
+        capsys.readouterr().err
+    )

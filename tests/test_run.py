@@ -52,7 +52,7 @@ def test_defaults_are_sensible():
         (["--initial-normal", "center"], "invalid choice: 'center'"),
         (["--attention-kernels", "eager"], "--attention-kernels applies to pi0.5 only"),
         (["--attention-kernels", "flash"], "invalid choice: 'flash'"),
-        (["--compile", "default"], "--compile applies to pi0.5 in this process only"),
+        (["--policy", "expert", "--compile", "default"], "--compile applies to a VLA in this"),
         (["--compile", "inductor"], "invalid choice: 'inductor'"),
     ],
 )

@@ -21,17 +21,14 @@ import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional
 
 from knows_drake.attention.extraction import extract_grid
-from knows_drake.policies.interface import ActionChunk, TokenLayout
-
-if TYPE_CHECKING:
-    import numpy as np
+from knows_drake.policies.interface import ActionChunk, Observation, TokenLayout
 
 PAD, UNK = 0, 1
 
@@ -246,6 +243,12 @@ class HouseVla(nn.Module):
         return mask
 
     def forward(self, agentview, wrist, word_ids, state):
+        return self.forward_with_layer_inputs(agentview, wrist, word_ids, state, ())[0]
+
+    def forward_with_layer_inputs(self, agentview, wrist, word_ids, state, layers):
+        """(actions, the inputs of `layers` in that order): what forward pre-hooks on those
+        layers would keep, as outputs (for compiled and captured calls, where hooks cannot
+        reach)."""
         b = agentview.shape[0]
         a = self.agentview_patches(agentview).flatten(2).transpose(1, 2) + self.camera_embedding[0]
         v = self.wrist_patches(wrist).flatten(2).transpose(1, 2) + self.camera_embedding[1]
@@ -261,10 +264,13 @@ class HouseVla(nn.Module):
         )
         positions = torch.arange(tokens.shape[1], device=tokens.device)
         mask = self.attention_mask(word_ids)
-        for layer in self.layers:
+        kept = {}
+        for index, layer in enumerate(self.layers):
+            if index in layers:
+                kept[index] = tokens
             tokens = layer(tokens, positions, mask)
         queries = self.final_norm(tokens[:, self.config.prefix_length :])
-        return self.action_head(queries)
+        return self.action_head(queries), tuple(kept[index] for index in layers)
 
 
 # ------------------------------------------------------------------ checkpoints
@@ -377,9 +383,28 @@ class HouseVlaPolicy:
 
     `hooked_layers` are the layers whose inputs each chunk carries (forward pre-hooks; the
     forward pass itself is unchanged). Deterministic: eval mode, no sampling.
+
+    `compile_mode` (COMPILE_MODES; "none": the eager forward with hooks) runs each chunk as one
+    static function (knows_drake.policies.house_vla_compiled) under torch.compile or recorded
+    into one CUDA graph ("cudagraphs", CUDA only), warmed up here at the model's shapes; the
+    hooked layers' inputs are then outputs of that function, and `attention_reader` captures
+    its one-head grid the same way. A call the capture cannot serve is refused with
+    CompiledCallError.
     """
 
-    def __init__(self, model: HouseVla, *, hooked_layers=(), device="cpu", dtype=torch.float32):
+    def __init__(
+        self,
+        model: HouseVla,
+        *,
+        hooked_layers=(),
+        device="cpu",
+        dtype=torch.float32,
+        compile_mode: str = "none",
+    ):
+        from knows_drake.policies.compiled_calls import COMPILE_MODES, STATIC_MODES
+
+        if compile_mode not in ("none", *STATIC_MODES):  # "uncompiled": the static function as is
+            raise ValueError(f"compile_mode must be one of {COMPILE_MODES}, got {compile_mode!r}")
         self.model = model.to(device=device, dtype=dtype).eval()
         self.device, self.dtype = torch.device(device), dtype
         config = model.config
@@ -395,13 +420,47 @@ class HouseVlaPolicy:
         for index in self.hooked_layers:
             if not 0 <= index < len(model.layers):
                 raise ValueError(f"no layer {index}; the model has {len(model.layers)}")
-            model.layers[index].register_forward_pre_hook(self._capture(index))
+        self.compile_mode = compile_mode
+        self.warmup_s: float | None = None
+        self.extraction_warmup_s: dict[tuple[int, int, str], float] = {}
+        self._compiled = None
+        if compile_mode == "none":
+            for index in self.hooked_layers:
+                model.layers[index].register_forward_pre_hook(self._capture(index))
+        else:
+            self._warm_up()
 
     def _capture(self, index):
         def hook(module, args):
             self._captured[index] = args[0].detach()
 
         return hook
+
+    @torch.inference_mode()
+    def _warm_up(self) -> None:
+        """Compile / capture the chunk at the shapes every observation has (two images of the
+        model's size, the padded word ids, the state), from a blank observation."""
+        from knows_drake.policies.house_vla_compiled import HouseChunk
+
+        size = self.model.config.image_size
+        blank = np.zeros((size, size, 3), np.uint8)
+        compiled = HouseChunk(self.model, mode=self.compile_mode, hooked_layers=self.hooked_layers)
+        self._warmup_inputs = self._inputs(Observation(blank, blank, np.zeros(8), "warm up"))
+        self.warmup_s = compiled.warm_up(self._warmup_inputs)
+        self._compiled = compiled
+
+    @property
+    def compile_report(self) -> dict:
+        """The compile mode and the warm-up seconds of the chunk and of each (layer, head,
+        camera) extractor made so far."""
+        return {
+            "compile_mode": self.compile_mode,
+            "warmup_s": self.warmup_s,
+            "extraction_warmup_s": {
+                f"{layer},{head},{camera}": seconds
+                for (layer, head, camera), seconds in self.extraction_warmup_s.items()
+            },
+        }
 
     def reset(self) -> None:
         self._captured.clear()
@@ -413,18 +472,26 @@ class HouseVlaPolicy:
             raise ValueError(f"images must be {size} x {size}, got {tuple(image.shape[-2:])}")
         return image / 255.0
 
-    @torch.inference_mode()
-    def infer(self, observation):
-        self._captured = {}
-        actions = self.model(
+    def _inputs(self, observation) -> tuple[torch.Tensor, ...]:
+        return (
             self._images(observation.agentview_rgb),
             self._images(observation.wrist_rgb),
             self.model.tokenize([observation.instruction]).to(self.device),
             torch.as_tensor(observation.state, device=self.device, dtype=self.dtype)[None],
         )
+
+    @torch.inference_mode()
+    def infer(self, observation):
+        inputs = self._inputs(observation)
+        if self._compiled is None:
+            self._captured = {}
+            actions = self.model(*inputs)
+            layer_inputs = dict(self._captured)
+        else:
+            actions, layer_inputs = self._compiled(inputs)
         return ActionChunk(
             actions=actions[0].clamp(-1.0, 1.0).float().cpu().numpy(),
-            layer_inputs=dict(self._captured),
+            layer_inputs=layer_inputs,
             layout=self.layout,
         )
 
@@ -433,7 +500,8 @@ class HouseVlaPolicy:
     ) -> Callable[[ActionChunk, str], np.ndarray]:
         """`(chunk, instruction) -> grid` of query head `head` of `layer` (defaults: the unit
         head selection wrote into the checkpoint's config), recomputed from the chunk's hooked
-        input of that layer (extract_grid); the grid is in the upright image's orientation."""
+        input of that layer (extract_grid; compiled policies: the same, captured); the grid is
+        in the upright image's orientation."""
         config = self.model.config
         layer = config.attention_layer if layer is None else layer
         head = config.attention_head if head is None else head
@@ -453,11 +521,37 @@ class HouseVlaPolicy:
                 f"unknown camera {camera!r}; the model sees {sorted(self.layout.vision)}"
             )
         model = self.model
+        if self._compiled is None:
 
-        def read_grid(chunk, instruction: str):
-            return extract_grid(model, chunk, instruction, layer, head, camera=camera)
+            def read_grid(chunk, instruction: str):
+                return extract_grid(model, chunk, instruction, layer, head, camera=camera)
 
-        return read_grid
+            return read_grid
+        from knows_drake.policies.house_vla_compiled import HouseGrid
+
+        extractor = HouseGrid(model, layer, head, camera, mode=self.compile_mode)
+        _, warmup_layer_inputs = self._compiled(self._warmup_inputs)
+        self.extraction_warmup_s[(layer, head, camera)] = extractor.warm_up(
+            warmup_layer_inputs[layer], self._warmup_inputs[2]
+        )
+
+        def read_compiled_grid(chunk, instruction: str):
+            layout = chunk.layout
+            if layout is None or (layout.action_queries, layout.vision[camera]) != (
+                extractor.queries,
+                extractor.columns,
+            ):
+                raise ValueError(f"the chunk's layout {layout} is not this model's")
+            if layer not in chunk.layer_inputs:
+                raise ValueError(
+                    f"layer {layer} was not hooked (hooked: {sorted(chunk.layer_inputs)})"
+                )
+            with torch.inference_mode():  # as at warm-up (the graph's guards tell them apart)
+                word_ids = model.tokenize([instruction]).to(self.device)
+                grid = extractor(chunk.layer_inputs[layer], word_ids)
+            return grid.cpu().numpy().astype(np.float64)
+
+        return read_compiled_grid
 
 
 # ------------------------------------------------------------------ the shipped checkpoint
@@ -466,14 +560,16 @@ SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "house_vla"
 
 
 def load_house_policy(
-    checkpoint=None, *, hooked_layers=(), device="cpu", dtype=torch.float32
+    checkpoint=None, *, hooked_layers=(), device="cpu", dtype=torch.float32, compile_mode="none"
 ) -> HouseVlaPolicy:
     """A HouseVlaPolicy from `checkpoint` (a folder; default: the one shipped in the package);
-    `hooked_layers="all"` hooks every layer."""
+    `hooked_layers="all"` hooks every layer; `compile_mode` as HouseVlaPolicy's."""
     directory = Path(checkpoint) if checkpoint is not None else SHIPPED_CHECKPOINT
     model, metadata = load_checkpoint(directory)
     if hooked_layers == "all":
         hooked_layers = range(model.config.layers)
-    policy = HouseVlaPolicy(model, hooked_layers=hooked_layers, device=device, dtype=dtype)
+    policy = HouseVlaPolicy(
+        model, hooked_layers=hooked_layers, device=device, dtype=dtype, compile_mode=compile_mode
+    )
     policy.metadata = metadata
     return policy

@@ -97,15 +97,15 @@ def load_vla(
     """The Policy that `name` names (see the module docstring); ValueError for a name that is
     none of them. `hooked_layers`: the layers whose inputs each chunk carries (for attention
     extraction); `attention`: pi0.5's attention implementation ("sdpa" fused, or "eager");
-    `compile_mode`: pi0.5's compiled inference (PI05_COMPILE_MODES; "none": lerobot's eager
-    path), warmed up before this returns."""
+    `compile_mode`: compiled inference of the house VLA or pi0.5 (PI05_COMPILE_MODES; "none":
+    the eager path), warmed up before this returns."""
     if attention not in PI05_ATTENTION_KERNELS:
         raise ValueError(f"attention must be one of {PI05_ATTENTION_KERNELS}, got {attention!r}")
     if compile_mode not in PI05_COMPILE_MODES:
         raise ValueError(f"compile_mode must be one of {PI05_COMPILE_MODES}, got {compile_mode!r}")
     kind = vla_kind(name)
-    if compile_mode != "none" and kind != "pi05":
-        raise ValueError(f"compile_mode applies to pi0.5 only, not {name!r}")
+    if compile_mode != "none" and kind not in ("house", "pi05"):
+        raise ValueError(f"compile_mode applies to the house VLA and pi0.5 only, not {name!r}")
     if kind == "house":
         from knows_drake.policies.house_vla import load_house_policy  # lazy: torch
 
@@ -113,6 +113,7 @@ def load_vla(
             None if name == "house" else name,
             device=device or "cpu",
             hooked_layers=hooked_layers,
+            compile_mode=compile_mode,
         )
     if kind == "pi05":
         import torch

@@ -52,37 +52,22 @@ captured the same way.
 from __future__ import annotations
 
 import functools
-import time
 from collections.abc import Callable, Sequence
 
 import torch
 
 from knows_drake.attention.extraction import Pi05LayerInputs, gemma_queries_keys, kv_head_of
-from knows_drake.policies.pi05_config import PI05_COMPILE_MODES
-
-# The torch.compile modes; the rest of PI05_COMPILE_MODES: "none" (lerobot's eager path, not
-# handled here) and "cudagraphs" (a CUDA graph of the uncompiled function). "uncompiled" runs
-# the static function as it is (a reference for tests and a fallback for diagnosis).
-TORCH_COMPILE_MODES = ("default", "reduce-overhead", "max-autotune")
-STATIC_MODES = (*TORCH_COMPILE_MODES, "cudagraphs", "uncompiled")
-assert set(STATIC_MODES) - {"uncompiled"} == set(PI05_COMPILE_MODES) - {"none"}
-# Calls made at warm-up: the first compiles (or runs eagerly before a capture); cudagraph trees
-# record on a later one.
-WARMUP_CALLS = 3
+from knows_drake.policies.compiled_calls import (
+    STATIC_MODES,
+    TORCH_COMPILE_MODES,
+    CapturedCall,
+    CompiledCallError,
+    torch_compile,
+)
 
 
-class Pi05CompileError(ValueError):
+class Pi05CompileError(CompiledCallError):
     """A compiled pi0.5 call that cannot run as captured (other shapes, another setting)."""
-
-
-def _check_mode(mode: str) -> None:
-    if mode not in STATIC_MODES:
-        raise ValueError(f"compile mode must be one of {STATIC_MODES}, got {mode!r}")
-
-
-def _synchronise(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 # ------------------------------------------------------------------ the static function
@@ -363,132 +348,11 @@ class StaticChunk:
         the step is traced once and run `num_steps` times, not unrolled into one graph (which
         would take about ten times as long to compile for the same kernels)."""
         return functools.partial(
-            self.run, _torch_compile(self.prefix, mode), _torch_compile(self.step, mode)
+            self.run, torch_compile(self.prefix, mode), torch_compile(self.step, mode)
         )
 
 
 # ------------------------------------------------------------------ running it
-
-
-class _CudaGraph:
-    """`function(*inputs)` recorded into one torch.cuda.CUDAGraph after `warmup` eager calls on
-    a side stream (as torch.cuda.graphs' documentation does it); a call copies its inputs into
-    the recorded ones, replays, and returns the recorded outputs (overwritten by the next)."""
-
-    def __init__(self, function: Callable, inputs: Sequence[torch.Tensor], warmup: int = 2):
-        devices = {x.device for x in inputs}
-        if any(device.type != "cuda" for device in devices) or len(devices) != 1:
-            raise Pi05CompileError(
-                "compile mode 'cudagraphs' captures a CUDA graph: the model and its inputs must "
-                f"be on one CUDA device, not {sorted(map(str, devices))}"
-            )
-        self.inputs = tuple(x.clone() for x in inputs)
-        stream = torch.cuda.Stream()
-        stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):
-            for _ in range(warmup):
-                function(*self.inputs)
-        torch.cuda.current_stream().wait_stream(stream)
-        self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph):
-            self.outputs = function(*self.inputs)
-
-    def __call__(self, *inputs):
-        for recorded, value in zip(self.inputs, inputs, strict=True):
-            recorded.copy_(value)
-        self.graph.replay()
-        return self.outputs
-
-
-def _torch_compile(function: Callable, mode: str) -> Callable:
-    return torch.compile(function, mode=mode, fullgraph=True, dynamic=False)
-
-
-def _signature(tensors) -> tuple:
-    return tuple((tuple(x.shape), x.dtype, x.device) for x in tensors)
-
-
-def _describe(entry) -> str:
-    shape, dtype, device = entry
-    return f"{tuple(shape)} {str(dtype).removeprefix('torch.')} on {device}"
-
-
-class _Captured:
-    """A function of tensors run in `mode` at the input signature of its first (warm-up) call,
-    outputs cloned out of graph memory. `what` names it in errors; `compiled(mode)` makes its
-    torch.compile form (default: torch.compile of the whole function)."""
-
-    def __init__(self, function: Callable, mode: str, what: str, compiled=None):
-        _check_mode(mode)
-        self.function, self.mode, self.what = function, mode, what
-        self.compiled = compiled or functools.partial(_torch_compile, function)
-        self.names: tuple[str, ...] | None = None
-        self.signature: tuple | None = None
-        self._run: Callable | None = None
-        self.warmup_s: float | None = None
-
-    def warm_up(self, names: Sequence[str], inputs: Sequence[torch.Tensor]) -> float:
-        """Compile / capture at these inputs' signature; the seconds it took (CUDA synced)."""
-        device = inputs[-1].device
-        _synchronise(device)
-        start = time.perf_counter()
-        self.names, self.signature = tuple(names), _signature(inputs)
-        if self.mode == "cudagraphs":
-            self._run = _CudaGraph(self.function, inputs)
-            self._run(*inputs)
-        else:
-            if self.mode == "uncompiled":
-                self._run = self.function
-            else:
-                self._run = self.compiled(self.mode)
-            for _ in range(WARMUP_CALLS if self.mode != "uncompiled" else 1):
-                self._call(inputs, stance="default")
-        _synchronise(device)
-        self.warmup_s = time.perf_counter() - start
-        return self.warmup_s
-
-    def _call(self, inputs, *, stance: str):
-        if self.mode in TORCH_COMPILE_MODES:
-            torch.compiler.cudagraph_mark_step_begin()  # outputs of the last call are cloned
-            with torch.compiler.set_stance(stance):
-                return self._run(*inputs)
-        return self._run(*inputs)
-
-    def check(self, inputs: Sequence[torch.Tensor]) -> None:
-        if self.signature is None:
-            raise RuntimeError(f"{self.what} was never warmed up")
-        signature = _signature(inputs)
-        if signature == self.signature:
-            return
-        if len(signature) != len(self.signature):
-            raise Pi05CompileError(
-                f"{self.what} was compiled (mode {self.mode!r}) for {len(self.signature)} input "
-                f"tensors ({', '.join(self.names)}); this call has {len(signature)}"
-            )
-        for name, expected, got in zip(self.names, self.signature, signature, strict=True):
-            if expected != got:
-                raise Pi05CompileError(
-                    f"{self.what} was compiled (mode {self.mode!r}) for {name} "
-                    f"{_describe(expected)}; this call has {_describe(got)}. A compiled call "
-                    "runs only at the shapes it was captured at, and recompiling per call would "
-                    "take seconds to minutes: build the policy again for the new shapes, or "
-                    "use compile mode 'none'"
-                )
-
-    def __call__(self, inputs: Sequence[torch.Tensor]):
-        self.check(inputs)
-        try:
-            outputs = self._call(inputs, stance="fail_on_recompile")
-        except RuntimeError as error:
-            if "fail_on_recompile" in str(error) or "Recompil" in str(error):
-                raise Pi05CompileError(
-                    f"{self.what} would recompile (mode {self.mode!r}): a setting it was "
-                    f"compiled with changed (attention kernel, dtype, train or grad mode): {error}"
-                ) from None
-            raise
-        if self.mode == "uncompiled":
-            return outputs
-        return tuple(x.clone() for x in outputs)
 
 
 class CompiledChunk:
@@ -501,8 +365,12 @@ class CompiledChunk:
         self.mode = mode
         self.attention = attention
         self.action_dim = int(policy.config.output_features["action"].shape[0])
-        self._captured = _Captured(
-            self.static, mode, "the pi0.5 chunk", compiled=self.static.compiled
+        self._captured = CapturedCall(
+            self.static,
+            mode,
+            "the pi0.5 chunk",
+            compiled=self.static.compiled,
+            error=Pi05CompileError,
         )
 
     @property
@@ -548,7 +416,12 @@ class CompiledGrid:
         self.modules = (vlm, vlm_rotary, action, action_rotary)
         self.scale = getattr(action, "scaling", None) or action.head_dim**-0.5
         self.softcap = getattr(action, "attn_logit_softcapping", None)
-        self._captured = _Captured(self._grid, mode, f"the pi0.5 grid of layer {layer} head {head}")
+        self._captured = CapturedCall(
+            self._grid,
+            mode,
+            f"the pi0.5 grid of layer {layer} head {head}",
+            error=Pi05CompileError,
+        )
 
     @property
     def warmup_s(self) -> float | None:

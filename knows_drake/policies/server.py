@@ -349,8 +349,8 @@ def main(argv=None) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--compile", choices=PI05_COMPILE_MODES, default="none", dest="compile_mode",
-        help="pi0.5: run each chunk compiled (torch.compile modes) or as one CUDA graph "
-        "(cudagraphs, CUDA only), warmed up before serving; none: lerobot's eager path",
+        help="run each chunk compiled (torch.compile modes) or as one CUDA graph (cudagraphs, "
+        "CUDA only), warmed up before serving; none: the eager path",
     )  # fmt: skip
     parser.add_argument(
         "--max-connections", type=int, default=8, help="connections served at a time"
@@ -363,8 +363,6 @@ def main(argv=None) -> None:
         parser.error(f"--policy {arguments.policy!r}: not a house-VLA or pi0.5 checkpoint")
     if arguments.attention_kernels != "sdpa" and kind != "pi05":
         parser.error("--attention-kernels applies to pi0.5 only")
-    if arguments.compile_mode != "none" and kind != "pi05":
-        parser.error("--compile applies to pi0.5 only")
     layer, head = arguments.attention_layer, arguments.attention_head
     if kind == "house":
         # lazy: torch, needed only once a model is served
@@ -388,7 +386,15 @@ def main(argv=None) -> None:
         logger.warning("no attention unit (selected in the checkpoint or given): actions only")
     hooked = (layer,) if reads_attention else ()
     if kind == "house":
-        policy = HouseVlaPolicy(model, hooked_layers=hooked, device=arguments.device or "cpu")
+        try:
+            policy = HouseVlaPolicy(
+                model,
+                hooked_layers=hooked,
+                device=arguments.device or "cpu",
+                compile_mode=arguments.compile_mode,
+            )
+        except ValueError as error:  # e.g. cudagraphs without CUDA
+            parser.error(f"--compile {arguments.compile_mode}: {error}")
     else:
         from knows_drake.policies.pi05 import Pi05WeightsError  # lazy: torch and lerobot
 
@@ -402,9 +408,7 @@ def main(argv=None) -> None:
             )
         except (Pi05WeightsError, OSError, ValueError) as error:
             parser.error(f"--policy {checkpoint}: {error}")
-    metadata = {"checkpoint": str(checkpoint)}
-    if kind == "pi05":
-        metadata["compile_mode"] = arguments.compile_mode
+    metadata = {"checkpoint": str(checkpoint), "compile_mode": arguments.compile_mode}
     try:
         server = PolicyServer(
             policy,
@@ -420,9 +424,10 @@ def main(argv=None) -> None:
     if report is not None and report["compile_mode"] != "none":  # on stderr: stdout's first
         extraction = ", ".join(f"{s:.1f} s" for s in report["extraction_warmup_s"].values())
         logger.info(  # line stays "serving on URI"
-            "pi0.5 compiled (%s, %s attention): warm-up %.1f s%s",
+            "%s compiled (%s%s): warm-up %.1f s%s",
+            kind,
             report["compile_mode"],
-            report["attention"],
+            f", {report['attention']} attention" if "attention" in report else "",
             report["warmup_s"],
             f", extraction {extraction}" if extraction else "",
         )
