@@ -1,11 +1,18 @@
-"""Chunk inference latency of the house VLA (one observation -> H actions), per device.
+"""Chunk inference latency of the house VLA (one observation -> H actions), per device and
+compile mode, side by side in one run.
 
 Times HouseVlaPolicy.infer end to end (image upload and tokenising included), either of a
 checkpoint (`--checkpoint house` = the one shipped in the package) or of a randomly initialised
-model of the given size (latency does not depend on the weights). Also prints the amortised
-cost per control step when `--actions-per-chunk` actions of each chunk are executed.
+model of the given size (latency does not depend on the weights), and one head's attention
+extraction (the policy's attention_reader on that chunk). Each `--modes` entry is a compile
+mode of HouseVlaPolicy ("none": the eager forward with hooks; "default", "reduce-overhead",
+"max-autotune": torch.compile; "cudagraphs": one CUDA graph, CUDA only), with its warm-up time
+and its largest action difference from the eager chunk of the same observation. Also prints the
+amortised cost per control step when `--actions-per-chunk` actions of each chunk are executed.
 
     python benchmarks/policy_latency.py --checkpoint house    # CPU, and CUDA if present
+    python benchmarks/policy_latency.py --checkpoint house --devices cuda \
+        --modes none,cudagraphs,reduce-overhead
     python benchmarks/policy_latency.py --width 256 --layers 6 --image-size 224
 """
 
@@ -19,27 +26,49 @@ import numpy as np
 import torch
 
 from knows_drake.evaluation.latency import INSTRUCTION, random_observation
+from knows_drake.policies.compiled_calls import COMPILE_MODES
 from knows_drake.policies.house_vla import HouseVla, HouseVlaConfig, HouseVlaPolicy
 from knows_drake.policies.loading import default_actions_per_chunk
 
 
-def measure(model: HouseVla, device: str, repeats: int, hooked: bool) -> tuple[float, float]:
-    config = model.config
-    policy = HouseVlaPolicy(
-        copy.deepcopy(model), device=device, hooked_layers=[config.layers - 1] if hooked else []
-    )
-    observation = random_observation(config.image_size)
-    for _ in range(5):  # warm-up (kernel selection, allocator)
-        policy.infer(observation)
+def _timed(call, device: str, repeats: int) -> np.ndarray:
+    """Milliseconds of `repeats` calls after 5 warm-up calls (kernel selection, allocator)."""
+    for _ in range(5):
+        call()
     samples = []
     for _ in range(repeats):
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         start = time.perf_counter()
-        policy.infer(observation)  # returns host numpy actions: includes the device sync
+        call()  # returns host numpy: includes the device sync
         samples.append(time.perf_counter() - start)
-    ms = np.array(samples) * 1e3
-    return float(np.median(ms)), float(np.percentile(ms, 95))
+    return np.array(samples) * 1e3
+
+
+def measure(model: HouseVla, device: str, repeats: int, hooked: bool, mode: str = "none") -> dict:
+    """Chunk median / p95 ms, extraction median ms (hooked only), warm-up s and the largest
+    action difference from the eager chunk, of `model` on `device` in compile `mode`."""
+    config = model.config
+    layer = config.layers - 1
+    head = 0 if config.attention_head is None else config.attention_head
+    layers = [layer] if hooked else []
+    policy = HouseVlaPolicy(
+        copy.deepcopy(model), device=device, hooked_layers=layers, compile_mode=mode
+    )
+    observation = random_observation(config.image_size)
+    chunk = policy.infer(observation)
+    eager = HouseVlaPolicy(copy.deepcopy(model), device=device).infer(observation)
+    row = {
+        "warmup_s": policy.warmup_s,
+        "action_error": float(np.abs(chunk.actions - eager.actions).max()),
+    }
+    ms = _timed(lambda: policy.infer(observation), device, repeats)
+    row["chunk_ms"] = (float(np.median(ms)), float(np.percentile(ms, 95)))
+    if hooked:
+        read = policy.attention_reader(layer, head)
+        ms = _timed(lambda: read(chunk, INSTRUCTION), device, repeats)
+        row["extraction_ms"] = float(np.median(ms))
+    return row
 
 
 def main(argv=None) -> int:
@@ -52,7 +81,17 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--checkpoint", help="'house' (shipped) or a checkpoint folder")
     parser.add_argument("--actions-per-chunk", type=int, default=default_actions_per_chunk("house"))
+    parser.add_argument(
+        "--modes",
+        default="none",
+        help=f"compile modes, comma-separated ({', '.join(COMPILE_MODES)})",
+    )
+    parser.add_argument("--devices", default="cpu,cuda", help="cpu, cuda (where present)")
     args = parser.parse_args(argv)
+    modes = args.modes.split(",")
+    unknown = [mode for mode in modes if mode not in COMPILE_MODES]
+    if unknown:
+        parser.error(f"--modes: unknown {unknown}; choose from {', '.join(COMPILE_MODES)}")
     from knows_drake.policies.house_vla import build_vocabulary, load_house_policy
 
     if args.checkpoint:
@@ -76,18 +115,26 @@ def main(argv=None) -> int:
         f"{config.chunk}; {torch.get_num_threads()} CPU threads; GPU: {gpu}"
     )
     print(
-        "| device | hooks | chunk median / p95 (ms) | per control step at "
-        f"{args.actions_per_chunk} actions per chunk (ms) |"
+        "| device | mode | hooks | chunk median / p95 (ms) | extraction median (ms) | warm-up (s) "
+        f"| max action diff vs eager | per control step at {args.actions_per_chunk} actions (ms) |"
     )
-    print("|---|---|---|---|")
-    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    print("|---|---|---|---|---|---|---|---|")
+    devices = [d for d in args.devices.split(",") if d == "cpu" or torch.cuda.is_available()]
     for device in devices:
-        for hooked in (False, True):
-            median, p95 = measure(model, device, args.repeats, hooked)
-            print(
-                f"| {device} | {'last layer' if hooked else 'none'} | {median:.2f} / {p95:.2f} | "
-                f"{median / args.actions_per_chunk:.2f} |"
-            )
+        for mode in modes:
+            if mode == "cudagraphs" and device == "cpu":
+                continue  # a CUDA graph needs CUDA
+            for hooked in (False, True) if mode == "none" else (True,):
+                row = measure(model, device, args.repeats, hooked, mode)
+                median, p95 = row["chunk_ms"]
+                extraction = f"{row['extraction_ms']:.3f}" if hooked else "-"
+                warmup = "-" if row["warmup_s"] is None else f"{row['warmup_s']:.1f}"
+                print(
+                    f"| {device} | {mode} | {'last layer' if hooked else 'none'} | "
+                    f"{median:.2f} / {p95:.2f} | {extraction} | {warmup} | "
+                    f"{row['action_error']:.1e} | {median / args.actions_per_chunk:.2f} |",
+                    flush=True,
+                )
     return 0
 
 
