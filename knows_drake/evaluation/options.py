@@ -29,9 +29,8 @@ class EvaluationOptions:
     # pi0.5's attention kernels: "sdpa" (fused) or lerobot's "eager"; the same actions within
     # bf16 rounding (benchmarks/RESULTS.md, pi0.5 latency).
     attention_kernels: str = "sdpa"
-    # pi0.5's compiled inference (PI05_COMPILE_MODES): "none" runs lerobot's eager path; the
-    # others compile / capture the chunk once when the policy loads (README, "pi0.5 through
-    # lerobot").
+    # The VLA's compiled inference (PI05_COMPILE_MODES, house VLA and pi0.5): "none" runs the
+    # eager path; the others compile / capture the chunk once when the policy loads (README).
     compile_mode: str = "none"
     workers: int = 1
     results: Path | None = None
