@@ -18,6 +18,8 @@
 #     the scripted expert, knows_drake.evaluation.dagger; train on it beside the demos with
 #     `... train ... --data OUT --init-from CHECKPOINT`, RUN= a new run folder per round)
 #   bash scripts/gpu_host/stages.sh latency CHECKPOINT    # house VLA, then full-size pi0.5
+#   bash scripts/gpu_host/stages.sh house-latency SECONDS [closed_loop_rate args]  # hostpack:
+#     the house VLA's compile modes, then the KNOWS step in closed loop, eager and CUDA graph
 #   bash scripts/gpu_host/stages.sh pi05-latency [args]   # full-size pi0.5 only; args go to
 #     benchmarks/pi05_latency.py, e.g. --modes eager,cudagraphs; a later run adds its rows
 #     with --merge (the results live in /tmp/pi05_latency.json, copied to $OUT; PI05_SECONDS,
@@ -110,6 +112,15 @@ case $stage in
       --results /tmp/pi05_latency.json "$@" 2>&1 |
       grep -v Warning | tail -40 | tee "$OUT/pi05_latency.txt"
     cp /tmp/pi05_latency.json "$OUT/" ;;
+  house-latency)  # SECONDS: the house VLA's compile modes on the GPU, then the closed loop
+    seconds=$1; shift
+    timeout "$seconds" python3 benchmarks/policy_latency.py --checkpoint house --devices cuda \
+      --modes none,cudagraphs,reduce-overhead,default 2>&1 | grep "^|\|house VLA" |
+      tee "$OUT/house_latency.txt"
+    for mode in none cudagraphs; do
+      timeout "$seconds" python3 benchmarks/closed_loop_rate.py --device cuda --compile "$mode" \
+        "$@" 2>&1 | grep "^|\|steps\|policy" | tee -a "$OUT/closed_loop.txt"
+    done ;;
   seg-render)  # LAYOUTS SECONDS [args]: frames for the learned segmenter
     layouts=$1; seconds=$2; shift 2
     timeout "$seconds" python3 -m knows_drake.benchmark.segmentation_frames \
