@@ -13,6 +13,11 @@
   its target (AttentionExtractor -> TargetEstimator; none while it abstains) and the object the
   gripper holds. Needs a VLA policy (VlaPolicy) whose chunks carry hooked layer inputs.
 
+With `passive_attention`, a method that does not read attention (`no_cbf`, `naive`, the tracked
+oracles) also carries the tracker and AttentionExtractor -> TargetEstimator, whose outputs are
+only exported (`tracked_objects`, `target_estimate`, `attention`): the policy's attention is
+recorded while control stays the method's own.
+
 Wiring rule for policies: every input port of the policy system is connected to the scene
 output port of the same name (e.g. X_WE, gripper, object_poses, agentview_rgb), and its output
 port `action` is the nominal action.
@@ -267,6 +272,7 @@ def MakeSafeLiberoDiagram(
     estimator_config: TargetEstimatorConfig | None = None,
     carrying_shape: bool = False,
     segmenter: str | Segmenter = "simulator",
+    passive_attention: bool = False,
 ) -> Diagram:
     """The diagram of `method` (a registered name or spec) around `scene` and `policy`.
 
@@ -277,13 +283,37 @@ def MakeSafeLiberoDiagram(
     target while the gripper holds it. Off by default: grown at the grasp, next to the
     neighbours, the larger ellipsoid can start inside an obstacle's and make the QP
     infeasible (benchmarks/results/HISTORY.md). `segmenter` (tracked methods) makes the
-    tracker's masks: "simulator", "learned" or a Segmenter (MakeSegmenter)."""
+    tracker's masks: "simulator", "learned" or a Segmenter (MakeSegmenter).
+    `passive_attention` (methods that do not read attention) adds the attention target
+    estimator as an observer whose outputs feed nothing but the diagram's exports."""
     spec = method if isinstance(method, MethodSpec) else method_spec(method)
+    if passive_attention and spec.reads_attention:
+        raise ValueError(
+            f"passive_attention is for methods that do not read attention; {spec.name!r} "
+            "already exports target_estimate and attention (and its filter acts on them)"
+        )
     builder = DiagramBuilder()
     scene_system = AddLiberoScene(builder, scene)
     AddPolicy(builder, scene_system, policy)
+
+    def watch_attention(tracker=None):
+        # Observer only: nothing in the control loop reads these systems' outputs.
+        if tracker is None:
+            tracker = AddEllipsoidTracker(
+                builder, scene_system, segmenter=segmenter, config=tracker_config, noise=noise
+            )
+            builder.ExportOutput(tracker.GetOutputPort("tracked_objects"), "tracked_objects")
+        extractor, estimator = AddAttentionTarget(
+            builder, scene_system, policy, tracker,
+            read_grid=read_grid or attention_reader(policy), estimator_config=estimator_config,
+        )  # fmt: skip
+        builder.ExportOutput(estimator.GetOutputPort("target_estimate"), "target_estimate")
+        builder.ExportOutput(extractor.GetOutputPort("attention"), "attention")
+
     if not spec.filtered:
         builder.Connect(policy.GetOutputPort("action"), scene_system.GetInputPort("action"))
+        if passive_attention:
+            watch_attention()
         return builder.Build()
     if filter_config is None:
         filter_config = libero_filter_config(use_obstacle_velocity=spec.obstacle_velocity)
@@ -302,6 +332,8 @@ def MakeSafeLiberoDiagram(
         )  # fmt: skip
         if body_parts:
             AddRobotBody(builder, scene_system, cbf_filter)
+        if passive_attention:
+            watch_attention()
         return builder.Build()
     tracker = AddEllipsoidTracker(
         builder, scene_system, segmenter=segmenter, config=tracker_config, noise=noise
@@ -326,4 +358,6 @@ def MakeSafeLiberoDiagram(
     if spec.reads_attention:
         builder.ExportOutput(estimator.GetOutputPort("target_estimate"), "target_estimate")
         builder.ExportOutput(extractor.GetOutputPort("attention"), "attention")
+    elif passive_attention:
+        watch_attention(tracker)
     return builder.Build()

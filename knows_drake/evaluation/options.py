@@ -46,6 +46,10 @@ class EvaluationOptions:
     # Whose masks tracked methods read: "simulator" (its instance segmentation) or "learned"
     # (knows_drake.perception.learned, the shipped weights).
     segmenter: str = "simulator"
+    # Methods that do not read attention: also record it, through a tracker and the attention
+    # target estimator whose outputs are only exported (MakeSafeLiberoDiagram's
+    # passive_attention); control is the method's own.
+    passive_attention: bool = False
     # Where episodes run (knows_drake.workers.BACKENDS): "process", this host's spawned pool, or
     # "ray", one task per episode job on the cluster at ray_address ("auto", "HOST:PORT"; None:
     # a local one of `workers` CPUs; there `workers` 0 means as many as the cluster's CPUs).

@@ -161,6 +161,7 @@ class RunnerCache:
             options.initial_normal,
             options.robot_body,
             options.segmenter,
+            options.passive_attention,
             scenario.scene_key,
             policy_server,
         )
@@ -189,11 +190,13 @@ class RunnerCache:
                 ),
                 solver=options.solver,
             )
-        if spec.reads_attention:
+        if spec.reads_attention or options.passive_attention:
             layer, head = options.attention_unit or (None, None)
             kwargs["read_grid"] = attention_reader(policy, layer=layer, head=head)
-        if spec.tracked:
+        if spec.tracked or options.passive_attention:
             kwargs["segmenter"] = options.segmenter
+        if options.passive_attention:
+            kwargs["passive_attention"] = True
         diagram = MakeSafeLiberoDiagram(spec, scene, policy, **kwargs)
         self.runners[key] = EpisodeRunner(
             method, diagram, scene, options.policy, policy_weights(options.policy)
