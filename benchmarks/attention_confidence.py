@@ -68,18 +68,7 @@ def record_episode(job: dict) -> dict:
     target = scenario.target_object
     frames, marks = [], {"start_height": None, "first_grasp_step": None, "first_touch_step": None}
 
-    def on_start(scene, context):
-        marks["start_height"] = scene.object_pose(target).translation[2]
-
-    def on_step(step, scene, context):
-        height = scene.object_pose(target).translation[2]
-        if marks["first_grasp_step"] is None and height > marks["start_height"] + LIFTED_M:
-            marks["first_grasp_step"] = step
-        if marks["first_touch_step"] is None and any(
-            contact.object_name == target and contact.robot_part == "gripper"
-            for contact in scene.contacts()
-        ):
-            marks["first_touch_step"] = step
+    def record_frame(step, context):
         grid = attention_port.Eval(context).grid
         if grid is None:
             return  # no inference at this tick: no fresh frame
@@ -93,6 +82,21 @@ def record_episode(job: dict) -> dict:
                 "estimated_target": estimate.target,
             }
         )
+
+    def on_start(scene, context):
+        marks["start_height"] = scene.object_pose(target).translation[2]
+        record_frame(0, context)  # the chunk inferred at t = 0
+
+    def on_step(step, scene, context):
+        height = scene.object_pose(target).translation[2]
+        if marks["first_grasp_step"] is None and height > marks["start_height"] + LIFTED_M:
+            marks["first_grasp_step"] = step
+        if marks["first_touch_step"] is None and any(
+            contact.object_name == target and contact.robot_part == "gripper"
+            for contact in scene.contacts()
+        ):
+            marks["first_touch_step"] = step
+        record_frame(step, context)
 
     started = time.perf_counter()
     result = runner.run(scenario, on_step=on_step, on_start=on_start)
