@@ -254,3 +254,33 @@ def test_watching_attention_leaves_naive_and_no_cbf_control_unchanged():
         MakeSafeLiberoDiagram(
             "knows", scene, VlaPolicy(policy, scenario.instruction), passive_attention=True
         )
+
+
+@pytest.mark.slow
+def test_a_tracked_method_watches_with_its_own_tracker():
+    """tracked_oracle with passive_attention: the estimator reads the method's tracker and
+    feeds only the diagram's exports; the filter's obstacles still come from what it spares."""
+    from knows_drake.benchmark.ground_truth import libero_filter_config
+    from knows_drake.benchmark.scenarios import episode_scenarios, make_scene
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.systems.vla_policy import VlaPolicy
+    from tests.test_vla_policy import tiny_policy
+
+    (scenario,) = episode_scenarios("spatial", 0, "II", episodes=(0,))
+    scene = make_scene(scenario, image_size=64)
+    policy, _ = tiny_policy(image_size=64, chunk=4)
+    diagram = MakeSafeLiberoDiagram(
+        "tracked_oracle", scene, VlaPolicy(policy, scenario.instruction),
+        filter_config=libero_filter_config(), passive_attention=True,
+        read_grid=lambda chunk: np.zeros((8, 8)),
+    )  # fmt: skip
+    sources = {}
+    for (to_system, to_port), (from_system, _) in diagram.connection_map().items():
+        name = to_system.get_input_port(to_port).get_name()
+        sources.setdefault(to_system.get_name(), {})[name] = from_system.get_name()
+        if from_system.get_name() in ("attention_extractor", "target_estimator"):
+            assert to_system.get_name() == "target_estimator"
+    assert sources["target_estimator"]["tracked_objects"] == "ellipsoid_tracker"
+    assert sources["cbf_qp_filter"]["obstacles"] == "tracked_obstacles"
+    assert "excluded_labels" not in sources["tracked_obstacles"]
+    assert diagram.HasOutputPort("target_estimate") and diagram.HasOutputPort("attention")
