@@ -9,7 +9,7 @@ and unoccluded area, and the normalised entropy of the agent-view grid; each epi
 success, its steps, its first grasp (the first step at which the target is lifted 3 cm above
 where it started; knows_drake.attention.head_selection.LIFTED_M) and its first touch (the first
 step a gripper geom touches the target, recorded for reference only). The statistics, their ROC
-AUC for success with a percentile-bootstrap 95 % CI and the ROC curves are
+AUC for success with a stratified percentile-bootstrap 95 % CI and the ROC curves are
 knows_drake.evaluation.confidence_scoring's; the table sits beside the paper's AUCs (80
 long-suite episodes).
 

@@ -86,10 +86,11 @@ def test_the_bootstrap_interval_holds_the_estimate_and_is_seeded(rng):
     assert low <= auc <= high and 0 <= low < high <= 1 and used == 500
     assert bootstrap_auc_ci(scores, outcomes, resamples=500, seed=3) == (low, high, used)
     assert bootstrap_auc_ci(scores, outcomes, resamples=500, seed=4) != (low, high, used)
-    # two episodes, one of each: most resamples hold one class and are left out
-    low, high, used = bootstrap_auc_ci([0.2, 0.8], [False, True], resamples=200, seed=0)
-    assert 0 < used < 200 and low == high == 1.0
+    # stratified: every resample keeps one success and one failure, so always AUC 1 here
+    assert bootstrap_auc_ci([0.2, 0.8], [False, True], resamples=200, seed=0) == (1.0, 1.0, 200)
     assert bootstrap_auc_ci([0.2, 0.8], [True, True], resamples=50)[2] == 0
+    with pytest.raises(ValueError, match="level"):
+        bootstrap_auc_ci(scores, outcomes, level=95)
 
 
 def test_the_early_window_ends_at_the_first_grasp_or_the_first_third():

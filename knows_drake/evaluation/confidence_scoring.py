@@ -1,6 +1,6 @@
 """Attention as a confidence signal (benchmarks/attention_confidence.py): per-episode statistics
 of the policy's attention, and how well each predicts the episode's success (ROC AUC with a
-bootstrap confidence interval, and the ROC curve).
+stratified bootstrap confidence interval, and the ROC curve).
 
 An episode record holds one entry per fresh attention frame: the step, each tracked object's
 attention mass m_i and unoccluded area alpha_i (the estimator's per-frame records) and the
@@ -167,27 +167,28 @@ def roc_auc(scores, outcomes) -> float:
 def bootstrap_auc_ci(
     scores, outcomes, *, resamples: int = 2000, level: float = 0.95, seed: int = 0
 ) -> tuple[float, float, int]:
-    """Percentile bootstrap interval of roc_auc over episodes resampled with replacement:
-    (low, high, resamples used). Resamples with one class only have no AUC and are left out;
-    (NaN, NaN, 0) when none has both. Deterministic for a given `seed`."""
+    """Percentile bootstrap interval of roc_auc over episodes, resampled with replacement
+    within each outcome (stratified: every resample keeps the numbers of successes and
+    failures, so each has an AUC): (low, high, resamples). (NaN, NaN, 0) when either outcome
+    has no episode. Deterministic for a given `seed`."""
     if not 0 < level < 1:
         raise ValueError(f"level must be in (0, 1), got {level}")
     if resamples < 1:
         raise ValueError(f"resamples must be >= 1, got {resamples}")
     scores = np.asarray(scores, dtype=float)
     outcomes = np.asarray(outcomes, dtype=bool)
-    rng = np.random.default_rng(seed)
-    values = []
-    for _ in range(resamples):
-        pick = rng.integers(0, len(scores), len(scores))
-        value = roc_auc(scores[pick], outcomes[pick])
-        if math.isfinite(value):
-            values.append(value)
-    if not values:
+    successes, failures = np.flatnonzero(outcomes), np.flatnonzero(~outcomes)
+    if len(successes) == 0 or len(failures) == 0:
         return math.nan, math.nan, 0
+    rng = np.random.default_rng(seed)
+    resampled_outcomes = np.r_[np.ones(len(successes), bool), np.zeros(len(failures), bool)]
+    values = np.empty(resamples)
+    for i in range(resamples):
+        pick = np.r_[rng.choice(successes, len(successes)), rng.choice(failures, len(failures))]
+        values[i] = roc_auc(scores[pick], resampled_outcomes)
     tail = (1 - level) / 2 * 100
     low, high = np.percentile(values, [tail, 100 - tail])
-    return float(low), float(high), len(values)
+    return float(low), float(high), resamples
 
 
 def roc_curve(scores, outcomes) -> tuple[np.ndarray, np.ndarray]:
@@ -314,7 +315,8 @@ def plot_roc(aucs: Sequence[StatisticAuc], path, *, title: str = "") -> bool:
     figure, axes = plt.subplots(figsize=(5.5, 5))
     for row in curves:
         fpr, tpr = roc_curve(row.scores, row.outcomes)
-        axes.plot(fpr, tpr, label=f"{row.name} (AUC {row.auc:.2f})")
+        style = "-" if row.name.endswith("early") else "--"  # early window solid, episode dashed
+        axes.plot(fpr, tpr, linestyle=style, label=f"{row.name} (AUC {row.auc:.2f})")
     axes.plot([0, 1], [0, 1], color="grey", linestyle=":", linewidth=1)
     axes.set(
         xlabel="false-positive rate (failures above threshold)",
