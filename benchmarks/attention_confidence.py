@@ -21,6 +21,9 @@ long-suite episodes).
 Records are appended one episode at a time, so an interrupted run resumes, skipping finished
 episodes (of the same drive and policy); errored episodes are kept in the file and left out of
 the table. The ROC figure goes beside the results (same name, .png) unless `--figure` says.
+`--early-max-steps N` caps every episode's early window at step N: successful episodes end at
+their success, so "the first third" is shorter for them than for failures that run to the step
+limit, and the cap gives both the same window.
 """
 
 from __future__ import annotations
@@ -160,6 +163,11 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--beta", type=float, help="the density's area exponent; default: the estimator's"
     )
+    parser.add_argument(
+        "--early-max-steps", type=int,
+        help="cap the early window at this step (the same length for every episode); default: "
+        "the first grasp or the first third, whichever is earlier",
+    )  # fmt: skip
     parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     parser.add_argument("--seed", type=int, default=0, help="of the bootstrap")
     parser.add_argument("--table-only", action="store_true", help="re-score --results only")
@@ -170,6 +178,8 @@ def main(argv=None) -> int:
         parser.error(str(error))
     if args.episodes < 0 or args.resamples < 1:
         parser.error("--episodes must be >= 0 and --resamples >= 1")
+    if args.early_max_steps is not None and args.early_max_steps < 0:
+        parser.error(f"--early-max-steps must be >= 0, got {args.early_max_steps}")
     if args.beta is not None and not math.isfinite(args.beta):
         parser.error(f"--beta must be finite, got {args.beta}")
     if args.table_only and not args.results.is_file():
@@ -204,7 +214,10 @@ def main(argv=None) -> int:
         )  # fmt: skip
     records = read_results(args.results)
     print(summary(records) + "\n")
-    aucs = statistic_aucs(records, beta=args.beta, resamples=args.resamples, seed=args.seed)
+    aucs = statistic_aucs(
+        records, beta=args.beta, early_max_steps=args.early_max_steps,
+        resamples=args.resamples, seed=args.seed,
+    )  # fmt: skip
     print(table(aucs))
     figure = args.figure or args.results.with_suffix(".png")
     title = f"{len(usable_episodes(records))} episodes, {args.results.name}"

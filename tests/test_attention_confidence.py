@@ -102,8 +102,13 @@ def test_the_early_window_ends_at_the_first_grasp_or_the_first_third():
     assert [f["step"] for f in early_frames(record)] == [1, 5, 8]
     record["first_grasp_step"] = None
     assert [f["step"] for f in early_frames(record)] == [1, 5, 8, 9]
+    assert early_window_end(300, 80, max_steps=48) == 48  # one cap for every episode
+    assert early_window_end(90, 20, max_steps=48) == 19
+    assert [f["step"] for f in early_frames(record, max_steps=5)] == [1, 5]
     with pytest.raises(ValueError, match="steps"):
         early_window_end(-1, None)
+    with pytest.raises(ValueError, match="max_steps"):
+        early_window_end(9, None, max_steps=-1)
 
 
 def test_normalised_entropy_is_one_for_uniform_and_zero_for_one_hot():

@@ -60,20 +60,27 @@ def normalised_entropy(grid) -> float:
     return float(-(p * np.log(p)).sum() / math.log(grid.size))
 
 
-def early_window_end(steps: int, first_grasp_step: int | None) -> float:
+def early_window_end(
+    steps: int, first_grasp_step: int | None, max_steps: int | None = None
+) -> float:
     """The last step (inclusive, possibly fractional) of the early window: steps / 3, or just
-    before the first grasp when that is earlier."""
+    before the first grasp when that is earlier; with `max_steps`, at most that step (one
+    length for every episode, whatever its outcome made of its steps)."""
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
+    if max_steps is not None and max_steps < 0:
+        raise ValueError(f"max_steps must be >= 0, got {max_steps}")
     end = steps / 3
     if first_grasp_step is not None:
         end = min(end, first_grasp_step - 1)
+    if max_steps is not None:
+        end = min(end, max_steps)
     return end
 
 
-def early_frames(record: Mapping) -> list[Mapping]:
+def early_frames(record: Mapping, max_steps: int | None = None) -> list[Mapping]:
     """The frames of `record` inside its early window (`early_window_end`)."""
-    end = early_window_end(record["steps"], record.get("first_grasp_step"))
+    end = early_window_end(record["steps"], record.get("first_grasp_step"), max_steps)
     return [frame for frame in record["frames"] if frame["step"] <= end]
 
 
@@ -108,13 +115,16 @@ def window_entropy(frames: Sequence[Mapping]) -> float:
     return float(np.mean(values)) if values else math.nan
 
 
-def episode_statistics(record: Mapping, beta: float | None = None) -> dict[str, float]:
+def episode_statistics(
+    record: Mapping, beta: float | None = None, early_max_steps: int | None = None
+) -> dict[str, float]:
     """Every statistic of STATISTIC_NAMES for one episode record (`beta`: the density's area
-    exponent, default TargetEstimatorConfig's)."""
+    exponent, default TargetEstimatorConfig's; `early_max_steps`: caps the early window, see
+    `early_window_end`)."""
     if beta is None:
         beta = TargetEstimatorConfig().beta
     whole = record["frames"]
-    early = early_frames(record)
+    early = early_frames(record, early_max_steps)
     target, destination = record["target_object"], record.get("destination")
     return {
         "target mass, early": window_mass(early, target),
@@ -245,13 +255,14 @@ def statistic_aucs(
     records: Sequence[Mapping],
     *,
     beta: float | None = None,
+    early_max_steps: int | None = None,
     resamples: int = 2000,
     seed: int = 0,
 ) -> list[StatisticAuc]:
     """roc_auc and bootstrap_auc_ci of every statistic over `records` (errored ones left
     out), each over the episodes where it is defined."""
     episodes = usable_episodes(records)
-    statistics = [episode_statistics(record, beta) for record in episodes]
+    statistics = [episode_statistics(record, beta, early_max_steps) for record in episodes]
     results = []
     for name in STATISTIC_NAMES:
         pairs = [
