@@ -64,6 +64,7 @@ def record_episode(job: dict) -> dict:
     options = EvaluationOptions(
         suite=job["suite"], task=job["task"], level=job["level"], methods=(job["drive"],),
         policy=job["policy"], image_size=job["image_size"], passive_attention=True,
+        attention_unit=tuple(job["attention_unit"]) if job.get("attention_unit") else None,
     )  # fmt: skip
     runner = episode_runner(job["drive"], scenario, options)
     estimate_port = runner.diagram.GetOutputPort("target_estimate")
@@ -120,12 +121,14 @@ def record_episode(job: dict) -> dict:
     }
 
 
-def pending_jobs(cells, episodes, *, drive, policy, image_size, done) -> list[dict]:
+def pending_jobs(
+    cells, episodes, *, drive, policy, image_size, done, attention_unit=None
+) -> list[dict]:
     """The episodes not in `done` ((key, drive, policy) triples), episode by episode across
     the cells, so that a run cut short still has every cell."""
     return [
         {"suite": suite, "task": task, "level": level, "episode": episode, "policy": policy,
-         "image_size": image_size, "drive": drive}
+         "image_size": image_size, "drive": drive, "attention_unit": attention_unit}
         for episode in episodes
         for suite, task, level in cells
         if (f"{suite}/{task}/{level}/{episode}", drive, policy) not in done
@@ -154,6 +157,10 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", default="house")
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument(
+        "--attention-unit", help="LAYER,HEAD the attention is read from (needed for pi0.5); "
+        "default: the checkpoint's selected unit",
+    )  # fmt: skip
+    parser.add_argument(
         "--drive", choices=DRIVES, default="naive",
         help="the method that controls the episodes (attention is only watched)",
     )  # fmt: skip
@@ -178,6 +185,14 @@ def main(argv=None) -> int:
         parser.error(str(error))
     if args.episodes < 0 or args.resamples < 1:
         parser.error("--episodes must be >= 0 and --resamples >= 1")
+    attention_unit = None
+    if args.attention_unit:
+        try:
+            attention_unit = [int(x) for x in args.attention_unit.split(",")]
+        except ValueError:
+            attention_unit = []
+        if len(attention_unit) != 2:
+            parser.error(f"--attention-unit {args.attention_unit!r}: give LAYER,HEAD, e.g. 9,0")
     if args.early_max_steps is not None and args.early_max_steps < 0:
         parser.error(f"--early-max-steps must be >= 0, got {args.early_max_steps}")
     if args.beta is not None and not math.isfinite(args.beta):
@@ -193,7 +208,7 @@ def main(argv=None) -> int:
         episodes = range(args.first_episode, args.first_episode + args.episodes)
         jobs = pending_jobs(
             cells, episodes, drive=args.drive, policy=args.policy, image_size=args.image_size,
-            done=done,
+            done=done, attention_unit=attention_unit,
         )  # fmt: skip
         print(f"{len(jobs)} episodes to run", flush=True)
 
