@@ -85,6 +85,21 @@ def attention_probabilities(
         raise ValueError(f"query and key widths differ: {queries.shape[-1]} vs {keys.shape[-1]}")
     if not bool(may_attend.any(-1).all()):
         raise ValueError("a query may attend to no key: its attention is undefined")
+    return masked_attention_probabilities(
+        queries, keys, may_attend, scale, logit_softcap=logit_softcap
+    )
+
+
+def masked_attention_probabilities(
+    queries: torch.Tensor,
+    keys: torch.Tensor,
+    may_attend: torch.Tensor,
+    scale: float,
+    *,
+    logit_softcap: float | None = None,
+) -> torch.Tensor:
+    """`attention_probabilities` without its checks of the mask's contents (a host sync,
+    which a captured or compiled graph cannot hold): for callers whose mask is the model's own."""
     logits = torch.matmul(queries.float(), keys.float().transpose(-1, -2)) * scale
     if logit_softcap is not None:
         logits = torch.tanh(logits / logit_softcap) * logit_softcap
@@ -148,7 +163,7 @@ def _house_layer_input(model, chunk, layer) -> torch.Tensor:
     return hidden
 
 
-def _house_queries_keys(model, hidden: torch.Tensor, layer: int):
+def house_queries_keys(model, hidden: torch.Tensor, layer: int):
     """Rotated q (heads, L, d), k (kv_heads, L, d) of `layer`, as its forward computed them
     (same modules, same dtype, positions arange(L))."""
     block = model.layers[layer]
@@ -169,7 +184,7 @@ def extract_grid(
     hidden = _house_layer_input(model, chunk, layer)
     config = model.config
     kv_head = kv_head_of(head, config.heads, config.kv_heads)
-    queries, keys = _house_queries_keys(model, hidden, layer)
+    queries, keys = house_queries_keys(model, hidden, layer)
     start, stop = layout.action_queries
     probabilities = attention_probabilities(
         queries[head, start:stop], keys[kv_head], may_attend, 1.0 / math.sqrt(config.head_dim)
@@ -193,7 +208,7 @@ def all_grids(model, chunk, instruction: str, camera: str = "agentview") -> np.n
     start, stop = layout.action_queries
     grids = []
     for layer in range(len(model.layers)):
-        queries, keys = _house_queries_keys(model, _house_layer_input(model, chunk, layer), layer)
+        queries, keys = house_queries_keys(model, _house_layer_input(model, chunk, layer), layer)
         probabilities = attention_probabilities(
             queries[:, start:stop],
             expand_kv_heads(keys, config.heads),

@@ -22,7 +22,12 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from knows_drake.attention.extraction import kv_head_of
+from knows_drake.attention.extraction import (
+    house_queries_keys,
+    kv_head_of,
+    masked_attention_probabilities,
+    vision_grid,
+)
 from knows_drake.policies.compiled_calls import CapturedCall
 
 if TYPE_CHECKING:
@@ -87,18 +92,15 @@ class HouseGrid:
         return self._captured.warmup_s
 
     def _grid(self, hidden, word_ids):
-        block = self.model.layers[self.layer]
-        positions = torch.arange(hidden.shape[1], device=hidden.device)
-        queries, keys = block.attention.queries_keys(block.input_norm(hidden), positions)
+        queries, keys = house_queries_keys(self.model, hidden, self.layer)
         start, stop = self.queries
-        queries = queries[0, self.head, start:stop]
-        keys = keys[0, self.kv_head]
-        may_attend = self.model.attention_mask(word_ids)[0, 0, start:stop]
-        scale = 1.0 / math.sqrt(self.model.config.head_dim)
-        logits = torch.matmul(queries.float(), keys.float().transpose(-1, -2)) * scale
-        probabilities = torch.softmax(logits.masked_fill(~may_attend, float("-inf")), dim=-1)
-        first, last = self.columns
-        return (probabilities[:, first:last].mean(0).reshape(self.grid),)
+        probabilities = masked_attention_probabilities(
+            queries[self.head, start:stop],
+            keys[self.kv_head],
+            self.model.attention_mask(word_ids)[0, 0, start:stop],
+            1.0 / math.sqrt(self.model.config.head_dim),
+        )
+        return (vision_grid(probabilities, self.columns, self.grid),)
 
     @torch.inference_mode()
     def warm_up(self, hidden: torch.Tensor, word_ids: torch.Tensor) -> float:

@@ -56,7 +56,13 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from knows_drake.attention.extraction import Pi05LayerInputs, gemma_queries_keys, kv_head_of
+from knows_drake.attention.extraction import (
+    Pi05LayerInputs,
+    gemma_queries_keys,
+    kv_head_of,
+    masked_attention_probabilities,
+    vision_grid,
+)
 from knows_drake.policies.compiled_calls import (
     STATIC_MODES,
     TORCH_COMPILE_MODES,
@@ -455,13 +461,10 @@ class CompiledGrid:
         queries = queries[:, head : head + 1]
         keys = torch.cat([prefix_keys, action_keys], dim=2)[:, kv : kv + 1]
         may_attend = mask[..., : keys.shape[2]] == 0  # the chunk's own 0 / large-negative mask
-        logits = torch.matmul(queries.float(), keys.float().transpose(-1, -2)) * self.scale
-        if self.softcap is not None:
-            logits = torch.tanh(logits / self.softcap) * self.softcap
-        probabilities = torch.softmax(logits.masked_fill(~may_attend, float("-inf")), dim=-1)
-        start, stop = self.columns
-        per_patch = probabilities[0, 0, :, start:stop].mean(0)
-        return (per_patch.reshape(self.grid),)
+        probabilities = masked_attention_probabilities(
+            queries, keys, may_attend, self.scale, logit_softcap=self.softcap
+        )
+        return (vision_grid(probabilities[0, 0], self.columns, self.grid),)
 
     def warm_up(self, inputs: Pi05LayerInputs) -> float:
         with torch.no_grad():
