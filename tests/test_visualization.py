@@ -247,36 +247,42 @@ def test_video_writer_round_trip(tmp_path):
     np.testing.assert_allclose(frame_times(path), [0.0, 0.05, 0.2, 0.6])
 
 
-class _BusyScene:
-    """A scene stand-in whose renders cost `render_s` of CPU, except at the steps where
-    something rendered its cameras already (`rendered`)."""
+class _StepClock:
+    """A (CPU, wall) clock that moves only when the test spends time on it: the choice of
+    frames is then exact, whatever else loads the machine."""
 
-    def __init__(self, render_s, prerendered_every):
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now, self.now
+
+    def spend(self, seconds):
+        self.now += seconds
+
+
+class _BusyScene:
+    """A scene stand-in whose renders cost `render_s`, except at the steps where something
+    rendered its cameras already (`rendered`)."""
+
+    def __init__(self, clock, render_s, prerendered_every):
         from knows_drake.values import CameraInfo, Pose
 
         K = np.array([[40.0, 0, 31.5], [0, 40.0, 31.5], [0, 0, 1]])
         self.info = CameraInfo("c", 64, 64, 77.0, K, Pose(np.zeros(3), np.eye(3)),
                                Pose(np.zeros(3), np.eye(3)), 0.01, 10.0)  # fmt: skip
-        self.render_s, self.every, self.step = render_s, prerendered_every, 0
+        self.clock, self.render_s, self.every, self.step = clock, render_s, prerendered_every, 0
 
     def rendered(self, camera):
         return self.step % self.every == 0
 
     def rgb(self, camera):
         if not self.rendered(camera):
-            _burn(self.render_s)
+            self.clock.spend(self.render_s)
         return np.zeros((64, 64, 3), np.uint8)
 
     def camera_info(self, camera):
         return self.info
-
-
-def _burn(seconds):
-    import time
-
-    end = time.process_time() + seconds
-    while time.process_time() < end:
-        pass
 
 
 def test_video_frames_fit_the_budget_and_take_the_steps_already_rendered(tmp_path):
@@ -293,13 +299,14 @@ def test_video_frames_fit_the_budget_and_take_the_steps_already_rendered(tmp_pat
         def get_time(self):
             return 0.0
 
-    scene = _BusyScene(render_s=0.02, prerendered_every=5)  # 2 renders: 40 ms a frame
+    clock = _StepClock()  # overlays and encoding cost nothing on it: renders alone count
+    scene = _BusyScene(clock, render_s=0.02, prerendered_every=5)  # 2 renders: 40 ms a frame
     video = EpisodeVideo(tmp_path / "b.mp4", NoDiagram(), view_size=64, strip_height=32,
-                         budget=0.2)  # fmt: skip
+                         budget=0.2, clock=clock)  # fmt: skip
     steps = 80
     for step in range(1, steps + 1):
         scene.step = step
-        _burn(0.01)  # the episode's own step: 10 ms
+        clock.spend(0.01)  # the episode's own step: 10 ms
         video.on_step(step, scene, Context())
     path = video.close()
     assert read_video(path) == (video.frames, 128, 96)
@@ -307,16 +314,17 @@ def test_video_frames_fit_the_budget_and_take_the_steps_already_rendered(tmp_pat
     taken = set(video.frame_steps)
     assert 1 in taken
     free = {s for s in range(1, steps + 1) if s % 5 == 0}
-    # The first frame's renders are paid for by about step 25 (0.2 x 10 ms a step); from then
-    # on the steps already rendered have their frames (only overlays and encoding to pay),
-    # give or take one that a neighbour's load on the wall clock pushed out.
-    assert len({s for s in free if s >= 40} - taken) <= 1
-    # A frame that renders (40 ms) fits once 0.2 of the episode's time has paid for it.
+    # The first frame's renders (40 ms) are paid for once 0.2 of the episode's own time covers
+    # them (step 20); from then on every step already rendered has its frame.
+    assert {s for s in free if s >= 20} <= taken
+    assert not {s for s in free if s < 20} & taken
+    # A frame that renders fits each time 0.2 of the episode's time has paid for another.
     costly = taken - free - {1}
     assert 0 < len(costly) < 0.3 * (steps - len(free))
     assert video.renders == 2 * len(taken - free)
     own = video.cpu_s["rendering"] + video.cpu_s["drawing"] + video.cpu_s["encoding"]
-    assert own <= 0.2 * steps * 0.01 * 1.1 + 0.05  # the budget, give or take the first frame
+    assert own <= 0.2 * steps * 0.01 + 0.04 + 1e-9  # the budget, give or take the first frame
+    assert video.wall_s == video.cpu_s
 
 
 def test_roles_first_match_wins():

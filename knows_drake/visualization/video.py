@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import time
 import zlib
+from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
 
@@ -36,6 +37,10 @@ from knows_drake.visualization.roles import ROLE_RGBA, object_roles
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _WHITE = (255, 255, 255)
+
+
+def _process_and_wall_time() -> tuple[float, float]:
+    return time.process_time(), time.perf_counter()
 
 
 def _rgb255(rgba) -> tuple[int, int, int]:
@@ -108,6 +113,8 @@ class EpisodeVideo:
             the video: its last frame shows the previous tick's filter values.
         crf, preset: libx264's quality and speed (one encoder thread: its time is the
             video's, and the 2-core CPU is not oversubscribed).
+        clock: returns (CPU, wall) seconds now; by default the process's CPU time and the
+            performance counter. A test passes its own to make the choice of frames exact.
     """
 
     def __init__(
@@ -128,6 +135,7 @@ class EpisodeVideo:
         max_steps: int | None = None,
         crf: int = 23,
         preset: str = "veryfast",
+        clock: Callable[[], tuple[float, float]] | None = None,
     ):
         import av
 
@@ -159,7 +167,8 @@ class EpisodeVideo:
         self.cpu_s = {"reading": 0.0, "rendering": 0.0, "drawing": 0.0, "encoding": 0.0}
         self.wall_s = dict.fromkeys(self.cpu_s, 0.0)
         self.renders = 0  # camera renders the video asked for
-        self._start = (time.process_time(), time.perf_counter())
+        self._now = clock or _process_and_wall_time
+        self._start = self._now()
         self.width = self._view * len(cameras)
         self.height = self._view + self._strip_height
         fps = Fraction(fps).limit_denominator(1000)
@@ -251,7 +260,8 @@ class EpisodeVideo:
         rendered = getattr(scene, "rendered", None)
         missing = sum(1 for c in self._cameras if rendered is None or not rendered(c))
         own = self._own()
-        elapsed = (time.process_time() - self._start[0], time.perf_counter() - self._start[1])
+        now = self._now()
+        elapsed = (now[0] - self._start[0], now[1] - self._start[1])
         for spent, total, part in zip(own, elapsed, (self.cpu_s, self.wall_s), strict=True):
             per_render = part["rendering"] / self.renders if self.renders else 0.0
             per_frame = (part["drawing"] + part["encoding"]) / self.frames
@@ -263,7 +273,7 @@ class EpisodeVideo:
         return True
 
     def _clock(self, part: str, since: tuple[float, float]) -> tuple[float, float]:
-        now = (time.process_time(), time.perf_counter())
+        now = self._now()
         self.cpu_s[part] += now[0] - since[0]
         self.wall_s[part] += now[1] - since[1]
         return now
@@ -279,7 +289,7 @@ class EpisodeVideo:
         return bool(success()) if success is not None else False
 
     def on_step(self, step: int, scene, context) -> None:
-        start = (time.process_time(), time.perf_counter())
+        start = self._now()
         if self._tick is not None and self._ends(step, scene):
             # The episode never runs this tick: evaluating it (a VLA's inference, the tracker,
             # the filter) would be the video's work alone. The last frame keeps the last tick's.
@@ -348,7 +358,7 @@ class EpisodeVideo:
         self.frame_steps.append(pts + 1)
 
     def close(self) -> Path:
-        start = (time.process_time(), time.perf_counter())
+        start = self._now()
         for packet in self._stream.encode(None):
             self._container.mux(packet)
         self._container.close()
