@@ -8,7 +8,9 @@ over the mean step). Where it goes: each stage's innermost call is timed where t
 systems make it (the VLA's infer, the extractor's grid, the segmenter, the tracker's update,
 the estimator's step, the filter's QP, the scene's physics step and its renderer); these calls
 do not nest, and "framework and the rest" is the step's time that none of them took (Drake's
-ports and events, the collision monitor, image copies).
+ports and events, the collision monitor, image copies). One untimed episode first (the first
+cell's first episode; `--warmup-episodes`) takes what a process pays once: numba's kernel
+compilation, torch's graphs, the renderer's first frames.
 
     MUJOCO_GL=egl python benchmarks/closed_loop_rate.py --cells object:3:II --episodes 1
     MUJOCO_GL=egl python benchmarks/closed_loop_rate.py --device cuda --compile cudagraphs
@@ -96,38 +98,54 @@ def main(argv=None) -> int:
     parser.add_argument("--device", help="the VLA's device (default: the backend's)")
     parser.add_argument("--compile", choices=COMPILE_MODES, default="none", dest="compile_mode")
     parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument(
+        "--warmup-episodes", type=int, default=1,
+        help="untimed episodes first (the first cell's first episode, repeated)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     try:
         cells = parse_cells(args.cells)
     except ValueError as error:
         parser.error(str(error))
+    if args.warmup_episodes < 0:
+        parser.error(f"--warmup-episodes must be at least 0, got {args.warmup_episodes}")
     clock, steps, instrumented = StageClock(), [], set()
-    for suite, task, level in cells:
+
+    def run_episode(scenario, options, note=""):
+        runner = episode_runner(args.method, scenario, options)
+        if id(runner) not in instrumented:  # runners are reused within a process
+            instrument(runner, clock)
+            instrumented.add(id(runner))
+        stamps = []
+        stamp = lambda *_: stamps.append(time.perf_counter())  # noqa: E731
+        result = runner.run(scenario, on_start=stamp, on_step=stamp)
+        times = np.diff(stamps)
+        print(
+            f"{note}{scenario.key}: {len(times)} steps, mean {times.mean() * 1e3:.1f} ms, "
+            f"success {result.success}, collision {result.collision}",
+            flush=True,
+        )
+        return times
+
+    for index, (suite, task, level) in enumerate(cells):
         options = EvaluationOptions(
             suite=suite, task=task, level=level, methods=(args.method,), policy=args.policy,
             device=args.device, compile_mode=args.compile_mode, image_size=args.image_size,
         )  # fmt: skip
         episodes = range(args.first_episode, args.first_episode + args.episodes)
+        if index == 0 and args.warmup_episodes:
+            first = episode_scenarios(suite, task, level, episodes[:1])[0]
+            for _ in range(args.warmup_episodes):
+                run_episode(first, options, note="warm-up, not timed: ")
+            clock.seconds.clear()
         for scenario in episode_scenarios(suite, task, level, episodes):
-            runner = episode_runner(args.method, scenario, options)
-            if id(runner) not in instrumented:  # runners are reused within a process
-                instrument(runner, clock)
-                instrumented.add(id(runner))
-            stamps = []
-            stamp = lambda *_, stamps=stamps: stamps.append(time.perf_counter())  # noqa: E731
-            result = runner.run(scenario, on_start=stamp, on_step=stamp)
-            times = np.diff(stamps)
-            steps.append(times)
-            print(
-                f"{scenario.key}: {len(times)} steps, mean {times.mean() * 1e3:.1f} ms, "
-                f"success {result.success}, collision {result.collision}",
-                flush=True,
-            )
+            steps.append(run_episode(scenario, options))
     ms = np.concatenate(steps) * 1e3
     total_s = ms.sum() / 1e3
     print(
         f"\n{args.method}, policy {args.policy} ({args.device or 'default device'}, compile "
-        f"{args.compile_mode}), {len(steps)} episodes, {len(ms)} control steps:\n"
+        f"{args.compile_mode}), {len(steps)} episodes, {len(ms)} control steps "
+        f"after {args.warmup_episodes} untimed:\n"
     )
     print("| step median / mean / p95 (ms) | real-time factor at 20 Hz (period / mean step) |")
     print("|---|---|")
