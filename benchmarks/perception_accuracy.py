@@ -294,11 +294,11 @@ def _matched_ious(truth, learned, labels, groups) -> dict[str, float]:
             for label in labels}  # fmt: skip
 
 
-def _fits(scene, frames, masks, truths: dict) -> dict:
+def _fits(scene, frames, masks, truths: dict, config=None) -> dict:
     from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid
     from knows_drake.perception import ObjectEllipsoidTracker
 
-    state = ObjectEllipsoidTracker().initialize(frames, masks)
+    state = ObjectEllipsoidTracker(config).initialize(frames, masks)
     fits = {}
     for track in state.tracks:
         if track.ellipsoid is None:
@@ -371,6 +371,58 @@ def segmentation_scene(
         perturb=perturb, noise=noise, weights=str(weights), objects=objects, fits=fits,
         segment_s=segment_s, device=device,
     )  # fmt: skip
+
+
+def hidden_side_scene(scenario, image_size: int) -> dict:
+    """The t = 0 fits of one scene from the simulator's masks, with each hidden-side model
+    (TrackerConfig.hidden_side) on the same frames."""
+    from knows_drake.benchmark.scenarios import make_scene, reset_scene
+    from knows_drake.perception import CameraFrame, SimulatorSegmenter, TrackerConfig
+    from knows_drake.perception.tracker import HIDDEN_SIDE_MODELS
+
+    key = (scenario.scene_key, image_size, "hidden_side")
+    if key not in _SEGMENTATION_SCENES:
+        for scene, _ in _SEGMENTATION_SCENES.values():
+            scene.close()
+        _SEGMENTATION_SCENES.clear()
+        _SEGMENTATION_SCENES[key] = (make_scene(scenario, image_size=image_size), None)
+    scene = _SEGMENTATION_SCENES[key][0]
+    simulator = SimulatorSegmenter(scene.instance_names, scene.movable_object_names)
+    reset_scene(scene, scenario)
+    frames, masks = [], {}
+    for camera in scene.camera_names:
+        depth = np.asarray(scene.depth(camera))
+        frames.append(CameraFrame.from_camera_info(scene.camera_info(camera), depth))
+        masks[camera] = simulator.segment(camera, segmentation=scene.segmentation(camera))
+    truths = {}
+    fits = {
+        model: _fits(scene, frames, masks, truths, TrackerConfig(hidden_side=model))
+        for model in HIDDEN_SIDE_MODELS
+    }
+    return dict(kind="hidden_side", key=scenario.key, fits=fits)
+
+
+def hidden_side_tables(records: list[dict]) -> str:
+    """Per hidden-side model: the t = 0 fits' enclosure, size and centroid error."""
+    lines = [
+        f"t = 0 fits from the simulator's masks, {len(records)} scenes:",
+        "",
+        "| hidden side | objects | enclosed median / p10 | volume / true MVEE median / p90 | "
+        "centroid error median / p95 (m) |",
+        "|---|---|---|---|---|",
+    ]
+    for model in records[0]["fits"]:
+        fits = [f for r in records for f in r["fits"][model].values()]
+        enclosed = [f["enclosed"] for f in fits]
+        volume = [f["volume_over_truth"] for f in fits]
+        error = [f["centroid_error_m"] for f in fits]
+        lines.append(
+            f"| {model} | {len(fits)} | {np.median(enclosed):.3f} / "
+            f"{np.percentile(enclosed, 10):.3f} | {np.median(volume):.2f} / "
+            f"{np.percentile(volume, 90):.2f} | {np.median(error):.4f} / "
+            f"{np.percentile(error, 95):.4f} |"
+        )
+    return "\n".join(lines)
 
 
 def _categories(scene) -> list[str]:
@@ -478,6 +530,10 @@ def main(argv=None) -> int:
         "depth_noise_std=0.003 (applied to both segmenters' masks and the depth)",
     )  # fmt: skip
     parser.add_argument("--min-pixels", type=int, default=12, help="smaller masks: not seen")
+    parser.add_argument(
+        "--compare-hidden-side", action="store_true",
+        help="the t = 0 scenes' fits with each TrackerConfig.hidden_side model side by side",
+    )  # fmt: skip
     parser.add_argument("--segmenter-device", default="cpu", help="the learned network's device")
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -489,11 +545,12 @@ def main(argv=None) -> int:
             record = json.loads(line)
             done[(record["kind"], record["key"])] = record
     jobs = []
+    static_kind = "hidden_side" if args.compare_hidden_side else "static"
     for level in filter(None, args.static_levels.split(",")):
         for suite in SUITES:
             for task in range(4):
                 jobs.append(
-                    ("static", episode_scenarios(suite, task, level, [args.static_episode])[0])
+                    (static_kind, episode_scenarios(suite, task, level, [args.static_episode])[0])
                 )
     for pair in filter(None, args.moving_tasks.split(",")):
         suite, task = pair.split(":")
@@ -526,15 +583,19 @@ def main(argv=None) -> int:
             key = scenario.key
             if (kind, key) in done:
                 continue
-            measure = static_scene if kind == "static" else moving_episode
+            measure = {
+                "static": static_scene, "moving": moving_episode, "hidden_side": hidden_side_scene
+            }[kind]  # fmt: skip
             record = measure(scenario, args.image_size)
         done[(kind, key)] = record
         with open(args.results, "a") as f:
             f.write(json.dumps(record) + "\n")
         print(f"{kind} {key}", file=sys.stderr, flush=True)
     records = list(done.values())
-    if any(r["kind"] != "segmentation" for r in records):
-        print(tables([r for r in records if r["kind"] != "segmentation"]))
+    if any(r["kind"] in ("static", "moving") for r in records):
+        print(tables([r for r in records if r["kind"] in ("static", "moving")]))
+    if any(r["kind"] == "hidden_side" for r in records):
+        print(hidden_side_tables([r for r in records if r["kind"] == "hidden_side"]))
     if any(r["kind"] == "segmentation" for r in records):
         print(segmentation_tables([r for r in records if r["kind"] == "segmentation"]))
     return 0

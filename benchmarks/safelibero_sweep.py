@@ -151,7 +151,8 @@ def main(argv=None) -> int:
                 suite=suite, task=task, level=level, methods=methods, episodes=episodes,
                 policy=args.policy, image_size=args.image_size, actions_per_chunk=executed,
                 initial_normal=args.initial_normal, robot_body=args.robot_body,
-                segmenter=args.segmenter, policy_servers=servers,
+                segmenter=args.segmenter, hidden_side=args.hidden_side,
+                policy_servers=servers,
             )  # fmt: skip
             jobs += pending_jobs(options, results_file, chunk=args.chunk)
         jobs = route_to_servers(jobs)  # round-robin over the whole sweep, not per cell

@@ -203,6 +203,7 @@ def parse_args(argv=None) -> EvaluationOptions:
         initial_normal=args.initial_normal,
         robot_body=args.robot_body,
         segmenter=args.segmenter,
+        hidden_side=args.hidden_side,
         backend=args.backend,
         ray_address=args.ray_address,
         gpus_per_worker=args.ray_gpus,

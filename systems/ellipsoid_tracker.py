@@ -123,6 +123,11 @@ class EllipsoidTracker(LeafSystem):
         state.get_mutable_abstract_state(int(self._state)).set_value(self._EvalState(context))
 
     @property
+    def config(self) -> TrackerConfig:
+        """The tracker's parameters (result rows record its `hidden_side`)."""
+        return self._tracker.config
+
+    @property
     def segmenter_name(self) -> str:
         """What result rows record: the segmenter's `name` (e.g. "simulator")."""
         return str(getattr(self._segmenter, "name", type(self._segmenter).__name__))

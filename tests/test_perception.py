@@ -271,3 +271,74 @@ def test_carried_extent_from_the_fingers_and_the_held_objects_track():
     assert carried_extent(R_WE, p_WE, [0.0, 0.0], bottle) is None  # closed on nothing
     assert carried_extent(R_WE, p_WE, [0.02, -0.02], bottle.translated([0.5, 0, 0])) is None
     assert carried_extent(R_WE, p_WE, [0.02, -0.02], None) is None
+
+
+def _surface_points(ellipsoid, count=2000, seed=0):
+    directions = np.random.default_rng(seed).normal(size=(count, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    return ellipsoid.center + (directions * ellipsoid.semi_axes) @ ellipsoid.rotation.T
+
+
+def _one_camera_fits(truth):
+    frames, masks = observe([("red", truth)], cameras=CAMERAS[:1])
+    return {
+        model: ObjectEllipsoidTracker(TrackerConfig(hidden_side=model))
+        .initialize(frames, masks)
+        .track("red")
+        .ellipsoid
+        for model in ("visible", "mirrored")
+    }
+
+
+def test_mirrored_hidden_side_encloses_the_far_side_one_camera_cannot_see():
+    """One camera from the front and above sees the near half of a round object: the
+    visible-only fit leaves about half of its surface out; the mirrored one encloses much more,
+    centred nearer, without blowing up."""
+    truth = RED[1]
+    fits = _one_camera_fits(truth)
+    surface = _surface_points(truth)
+    enclosed = {model: e.contains(surface).mean() for model, e in fits.items()}
+    error = {model: np.linalg.norm(e.center - truth.center) for model, e in fits.items()}
+    assert enclosed["visible"] < 0.6
+    assert enclosed["mirrored"] > enclosed["visible"] + 0.15
+    assert error["mirrored"] < 0.5 * error["visible"]
+    assert fits["mirrored"].volume < 1.4 * truth.volume
+
+
+def test_mirroring_of_an_object_long_along_the_view_is_cautious():
+    """Twice as deep along the view as wide: the nearer mid-plane estimate (a footprint as deep
+    as wide) mirrors only the front, so the fit gains little and never loses."""
+    truth = BLUE[1]  # 12 cm along the view, 6 cm across it
+    fits = _one_camera_fits(truth)
+    surface = _surface_points(truth)
+    assert fits["mirrored"].contains(surface).mean() >= fits["visible"].contains(surface).mean()
+    assert fits["mirrored"].volume == pytest.approx(fits["visible"].volume, rel=0.1)
+
+
+def test_mirroring_skips_views_from_above_and_tiny_clouds():
+    from knows_drake.perception.tracker import mirror_hidden_side
+
+    points = _surface_points(RED[1])[:200]
+    assert len(mirror_hidden_side(points, np.array([0.0, 0.01, 1.0]))) == 0  # nearly overhead
+    assert len(mirror_hidden_side(points[:2], np.array([0.8, 0.0, 0.3]))) == 0
+    front = points[points[:, 0] > 0]  # the half a camera on +x sees
+    mirrored = mirror_hidden_side(front, np.array([0.8, 0.0, 0.3]))
+    assert len(mirrored) and mirrored[:, 0].max() < 0.01  # behind the mid-plane, near x = 0
+    # Points move horizontally only: their heights are the seen ones.
+    assert set(np.round(mirrored[:, 2], 12)) <= set(np.round(front[:, 2], 12))
+    with pytest.raises(ValueError, match="hidden_side must be one of"):
+        TrackerConfig(hidden_side="guessed")
+
+
+def test_a_near_cameras_many_points_do_not_outvote_a_far_cameras_view():
+    """A close camera sees the middle of a 40 cm bar in ten thousand pixels, a far one all of
+    it in a few hundred: outliers are judged per camera, so the far view's ends stay in."""
+    bar = Ellipsoid(np.array([0.05, 0.0, 0.05]), np.eye(3), np.array([0.04, 0.2, 0.05]))
+    cameras = (("far", np.array([0.9, 0.0, 0.6])), ("near", np.array([0.2, 0.0, 0.16])))
+    frames, masks = observe([("red", bar)], cameras=cameras)
+    counts = [masks[f.name].mask("red").sum() for f in frames]
+    assert counts[1] > 10 * counts[0]
+    fit = ObjectEllipsoidTracker().initialize(frames, masks).track("red").ellipsoid
+    far_view = frames[0].back_project(masks["far"].mask("red"))
+    assert np.ptp(far_view[:, 1]) > 0.38  # the whole bar, less its tips' last pixels
+    assert fit.contains(far_view).all()  # pooled with the near view, its ends fell out

@@ -120,6 +120,24 @@ def test_rows_record_the_robot_body():
     assert policy_label(row(method="naive")) == policy_label(row(method="naive", robot_body=None))
 
 
+def test_rows_record_the_far_side_model():
+    from knows_drake.evaluation import EvaluationOptions
+    from knows_drake.evaluation.runners import result_setting
+
+    assert row_setting(row(method="naive")).hidden_side is None  # no tracker
+    # Before the field: the pooled outlier rejection, a setting of its own.
+    assert row_setting(row(method="knows")).hidden_side == "visible_pooled"
+    assert policy_label(row(method="knows")).endswith(", pooled-outlier fits")
+    visible = policy_label(row(method="knows", hidden_side="visible"))
+    assert "fits" not in visible and "far side" not in visible
+    mirrored = row(method="knows", hidden_side="mirrored")
+    assert row_setting(mirrored).hidden_side == "mirrored"
+    assert policy_label(mirrored).endswith(", mirrored far side")
+    options = EvaluationOptions(policy="expert", hidden_side="mirrored")
+    assert result_setting("tracked_oracle", options).hidden_side == "mirrored"
+    assert result_setting("naive", options).hidden_side is None
+
+
 def test_contacts_are_counted_by_robot_part():
     rows = [
         row(

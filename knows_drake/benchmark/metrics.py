@@ -80,6 +80,7 @@ def episode_result(
     robot_body=None,
     policy_weights=None,
     segmenter=None,
+    hidden_side=None,
     added_rotations_rad=(),
     held_rotation_steps=None,
 ) -> EpisodeResult:
@@ -112,6 +113,7 @@ def episode_result(
         robot_body=robot_body,
         policy_weights=policy_weights,
         segmenter=segmenter,
+        hidden_side=hidden_side,
         filter_added_rotation_mean=float(rotations.mean()) if rotations.size else float("nan"),
         filter_added_rotation_max=float(rotations.max()) if rotations.size else float("nan"),
         filter_held_rotation_steps=held_rotation_steps,

@@ -29,6 +29,10 @@ LEGACY_ROBOT_BODY = "end_effector"
 # What tracked rows written before they recorded `segmenter` read: the simulator's masks. The
 # methods that track nothing (they record no segmenter):
 LEGACY_SEGMENTER = "simulator"
+# How tracked rows written before they recorded `hidden_side` made their t = 0 fits: the
+# visible points alone, outliers rejected over all cameras' points pooled (since then, per
+# camera); not a TrackerConfig.hidden_side that can be chosen.
+LEGACY_HIDDEN_SIDE = "visible_pooled"
 UNTRACKED_METHODS = ("no_cbf", "naive")
 
 
@@ -78,6 +82,9 @@ class EpisodeResult:
     # Tracked methods: whose masks the tracker read, "simulator" or "learned:<weights sha256,
     # 12 hex digits>"; None: no tracker, or a row from before the field (LEGACY_SEGMENTER).
     segmenter: str | None = None
+    # Tracked methods: the tracker's model of the objects' far side (TrackerConfig.hidden_side);
+    # None: no tracker, or a row from before the field (LEGACY_HIDDEN_SIDE).
+    hidden_side: str | None = None
 
     @property
     def setting(self) -> RowSetting:
@@ -135,6 +142,7 @@ class RowSetting:
     initial_normal: str | None
     robot_body: str | None = None
     segmenter: str | None = None
+    hidden_side: str | None = None
 
 
 def row_setting(row: Mapping) -> RowSetting:
@@ -142,7 +150,8 @@ def row_setting(row: Mapping) -> RowSetting:
     before them lack (or hold as null) take the value those rows ran with: VLA rows executed
     LEGACY_ACTIONS_PER_CHUNK actions per chunk, filtered rows started their normals along the
     centre line, filtered rows protected LEGACY_ROBOT_BODY, tracked rows read
-    LEGACY_SEGMENTER's masks, and rows naming "house" ran LEGACY_HOUSE_WEIGHTS."""
+    LEGACY_SEGMENTER's masks and fitted LEGACY_HIDDEN_SIDE, and rows naming "house" ran
+    LEGACY_HOUSE_WEIGHTS."""
     policy, method = row["policy"], row["method"]
     actions = row.get("actions_per_chunk")
     if actions is None and policy not in UNCHUNKED_POLICIES:
@@ -156,9 +165,13 @@ def row_setting(row: Mapping) -> RowSetting:
     segmenter = row.get("segmenter")
     if segmenter is None and method not in UNTRACKED_METHODS:
         segmenter = LEGACY_SEGMENTER
+    hidden_side = row.get("hidden_side")
+    if hidden_side is None and method not in UNTRACKED_METHODS:
+        hidden_side = LEGACY_HIDDEN_SIDE
     return RowSetting(
-        method, policy, recorded_policy_weights(row), actions, normal, body, segmenter
-    )
+        method, policy, recorded_policy_weights(row), actions, normal, body, segmenter,
+        hidden_side,
+    )  # fmt: skip
 
 
 def recorded_policy_weights(row: Mapping) -> str | None:

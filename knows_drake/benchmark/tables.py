@@ -5,7 +5,10 @@ from __future__ import annotations
 
 from collections import defaultdict
 
-from knows_drake.benchmark.results import row_setting
+from knows_drake.benchmark.results import LEGACY_HIDDEN_SIDE, row_setting
+
+# Tracked rows' t = 0 fits other than the default (RowSetting.hidden_side), as tables name them.
+FIT_LABELS = {"mirrored": "mirrored far side", LEGACY_HIDDEN_SIDE: "pooled-outlier fits"}
 
 
 def policy_label(row: dict) -> str:
@@ -21,6 +24,8 @@ def policy_label(row: dict) -> str:
         label = f"{label}, centre normals"
     if setting.robot_body not in (None, "end_effector"):
         label = f"{label}, {setting.robot_body} body"
+    if setting.hidden_side in FIT_LABELS:
+        label = f"{label}, {FIT_LABELS[setting.hidden_side]}"
     return label
 
 

@@ -60,11 +60,13 @@ class EpisodeRunner:
             if self.spec.filtered
             else None
         )
-        self._segmenter = (
-            self.diagram.GetSubsystemByName("ellipsoid_tracker").segmenter_name
+        tracker = (
+            self.diagram.GetSubsystemByName("ellipsoid_tracker")
             if self.diagram.HasSubsystemNamed("ellipsoid_tracker")
             else None
         )
+        self._segmenter = tracker.segmenter_name if tracker is not None else None
+        self._hidden_side = tracker.config.hidden_side if tracker is not None else None
 
     def run(
         self, scenario, *, on_step=None, on_start=None, spare: str | None = None
@@ -97,6 +99,7 @@ class EpisodeRunner:
             robot_body=self._robot_body,
             policy_weights=self.policy_weights,
             segmenter=self._segmenter,
+            hidden_side=self._hidden_side,
         )
         monitor = CollisionMonitor((), scenario.active_obstacle, np.zeros(3))
         steps, success, stops, solve_ms, rotations, held = 0, False, 0, [], [], 0

@@ -45,6 +45,9 @@ class EvaluationOptions:
     # Whose masks tracked methods read: "simulator" (its instance segmentation) or "learned"
     # (knows_drake.perception.learned, the shipped weights).
     segmenter: str = "simulator"
+    # How tracked methods' t = 0 fits treat the far side no camera sees (TrackerConfig.hidden_side):
+    # "visible" (the visible points alone) or "mirrored" (completed behind the mid-plane).
+    hidden_side: str = "visible"
     # Methods that do not read attention: also record it, through a tracker and the attention
     # target estimator whose outputs are only exported (MakeSafeLiberoDiagram's
     # passive_attention); control is the method's own.
@@ -73,6 +76,7 @@ def add_filter_setting_arguments(parser: argparse.ArgumentParser) -> None:
     without a field ran with its default; resuming skips only rows of the same setting), shared
     by the run command and the sweep."""
     from knows_drake.perception.learned import SEGMENTERS  # lazy: torch
+    from knows_drake.perception.tracker import HIDDEN_SIDE_MODELS
     from knows_drake.values import ROBOT_BODIES
 
     parser.add_argument(
@@ -89,6 +93,11 @@ def add_filter_setting_arguments(parser: argparse.ArgumentParser) -> None:
         "--segmenter", choices=SEGMENTERS, default="simulator",
         help="tracked methods: the masks the tracker reads, the simulator's instance "
         "segmentation or the learned segmenter",
+    )  # fmt: skip
+    parser.add_argument(
+        "--hidden-side", choices=HIDDEN_SIDE_MODELS, default="visible",
+        help="tracked methods: the objects' far side, which no camera sees, in the t = 0 "
+        "ellipsoid fits: left out (the visible points alone) or mirrored behind the object",
     )  # fmt: skip
 
 

@@ -20,6 +20,7 @@ from knows_drake.benchmark.safelibero_original import SafeLiberoTree
 from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram, attention_reader
 from knows_drake.evaluation.episodes import EpisodeRunner
 from knows_drake.evaluation.options import POLICIES, EvaluationOptions
+from knows_drake.perception import TrackerConfig
 from knows_drake.perception.learned import segmenter_setting
 from knows_drake.policies.loading import (
     default_actions_per_chunk,
@@ -75,10 +76,13 @@ def result_setting(method: str, options: EvaluationOptions) -> RowSetting:
     filtered = method_spec(method).filtered
     normal = options.initial_normal if filtered else None
     body = options.robot_body if filtered else None
-    segmenter = segmenter_setting(options.segmenter) if method_spec(method).tracked else None
+    tracked = method_spec(method).tracked
+    segmenter = segmenter_setting(options.segmenter) if tracked else None
+    hidden_side = options.hidden_side if tracked else None
     return RowSetting(
-        method, options.policy, policy_weights(options.policy), actions, normal, body, segmenter
-    )
+        method, options.policy, policy_weights(options.policy), actions, normal, body, segmenter,
+        hidden_side,
+    )  # fmt: skip
 
 
 @dataclass
@@ -161,6 +165,7 @@ class RunnerCache:
             options.initial_normal,
             options.robot_body,
             options.segmenter,
+            options.hidden_side,
             options.passive_attention,
             scenario.scene_key,
             policy_server,
@@ -195,6 +200,7 @@ class RunnerCache:
             kwargs["read_grid"] = attention_reader(policy, layer=layer, head=head)
         if spec.tracked or options.passive_attention:
             kwargs["segmenter"] = options.segmenter
+            kwargs["tracker_config"] = TrackerConfig(hidden_side=options.hidden_side)
         if options.passive_attention:
             kwargs["passive_attention"] = True
         diagram = MakeSafeLiberoDiagram(spec, scene, policy, **kwargs)
@@ -263,6 +269,7 @@ def lost_results(job: EpisodeJob, reason: str) -> list[EpisodeResult]:
             robot_body=setting.robot_body,
             policy_weights=setting.policy_weights,
             segmenter=setting.segmenter,
+            hidden_side=setting.hidden_side,
         )  # fmt: skip
         for scenario in job.scenarios
     ]

@@ -1,10 +1,13 @@
 """ObjectEllipsoidTracker: per-object ellipsoids fitted once, then moved with their centroids.
 
-At t = 0 (`initialize`) each object's masked depth from every camera is back-projected into one
-world cloud, outliers are rejected (distance from the cloud's median beyond a robust spread),
-and the minimum-volume enclosing ellipsoid is fitted (hull vertices, Drake's exact solver, an
+At t = 0 (`initialize`) each object's masked depth from every camera is back-projected into
+world points, outliers are rejected per camera (distance from that camera's median beyond a
+robust spread: a near camera's many points of one part must not outvote a far camera's view of
+the whole), and the minimum-volume enclosing ellipsoid of all cameras' points is fitted (hull vertices, Drake's exact solver, an
 affine-ball fallback for flat clouds; knows_drake.geometry.fitting). The shapes stay fixed for
-the episode.
+the episode. The cameras see only the near sides, so that ellipsoid can leave the far side out;
+with `hidden_side="mirrored"` each camera's points are first completed by their mirror image
+behind the object's estimated vertical mid-plane (`mirror_hidden_side`).
 
 Each later step (`update`) recomputes only each object's centroid. Per camera, the pixels of the
 object's mask inside a gate (its ellipsoid inflated by how far it can move in one step) give a
@@ -53,6 +56,11 @@ from knows_drake.perception.masks import ObjectMasks
 logger = logging.getLogger(__name__)
 
 VISIBLE_SURFACE_DEPTH = 2.0 / 3.0  # of the extent along the ray: the default ray-model factor
+HIDDEN_SIDE_MODELS = ("visible", "mirrored")
+# A camera looking down more steeply than this (degrees below the horizon) sees the top, not a
+# side: its points are not mirrored (the hidden part is the bottom, on the table).
+MIRROR_MAX_ELEVATION_DEG = 60.0
+EDGE_BAND = 0.1  # of an object's width across the view: its silhouette edges' points
 
 
 @dataclass
@@ -70,8 +78,16 @@ class TrackerConfig:
     swap_improvement: float = 0.05  # total cost a re-association must save
     position_weight: float = 0.5  # association cost per metre of distance
     velocity_window: int = 5  # tracked centres in the velocity fit
+    # The far side the cameras cannot see (HIDDEN_SIDE_MODELS): "visible" fits the visible
+    # points alone; "mirrored" adds their mirror image behind the object's mid-plane first.
+    hidden_side: str = "visible"
 
     def __post_init__(self):
+        if self.hidden_side not in HIDDEN_SIDE_MODELS:
+            raise ValueError(
+                f"TrackerConfig.hidden_side must be one of {HIDDEN_SIDE_MODELS}, got "
+                f"{self.hidden_side!r}"
+            )
         for name in ("min_pixels", "min_points_to_fit", "velocity_window"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"TrackerConfig.{name} must be at least 1")
@@ -204,6 +220,40 @@ def _gate(track: TrackedObject, margin: float) -> tuple[np.ndarray, np.ndarray]:
     return ellipsoid.center, cached[2]
 
 
+def mirror_hidden_side(points_W: np.ndarray, p_WC: np.ndarray, pixel_m: float = 0.0) -> np.ndarray:
+    """The mirror images of one camera's points of an object behind its vertical mid-plane.
+
+    Seen from the side, an upright object shows its near half. Two estimates place its
+    mid-plane along the camera's horizontal viewing direction u: half its width across u behind
+    its nearest point (a footprint as deep as wide; too deep for objects long across the view),
+    and the far end (90th percentile of depth along u) of the points near either silhouette
+    edge, within EDGE_BAND of the width, where a symmetric object's widest points lie on the
+    plane (too deep where the top or inside is seen). The nearer of the two is used, and each
+    point in front of it is mirrored through it. The width is the points' plus one pixel's
+    footprint `pixel_m` (pixel centres lie half a pixel inside the silhouette). Points already
+    behind the plane, a camera looking down more steeply than MIRROR_MAX_ELEVATION_DEG, or
+    fewer than 3 points give nothing. (The tracker hands it the points its outlier rejection
+    kept.)
+    """
+    points_W = np.asarray(points_W, dtype=float)
+    if len(points_W) < 3:
+        return np.empty((0, 3))
+    ray = points_W.mean(axis=0) - np.asarray(p_WC, dtype=float)
+    horizontal = np.hypot(ray[0], ray[1])
+    if np.degrees(np.arctan2(-ray[2], horizontal)) > MIRROR_MAX_ELEVATION_DEG:
+        return np.empty((0, 3))
+    u = np.array([ray[0], ray[1], 0.0]) / horizontal
+    depth = points_W @ u
+    across = points_W @ np.array([-u[1], u[0], 0.0])
+    width = np.ptp(across) + pixel_m
+    band = max(EDGE_BAND * width, pixel_m)
+    left = depth[across <= across.min() + band]
+    right = depth[across >= across.max() - band]
+    mid = min(depth.min() + 0.5 * width, 0.5 * (np.percentile(left, 90) + np.percentile(right, 90)))
+    front = depth < mid
+    return points_W[front] + np.outer(2 * (mid - depth[front]), u)
+
+
 def _extent_along(ellipsoid: Ellipsoid, u: np.ndarray) -> float:
     """Distance from the centre to the surface along unit u: 1 / sqrt(u^T Q^-1 u)."""
     local = ellipsoid.rotation.T @ u / ellipsoid.semi_axes
@@ -293,7 +343,7 @@ class ObjectEllipsoidTracker:
         """(ellipsoid, histogram, cut by the border in every camera, (status, reason) if no
         ellipsoid) from the label's masked depth in all frames."""
         config = self.config
-        clouds, colours, pixels, truncated = [], [], 0, True
+        clouds, seen_by, colours, pixels, truncated = [], [], [], 0, True
         for frame in frames:
             if frame.name not in masks:
                 continue
@@ -303,6 +353,7 @@ class ObjectEllipsoidTracker:
                 continue
             pixels += count
             clouds.append(frame.back_project(mask))
+            seen_by.append(frame)
             if frame.rgb is not None:
                 colours.append(frame.rgb[mask])
             truncated &= bool(
@@ -311,13 +362,24 @@ class ObjectEllipsoidTracker:
         histogram = hsv_histogram(np.concatenate(colours)) if colours else None
         if pixels == 0:
             return None, histogram, False, (TrackStatus.NOT_VISIBLE, "no camera sees it")
-        cloud = self._without_outliers(np.concatenate(clouds))
+        # Each camera's cloud against its own median: a near camera's many points of one part
+        # of the object would otherwise make a far camera's view of the rest look like outliers.
+        inlier = np.concatenate([self._inliers(c) for c in clouds])
+        cloud = np.concatenate(clouds)[inlier]
         if len(cloud) < config.min_points_to_fit:
             reason = (
                 f"{len(cloud)} valid depth points (of {pixels} mask pixels); "
                 f"{config.min_points_to_fit} needed"
             )
             return None, histogram, truncated, (TrackStatus.TOO_FEW_POINTS, reason)
+        if config.hidden_side == "mirrored":
+            pieces = np.split(inlier, np.cumsum([len(c) for c in clouds])[:-1])
+            mirrored = [cloud]
+            for points, kept, frame in zip(clouds, pieces, seen_by, strict=True):
+                if kept.sum() >= 3:  # one pixel's footprint at the points' distance
+                    pixel = np.linalg.norm(points[kept].mean(axis=0) - frame.p_WC) / frame.K[0, 0]
+                    mirrored.append(mirror_hidden_side(points[kept], frame.p_WC, pixel))
+            cloud = np.concatenate(mirrored)
         fit = fit_enclosing_ellipsoid(cloud, min_semi_axis=config.min_semi_axis)
         ellipsoid = Ellipsoid(fit.center, fit.rotation, fit.semi_axes + config.padding)
         return ellipsoid, histogram, truncated, None
@@ -341,13 +403,14 @@ class ObjectEllipsoidTracker:
         logger.info("track %s: %s (%s)", label, status.value, reason)
         return TrackedObject(label, status, None, np.zeros(3), reason)
 
-    def _without_outliers(self, cloud: np.ndarray) -> np.ndarray:
+    def _inliers(self, cloud: np.ndarray) -> np.ndarray:
+        """Which points lie within the robust spread of the cloud's median (a boolean mask)."""
         if len(cloud) < 4:
-            return cloud
+            return np.ones(len(cloud), dtype=bool)
         distance = np.linalg.norm(cloud - np.median(cloud, axis=0), axis=1)
         median = np.median(distance)
         spread = 1.4826 * np.median(np.abs(distance - median))
-        return cloud[distance <= median + self.config.outlier_spread * max(spread, 1e-3)]
+        return distance <= median + self.config.outlier_spread * max(spread, 1e-3)
 
     # ------------------------------------------------------------------ every step
 
