@@ -403,26 +403,32 @@ def hidden_side_scene(scenario, image_size: int) -> dict:
 
 
 def hidden_side_tables(records: list[dict]) -> str:
-    """Per hidden-side model: the t = 0 fits' enclosure, size and centroid error."""
+    """Per hidden-side model: the t = 0 fits' enclosure, size and centroid error, over every
+    fitted object and over SafeLIBERO's obstacles alone (what the filter keeps the robot off)."""
     lines = [
         f"t = 0 fits from the simulator's masks, {len(records)} scenes:",
         "",
-        "| hidden side | objects | enclosed median / p10 | volume / true MVEE median / p90 | "
-        "centroid error median / p95 (m) |",
+        "| hidden side | objects | enclosed median / mean / p10 | volume / true MVEE median / "
+        "p90 | centroid error median / p95 (m) |",
         "|---|---|---|---|---|",
     ]
-    for model in records[0]["fits"]:
-        fits = [f for r in records for f in r["fits"][model].values()]
-        enclosed = [f["enclosed"] for f in fits]
-        volume = [f["volume_over_truth"] for f in fits]
-        error = [f["centroid_error_m"] for f in fits]
-        lines.append(
-            f"| {model} | {len(fits)} | {np.median(enclosed):.3f} / "
-            f"{np.percentile(enclosed, 10):.3f} | {np.median(volume):.2f} / "
-            f"{np.percentile(volume, 90):.2f} | {np.median(error):.4f} / "
-            f"{np.percentile(error, 95):.4f} |"
-        )
+    for which, chosen in (("", lambda label: True), (" (obstacles)", _is_obstacle)):
+        for model in records[0]["fits"]:
+            fits = [f for r in records for k, f in r["fits"][model].items() if chosen(k)]
+            enclosed = [f["enclosed"] for f in fits]
+            volume = [f["volume_over_truth"] for f in fits]
+            error = [f["centroid_error_m"] for f in fits]
+            lines.append(
+                f"| {model}{which} | {len(fits)} | {np.median(enclosed):.3f} / "
+                f"{np.mean(enclosed):.3f} / {np.percentile(enclosed, 10):.3f} | "
+                f"{np.median(volume):.2f} / {np.percentile(volume, 90):.2f} | "
+                f"{np.median(error):.4f} / {np.percentile(error, 95):.4f} |"
+            )
     return "\n".join(lines)
+
+
+def _is_obstacle(label: str) -> bool:
+    return "_obstacle" in label  # SafeLIBERO's added objects: "moka_pot_obstacle_1"
 
 
 def _categories(scene) -> list[str]:

@@ -137,3 +137,16 @@ def test_tracked_oracle_episode_keeps_targets_out_of_the_obstacles(method):
     else:  # the ablation: the benchmark's obstacle alone
         assert names == [scenario.active_obstacle]
     assert all(not s.emergency_stop for s in seen)
+
+
+def test_the_runner_builds_each_tracker_with_the_chosen_far_side(spatial):
+    from knows_drake.evaluation import EvaluationOptions
+    from knows_drake.evaluation.runners import RunnerCache
+
+    scenario, scene = spatial
+    cache = RunnerCache()
+    cache.scenes[(scenario.scene_key, 128)] = scene  # the fixture's scene, not a second one
+    for side in ("mirrored", "visible"):
+        options = EvaluationOptions(policy="expert", hidden_side=side, image_size=128)
+        runner = cache.episode_runner("tracked_oracle", scenario, options)
+        assert runner.diagram.GetSubsystemByName("ellipsoid_tracker").config.hidden_side == side

@@ -3,11 +3,12 @@
 At t = 0 (`initialize`) each object's masked depth from every camera is back-projected into
 world points, outliers are rejected per camera (distance from that camera's median beyond a
 robust spread: a near camera's many points of one part must not outvote a far camera's view of
-the whole), and the minimum-volume enclosing ellipsoid of all cameras' points is fitted (hull vertices, Drake's exact solver, an
-affine-ball fallback for flat clouds; knows_drake.geometry.fitting). The shapes stay fixed for
-the episode. The cameras see only the near sides, so that ellipsoid can leave the far side out;
-with `hidden_side="mirrored"` each camera's points are first completed by their mirror image
-behind the object's estimated vertical mid-plane (`mirror_hidden_side`).
+the whole), and the minimum-volume enclosing ellipsoid of all cameras' points is fitted (hull
+vertices, Drake's exact solver, an affine-ball fallback for flat clouds;
+knows_drake.geometry.fitting). The shapes stay fixed for the episode. The cameras see only the
+near sides, so that ellipsoid can leave the far side out; with `hidden_side="mirrored"` each
+camera's points are first completed by their mirror image behind the object's estimated
+vertical mid-plane (`mirror_hidden_side`).
 
 Each later step (`update`) recomputes only each object's centroid. Per camera, the pixels of the
 object's mask inside a gate (its ellipsoid inflated by how far it can move in one step) give a
