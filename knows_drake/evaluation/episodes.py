@@ -60,9 +60,11 @@ class EpisodeRunner:
             if self.spec.filtered
             else None
         )
+        # The tracker's settings are a tracked method's (result_setting); a tracker that only
+        # watches another method's episode (passive attention) is not part of its setting.
         tracker = (
             self.diagram.GetSubsystemByName("ellipsoid_tracker")
-            if self.diagram.HasSubsystemNamed("ellipsoid_tracker")
+            if self.spec.tracked and self.diagram.HasSubsystemNamed("ellipsoid_tracker")
             else None
         )
         self._segmenter = tracker.segmenter_name if tracker is not None else None
