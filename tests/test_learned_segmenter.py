@@ -123,7 +123,7 @@ def test_rows_record_the_segmenter():
     assert result_setting("naive", learned).segmenter is None
     old_row = dict(
         method="tracked_oracle", policy="expert", initial_normal="separating",
-        robot_body="end_effector",
+        robot_body="end_effector", hidden_side="visible",
     )  # fmt: skip
     simulator = EvaluationOptions(policy="expert")
     assert row_setting(old_row) == result_setting("tracked_oracle", simulator)
