@@ -258,20 +258,29 @@ def _noise_model(text: str):
 _SEGMENTATION_SCENES: dict = {}
 
 
-def _segmentation_scene(scenario, image_size: int, weights, device: str = "cpu"):
-    """(scene, learned segmenter) per task file, kept for the next scenario of the task."""
+def _kept_scene(key, scenario, image_size: int, make_segmenter=lambda scene: None):
+    """(scene, make_segmenter(scene)) of `key`, kept for the next scenario of the task; one
+    scene at a time (the one before is closed)."""
     from knows_drake.benchmark.scenarios import make_scene
-    from knows_drake.perception.learned import LearnedSegmenter
 
-    key = (scenario.scene_key, image_size, str(weights), device)
     if key not in _SEGMENTATION_SCENES:
         for scene, _ in _SEGMENTATION_SCENES.values():
             scene.close()
         _SEGMENTATION_SCENES.clear()
         scene = make_scene(scenario, image_size=image_size)
-        segmenter = LearnedSegmenter.for_scene(scene, weights=weights, device=device)
-        _SEGMENTATION_SCENES[key] = (scene, segmenter)
+        _SEGMENTATION_SCENES[key] = (scene, make_segmenter(scene))
     return _SEGMENTATION_SCENES[key]
+
+
+def _segmentation_scene(scenario, image_size: int, weights, device: str = "cpu"):
+    """(scene, learned segmenter) per task file, kept for the next scenario of the task."""
+    from knows_drake.perception.learned import LearnedSegmenter
+
+    key = (scenario.scene_key, image_size, str(weights), device)
+    return _kept_scene(
+        key, scenario, image_size,
+        lambda scene: LearnedSegmenter.for_scene(scene, weights=weights, device=device),
+    )  # fmt: skip
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -376,17 +385,11 @@ def segmentation_scene(
 def hidden_side_scene(scenario, image_size: int) -> dict:
     """The t = 0 fits of one scene from the simulator's masks, with each hidden-side model
     (TrackerConfig.hidden_side) on the same frames."""
-    from knows_drake.benchmark.scenarios import make_scene, reset_scene
+    from knows_drake.benchmark.scenarios import reset_scene
     from knows_drake.perception import CameraFrame, SimulatorSegmenter, TrackerConfig
     from knows_drake.perception.tracker import HIDDEN_SIDE_MODELS
 
-    key = (scenario.scene_key, image_size, "hidden_side")
-    if key not in _SEGMENTATION_SCENES:
-        for scene, _ in _SEGMENTATION_SCENES.values():
-            scene.close()
-        _SEGMENTATION_SCENES.clear()
-        _SEGMENTATION_SCENES[key] = (make_scene(scenario, image_size=image_size), None)
-    scene = _SEGMENTATION_SCENES[key][0]
+    scene, _ = _kept_scene((scenario.scene_key, image_size, "hidden_side"), scenario, image_size)
     simulator = SimulatorSegmenter(scene.instance_names, scene.movable_object_names)
     reset_scene(scene, scenario)
     frames, masks = [], {}

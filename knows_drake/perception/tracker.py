@@ -365,8 +365,8 @@ class ObjectEllipsoidTracker:
             return None, histogram, False, (TrackStatus.NOT_VISIBLE, "no camera sees it")
         # Each camera's cloud against its own median: a near camera's many points of one part
         # of the object would otherwise make a far camera's view of the rest look like outliers.
-        inlier = np.concatenate([self._inliers(c) for c in clouds])
-        cloud = np.concatenate(clouds)[inlier]
+        clouds = [points[self._inliers(points)] for points in clouds]
+        cloud = np.concatenate(clouds)
         if len(cloud) < config.min_points_to_fit:
             reason = (
                 f"{len(cloud)} valid depth points (of {pixels} mask pixels); "
@@ -374,12 +374,11 @@ class ObjectEllipsoidTracker:
             )
             return None, histogram, truncated, (TrackStatus.TOO_FEW_POINTS, reason)
         if config.hidden_side == "mirrored":
-            pieces = np.split(inlier, np.cumsum([len(c) for c in clouds])[:-1])
             mirrored = [cloud]
-            for points, kept, frame in zip(clouds, pieces, seen_by, strict=True):
-                if kept.sum() >= 3:  # one pixel's footprint at the points' distance
-                    pixel = np.linalg.norm(points[kept].mean(axis=0) - frame.p_WC) / frame.K[0, 0]
-                    mirrored.append(mirror_hidden_side(points[kept], frame.p_WC, pixel))
+            for points, frame in zip(clouds, seen_by, strict=True):
+                if len(points) >= 3:  # one pixel's footprint at the points' distance
+                    pixel = np.linalg.norm(points.mean(axis=0) - frame.p_WC) / frame.K[0, 0]
+                    mirrored.append(mirror_hidden_side(points, frame.p_WC, pixel))
             cloud = np.concatenate(mirrored)
         fit = fit_enclosing_ellipsoid(cloud, min_semi_axis=config.min_semi_axis)
         ellipsoid = Ellipsoid(fit.center, fit.rotation, fit.semi_axes + config.padding)
