@@ -202,6 +202,7 @@ def parse_args(argv=None) -> EvaluationOptions:
         image_size=args.image_size or default_size,
         initial_normal=args.initial_normal,
         robot_body=args.robot_body,
+        recovery_step=args.recovery_step,
         segmenter=args.segmenter,
         hidden_side=args.hidden_side,
         backend=args.backend,

@@ -150,3 +150,18 @@ def test_the_runner_builds_each_tracker_with_the_chosen_far_side(spatial):
         options = EvaluationOptions(policy="expert", hidden_side=side, image_size=128)
         runner = cache.episode_runner("tracked_oracle", scenario, options)
         assert runner.diagram.GetSubsystemByName("ellipsoid_tracker").config.hidden_side == side
+
+
+def test_the_runner_builds_each_filter_with_the_chosen_recovery_step(spatial):
+    from knows_drake.evaluation import EvaluationOptions
+    from knows_drake.evaluation.runners import RunnerCache
+
+    scenario, scene = spatial
+    cache = RunnerCache()
+    cache.scenes[(scenario.scene_key, 128)] = scene
+    for recovery in (0.003, 0.0):
+        options = EvaluationOptions(policy="expert", recovery_step=recovery, image_size=128)
+        runner = cache.episode_runner("naive", scenario, options)
+        assert runner.diagram.GetSubsystemByName("cbf_qp_filter").qp.config.recovery_step == (
+            recovery
+        )

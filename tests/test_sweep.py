@@ -138,6 +138,21 @@ def test_rows_record_the_far_side_model():
     assert result_setting("naive", options).hidden_side is None
 
 
+def test_rows_record_the_recovery_step():
+    from knows_drake.evaluation import EvaluationOptions
+    from knows_drake.evaluation.runners import result_setting
+
+    assert row_setting(row()).recovery_step is None  # no_cbf: no filter
+    assert row_setting(row(method="naive")).recovery_step == 0.0  # before the field: none
+    assert row_setting(row(method="naive", recovery_step=0.0)) == row_setting(row(method="naive"))
+    recovering = row(method="naive", recovery_step=0.003)
+    assert row_setting(recovering) != row_setting(row(method="naive"))
+    assert policy_label(recovering).endswith(", recovery 3 mm")
+    options = EvaluationOptions(policy="expert", recovery_step=0.003)
+    assert result_setting("tracked_oracle", options).recovery_step == 0.003
+    assert result_setting("no_cbf", options).recovery_step is None
+
+
 def test_contacts_are_counted_by_robot_part():
     rows = [
         row(

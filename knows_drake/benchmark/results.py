@@ -85,6 +85,9 @@ class EpisodeResult:
     # Tracked methods: the tracker's model of the objects' far side (TrackerConfig.hidden_side);
     # None: no tracker, or a row from before the field (LEGACY_HIDDEN_SIDE).
     hidden_side: str | None = None
+    # Filtered methods: the filter's recovery step inside the margin [m]
+    # (CbfQpConfig.recovery_step); None: no filter, or a row from before the field (0).
+    recovery_step: float | None = None
 
     @property
     def setting(self) -> RowSetting:
@@ -143,13 +146,14 @@ class RowSetting:
     robot_body: str | None = None
     segmenter: str | None = None
     hidden_side: str | None = None
+    recovery_step: float | None = None
 
 
 def row_setting(row: Mapping) -> RowSetting:
     """The setting of result row `row` (a dict as read from JSON). Fields that rows written
     before them lack (or hold as null) take the value those rows ran with: VLA rows executed
     LEGACY_ACTIONS_PER_CHUNK actions per chunk, filtered rows started their normals along the
-    centre line, filtered rows protected LEGACY_ROBOT_BODY, tracked rows read
+    centre line, filtered rows protected LEGACY_ROBOT_BODY with no recovery step, tracked rows read
     LEGACY_SEGMENTER's masks and fitted LEGACY_HIDDEN_SIDE, and rows naming "house" ran
     LEGACY_HOUSE_WEIGHTS."""
     policy, method = row["policy"], row["method"]
@@ -168,9 +172,12 @@ def row_setting(row: Mapping) -> RowSetting:
     hidden_side = row.get("hidden_side")
     if hidden_side is None and method not in UNTRACKED_METHODS:
         hidden_side = LEGACY_HIDDEN_SIDE
+    recovery = row.get("recovery_step")
+    if recovery is None and method != "no_cbf":
+        recovery = 0.0
     return RowSetting(
         method, policy, recorded_policy_weights(row), actions, normal, body, segmenter,
-        hidden_side,
+        hidden_side, recovery,
     )  # fmt: skip
 
 

@@ -24,6 +24,8 @@ def policy_label(row: dict) -> str:
         label = f"{label}, centre normals"
     if setting.robot_body not in (None, "end_effector"):
         label = f"{label}, {setting.robot_body} body"
+    if setting.recovery_step:
+        label = f"{label}, recovery {1000 * setting.recovery_step:g} mm"
     if setting.hidden_side in FIT_LABELS:
         label = f"{label}, {FIT_LABELS[setting.hidden_side]}"
     return label

@@ -15,6 +15,10 @@ h_j(n) > 0 for some n proves the two disjoint. Each control step:
    exp(dtheta) R) against each obstacle's predicted position (c_O + v dt), an ascent from the
    current normal must reach h_next - margin >= (1 - gamma) H_j, or >= H_j where H_j < 0 (inside
    the margin: the overlap may not deepen). For static obstacles zero motion always passes.
+   With `recovery_step` d > 0, a step inside the margin must instead reach H_j + min(d, -H_j):
+   if the barrier realised a step later falls short of the prediction by at most d (the
+   controller's lag, the estimate's drift), the realised H then stays >= -d, where the nominal
+   condition would let such shortfalls add up step after step.
 3. Returns the nominal action if it is certified; otherwise solves
 
        min |dc - dc_nom|^2 + W |dtheta - dtheta_nom|^2
@@ -28,6 +32,8 @@ h_j(n) > 0 for some n proves the two disjoint. Each control step:
    and normals fixed, h_next is linear in dc, so these rows are exact, not linearised: a
    solution satisfies the certificate by construction (and is checked like any other). This
    three-variable projection is solved exactly by a compiled dual active-set method.
+   Where no step recovers d from every pair inside the margin, the re-solve is repeated with
+   the nominal condition (certificate "no_recovery").
 5. Only when none of these is certified does it stop (zero motion): with static obstacles that
    cannot happen, with moving ones it means no step within the action box keeps clear.
 
@@ -121,6 +127,13 @@ class CbfQpConfig:
     # certificate keeps the ellipsoids this far apart (the controller's tracking error, not the
     # rows' linearisation, is what it must absorb now).
     safety_margin: float = 0.005
+    # How far the barrier realised one step later may fall short of the certified prediction [m]
+    # (the controller lagging its command, the obstacle estimate drifting). Inside the margin a
+    # certified step must then recover this much (up to the margin's edge), so that shortfalls up
+    # to it cannot add up: the realised H stays >= -recovery_step. Where no step recovers, one
+    # that does not deepen is taken (certificate "no_recovery"). 0: the prediction is trusted,
+    # and inside the margin a step need only not deepen.
+    recovery_step: float = 0.0
     # End-effector ellipsoid: semi-axes in the end-effector frame E and its centre p_EC.
     ee_semi_axes: list[float] = field(default_factory=lambda: [0.05, 0.05, 0.07])
     p_EC: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -164,6 +177,7 @@ class CbfQpConfig:
     robot_body: str = "end_effector"
 
     def __post_init__(self):
+        recovery_ok = 0.0 <= self.recovery_step < self.max_translation
         checks = {
             "gamma must lie in (0, 1]": 0.0 < self.gamma <= 1.0,
             "normal_step_bound must be positive": self.normal_step_bound > 0.0,
@@ -173,6 +187,7 @@ class CbfQpConfig:
             "max_added_rotation must be non-negative": self.max_added_rotation >= 0.0,
             "normal_iterations must be positive": self.normal_iterations > 0,
             "safety_margin must be non-negative": self.safety_margin >= 0.0,
+            "recovery_step must lie in [0, max_translation)": recovery_ok,
             "ee_semi_axes must be three positive numbers": len(self.ee_semi_axes) == 3
             and all(a > 0 for a in self.ee_semi_axes),
             "p_EC must have three entries": len(self.p_EC) == 3,
@@ -820,14 +835,17 @@ class CbfQp:
         self._best_normals(body.c, body.Q, centers, shapes, starts, refine_to, True, n_now, h_now)
         H_now = h_now - cfg.safety_margin
         # What the next pose must certify: the discrete CBF condition where H >= 0, and no
-        # deepening where it is not (zero motion passes both for static obstacles).
-        targets = np.where(H_now >= 0.0, (1.0 - cfg.gamma) * H_now, H_now) - 1e-12
+        # deepening where it is not (zero motion passes both for static obstacles); inside the
+        # margin, with a recovery step, a gain of that much towards the margin's edge.
+        inside = H_now < 0.0
+        targets = np.where(inside, H_now, (1.0 - cfg.gamma) * H_now) - 1e-12
+        recovery = np.where(inside, np.minimum(-H_now, cfg.recovery_step), 0.0)
         dt = cfg.time_step if cfg.use_obstacle_velocity else 0.0
         centers_next = centers + velocities * dt
-        geometry = (centers_next, shapes, n_now, targets)
+        geometry = (centers_next, shapes, n_now, targets + recovery)
         certify_time = time.perf_counter() - certify_start
 
-        def certify(step):
+        def certify(step, geometry=geometry):
             nonlocal certify_time
             t0 = time.perf_counter()
             verdict = self._certify(step, body, p_WE, R_WE, geometry)
@@ -914,8 +932,9 @@ class CbfQp:
                 rows[block] = rows[block] @ body.J[p]
         if not finite:
             raise _InvalidInputError("non-finite CBF coefficients (check obstacle and pose inputs)")
-        # Inside the margin the row asks for no deepening rather than recovery.
-        lower = np.where(H_now >= 0.0, lower, lower + cfg.gamma * H_now) + _ROW_TIGHTENING
+        # Inside the margin the row asks for no deepening (or the recovery step) rather than
+        # the rate gamma.
+        lower = np.where(inside, lower + cfg.gamma * H_now, lower) + recovery + _ROW_TIGHTENING
         rotation_lo = np.maximum(
             -cfg.max_rotation,
             np.minimum(0.0, x_nominal[_ROTATION]) - cfg.max_added_rotation,
@@ -961,52 +980,75 @@ class CbfQp:
         # rigid parts. A link's rotation also follows dc: its rows take it at the last guess of
         # dc (zero, then the solution), up to `link_passes` times, each certified exactly.
         held_rotations += [x_nominal[_ROTATION], np.zeros(3)]
-        tried = []
-        link_passes = 1 if body.all_rigid else 3
-        last = None  # the last re-solved translation and its solver
-        for rotation in held_rotations:
-            if any(np.array_equal(rotation, other) for other in tried):
-                continue
-            tried.append(rotation)
-            dc_guess = np.zeros(3)
-            for _ in range(link_passes):
-                step = self._translation_step(
-                    rotation, dc_guess, x_nominal, p_WE, R_WE, body, geometry
-                )
-                if step is None:
-                    break
-                dc, slack, violation, name = step
-                last = (dc, name)
-                full = np.concatenate([dc, rotation])
-                ok, H_next, n_next = certify(full)
-                if ok:
-                    self._step_solver_failures += failures  # why the full step was not taken
-                    return certified(
-                        full,
-                        full / self._action_bound,
-                        "held_rotation",
-                        H_next,
-                        n_next,
-                        solved=True,
-                        solver=name,
-                        max_violation=violation,
-                        **active(slack),
+
+        def held_rotation(geometry, certificate):
+            """The held-rotation re-solves against `geometry`'s targets: a certified result, or
+            None."""
+            tried = []
+            link_passes = 1 if body.all_rigid else 3
+            last = None  # the last re-solved translation and its solver
+            for rotation in held_rotations:
+                if any(np.array_equal(rotation, other) for other in tried):
+                    continue
+                tried.append(rotation)
+                dc_guess = np.zeros(3)
+                for _ in range(link_passes):
+                    step = self._translation_step(
+                        rotation, dc_guess, x_nominal, p_WE, R_WE, body, geometry
                     )
-                dc_guess = dc
-        if not body.all_rigid and last is not None:
-            # A link's rotation follows dc, so its re-solved rows are not exact: the last
-            # translation (with no rotation) is shortened towards zero, which static obstacles
-            # always certify.
-            dc, name = last
-            for scale in (0.5, 0.25, 0.0):
-                full = np.concatenate([scale * dc, np.zeros(3)])
-                ok, H_next, n_next = certify(full)
+                    if step is None:
+                        break
+                    dc, slack, violation, name = step
+                    last = (dc, name)
+                    full = np.concatenate([dc, rotation])
+                    ok, H_next, n_next = certify(full, geometry)
+                    if ok:
+                        self._step_solver_failures += failures  # why the full step was not taken
+                        return certified(
+                            full,
+                            full / self._action_bound,
+                            certificate,
+                            H_next,
+                            n_next,
+                            solved=True,
+                            solver=name,
+                            max_violation=violation,
+                            **active(slack),
+                        )
+                    dc_guess = dc
+            if not body.all_rigid and last is not None:
+                # A link's rotation follows dc, so its re-solved rows are not exact: the last
+                # translation (with no rotation) is shortened towards zero, which static
+                # obstacles always certify (without a recovery step).
+                dc, name = last
+                for scale in (0.5, 0.25, 0.0):
+                    full = np.concatenate([scale * dc, np.zeros(3)])
+                    ok, H_next, n_next = certify(full, geometry)
+                    if ok:
+                        self._step_solver_failures += failures
+                        return certified(
+                            full, full / self._action_bound, certificate, H_next, n_next,
+                            solved=True, solver=name,
+                        )  # fmt: skip
+            return None
+
+        result = held_rotation(geometry, "held_rotation")
+        if result is None and recovery.any():
+            # No step recovers the recovery step from every pair inside the margin (squeezed
+            # between obstacles, say): one that does not deepen any is the next best.
+            failures.append("no step recovers the recovery step")
+            plain = (centers_next, shapes, n_now, targets)
+            result = held_rotation(plain, "no_recovery")
+            if result is None:
+                # Standing still: static obstacles always certify it (the re-solves' rows are
+                # tightened, so a squeeze with no slack at all leaves them infeasible).
+                still = np.zeros(_ACTION_DOFS)
+                ok, H_next, n_next = certify(still, plain)
                 if ok:
                     self._step_solver_failures += failures
-                    return certified(
-                        full, full / self._action_bound, "held_rotation", H_next, n_next,
-                        solved=True, solver=name,
-                    )  # fmt: skip
+                    result = certified(still, still, "no_recovery", H_next, n_next, solved=True)
+        if result is not None:
+            return result
         failures.append("no certified step with the rotation held")
         new_normals = dict(normals)
         new_normals.update(zip(keys, n_now, strict=True))

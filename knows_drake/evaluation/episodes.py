@@ -50,16 +50,14 @@ class EpisodeRunner:
         # Recorded with each result: how often a VLA re-plans changes what it does.
         policy = self.diagram.GetSubsystemByName("policy")
         self._actions_per_chunk = getattr(policy, "actions_per_chunk", None)
-        self._initial_normal = (
-            self.diagram.GetSubsystemByName("cbf_qp_filter").qp.config.initial_normal
+        config = (
+            self.diagram.GetSubsystemByName("cbf_qp_filter").qp.config
             if self.spec.filtered
             else None
         )
-        self._robot_body = (
-            self.diagram.GetSubsystemByName("cbf_qp_filter").qp.config.robot_body
-            if self.spec.filtered
-            else None
-        )
+        self._initial_normal = config.initial_normal if config is not None else None
+        self._robot_body = config.robot_body if config is not None else None
+        self._recovery_step = config.recovery_step if config is not None else None
         # The tracker's settings are a tracked method's (result_setting); a tracker that only
         # watches another method's episode (passive attention) is not part of its setting.
         tracker = (
@@ -99,6 +97,7 @@ class EpisodeRunner:
             actions_per_chunk=self._actions_per_chunk,
             initial_normal=self._initial_normal,
             robot_body=self._robot_body,
+            recovery_step=self._recovery_step,
             policy_weights=self.policy_weights,
             segmenter=self._segmenter,
             hidden_side=self._hidden_side,

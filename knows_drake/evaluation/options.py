@@ -42,6 +42,9 @@ class EvaluationOptions:
     # The robot body the filter protects (CbfQpConfig.robot_body): "end_effector" (one ellipsoid),
     # "gripper" (hand and fingers) or "arm" (the gripper and arm links 3-6).
     robot_body: str = "end_effector"
+    # Filtered methods: the recovery asked of each step inside the safety margin [m]
+    # (CbfQpConfig.recovery_step); 0: none, the paper's condition.
+    recovery_step: float = 0.0
     # Whose masks tracked methods read: "simulator" (its instance segmentation) or "learned"
     # (knows_drake.perception.learned, the shipped weights).
     segmenter: str = "simulator"
@@ -83,6 +86,11 @@ def add_filter_setting_arguments(parser: argparse.ArgumentParser) -> None:
         "--robot-body", choices=ROBOT_BODIES, default="end_effector",
         help="filtered methods: what the filter keeps away from obstacles: one end-effector "
         "ellipsoid, the gripper's hand and fingers, or the gripper and arm links 3-6",
+    )  # fmt: skip
+    parser.add_argument(
+        "--recovery-step", type=float, default=0.0, metavar="METRES",
+        help="filtered methods: inside the safety margin each step must recover this much (the "
+        "realised barrier's shortfall it absorbs), 0 for none; e.g. 0.003",
     )  # fmt: skip
     parser.add_argument(
         "--initial-normal", choices=("separating", "centre"), default="separating",

@@ -76,12 +76,13 @@ def result_setting(method: str, options: EvaluationOptions) -> RowSetting:
     filtered = method_spec(method).filtered
     normal = options.initial_normal if filtered else None
     body = options.robot_body if filtered else None
+    recovery = options.recovery_step if filtered else None
     tracked = method_spec(method).tracked
     segmenter = segmenter_setting(options.segmenter) if tracked else None
     hidden_side = options.hidden_side if tracked else None
     return RowSetting(
         method, options.policy, policy_weights(options.policy), actions, normal, body, segmenter,
-        hidden_side,
+        hidden_side, recovery,
     )  # fmt: skip
 
 
@@ -164,6 +165,7 @@ class RunnerCache:
             options.image_size,
             options.initial_normal,
             options.robot_body,
+            options.recovery_step,
             options.segmenter,
             options.hidden_side,
             options.passive_attention,
@@ -192,6 +194,7 @@ class RunnerCache:
                     use_obstacle_velocity=spec.obstacle_velocity,
                     initial_normal=options.initial_normal,
                     robot_body=options.robot_body,
+                    recovery_step=options.recovery_step,
                 ),
                 solver=options.solver,
             )
@@ -267,6 +270,7 @@ def lost_results(job: EpisodeJob, reason: str) -> list[EpisodeResult]:
             actions_per_chunk=setting.actions_per_chunk,
             initial_normal=setting.initial_normal,
             robot_body=setting.robot_body,
+            recovery_step=setting.recovery_step,
             policy_weights=setting.policy_weights,
             segmenter=setting.segmenter,
             hidden_side=setting.hidden_side,
