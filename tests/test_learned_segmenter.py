@@ -87,6 +87,22 @@ def test_objects_named_through_the_task(random_weights):
     assert masks.mask("bowl_1")[10, 10] and masks.mask("bowl_2")[10, 50]
 
 
+def test_edge_pixels_that_bleed_onto_the_background_are_dropped(random_weights):
+    plate = SEGMENTER_CLASSES.index("plate")
+    classes = np.zeros((32, 32), dtype=np.int32)
+    classes[8:24, 8:24] = plate
+    depth = np.full(classes.shape, 1.5)  # the table behind
+    depth[9:24, 8:24] = 1.0  # the plate; its mask's top row bleeds onto the table
+    depth[12:20, 8] = 0.6  # and part of its left column onto something in front
+    trimmed = LearnedSegmenter({"plate_1": "plate"}, weights=random_weights)
+    mask = trimmed.masks_from_classes(classes, depth=depth, camera_info=_Camera()).mask("plate_1")
+    assert not mask[8, 8:24].any() and not mask[12:20, 8].any()
+    assert mask[9:24, 9:24].all() and mask[9:12, 8].all()  # the plate's own pixels stay
+    kept = LearnedSegmenter({"plate_1": "plate"}, weights=random_weights, depth_edge_m=None)
+    assert kept.masks_from_classes(classes, depth=depth).pixel_counts() == {"plate_1": 256}
+    assert trimmed.masks_from_classes(classes).pixel_counts() == {"plate_1": 256}  # no depth
+
+
 def test_random_network_segments_as_the_protocol_says(random_weights):
     from knows_drake.perception import Segmenter
 

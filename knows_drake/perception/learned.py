@@ -158,6 +158,9 @@ def scene_object_categories(env) -> dict[str, str]:
     return {name: categories[name] for name in env.objects_dict}
 
 
+EDGE_PX = 2  # how deep into a mask its edge reaches, for depth_edge_m [pixels]
+
+
 class LearnedSegmenter:
     """Segmenter from RGB (and depth, for naming same-looking objects): see the module
     docstring.
@@ -179,6 +182,10 @@ class LearnedSegmenter:
         seed_fraction: of a class several objects have, a component smaller than this
             fraction of the class's largest names no object by itself (it may join one).
         erode_px: masks are eroded by this many pixels (their edges are the least sure).
+        depth_edge_m: with depth, a mask's edge pixels more than this nearer or farther than
+            the mask's inner pixels around them are dropped: edges that bleed onto the
+            background behind an object (or an occluder before it) would pull the fit there.
+            None: kept.
     """
 
     inputs = frozenset({"rgb", "depth"})
@@ -197,6 +204,7 @@ class LearnedSegmenter:
         join_distance: float = 0.08,
         seed_fraction: float = 0.05,
         erode_px: int = 0,
+        depth_edge_m: float | None = 0.03,
     ):
         import torch  # lazy: seconds to import
 
@@ -216,6 +224,7 @@ class LearnedSegmenter:
             if erode_px > 0
             else None
         )
+        self._depth_edge_m = None if depth_edge_m is None else float(depth_edge_m)
         self._priors = {k: np.asarray(v, dtype=float)[:2] for k, v in (priors or {}).items()}
         self._names_of_class: dict[int, list[int]] = {}
         for index, name in enumerate(self._labels):
@@ -307,11 +316,32 @@ class LearnedSegmenter:
                         lookup[component] = named[nearest]
             chosen = lookup[components]
             label_image = np.where(chosen >= 0, chosen, label_image)
+        if self._depth_edge_m is not None and depth is not None:
+            label_image = self._trim_depth_edges(label_image, np.asarray(depth, dtype=np.float32))
         if self._erosion is not None:  # boundary pixels are the least sure
             for label in np.unique(label_image[label_image >= 0]):
                 mask = (label_image == label).astype(np.uint8)
                 label_image[(mask > 0) & (cv2.erode(mask, self._erosion) == 0)] = -1
         return ObjectMasks(self._labels, label_image)
+
+    def _trim_depth_edges(self, label_image: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Each mask without its edge pixels (within EDGE_PX of its outside) whose depth lies
+        more than depth_edge_m outside the range of its inner pixels within EDGE_PX + 1."""
+        inner_kernel = np.ones((2 * EDGE_PX + 1,) * 2, np.uint8)
+        near_kernel = np.ones((2 * EDGE_PX + 3,) * 2, np.uint8)
+        finite = np.isfinite(depth)
+        for label in np.unique(label_image[label_image >= 0]):
+            mask = (label_image == label).astype(np.uint8)
+            inner = (cv2.erode(mask, inner_kernel) > 0) & finite
+            if not inner.any():
+                continue  # too thin to tell its edge from its inside
+            far = cv2.dilate(np.where(inner, depth, -np.inf).astype(np.float32), near_kernel)
+            near = cv2.erode(np.where(inner, depth, np.inf).astype(np.float32), near_kernel)
+            edge = (mask > 0) & ~inner & np.isfinite(far)
+            with np.errstate(invalid="ignore"):
+                off = (depth > far + self._depth_edge_m) | (depth < near - self._depth_edge_m)
+            label_image[edge & (off | ~finite)] = -1
+        return label_image
 
     def _positions(self, components, count, centroids, depth, camera_info):
         """Per component: its mean world position (True: metric) where it has valid depth,
