@@ -74,7 +74,8 @@ class EpisodeResult:
     filter_added_rotation_mean: float = float("nan")
     filter_added_rotation_max: float = float("nan")
     # Filtered methods: steps whose translation was re-solved with the rotation held
-    # (FilterStatus.certificate == "held_rotation"); None: no filter, or an older row.
+    # (FilterStatus.certificate "held_rotation" or "no_recovery"); None: no filter, or an
+    # older row.
     filter_held_rotation_steps: int | None = None
     # Filtered methods: the robot body the filter protected (CbfQpConfig.robot_body); None: no
     # filter, or a row from before the field (LEGACY_ROBOT_BODY).

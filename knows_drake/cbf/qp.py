@@ -278,7 +278,9 @@ class FilterStatus:
         certificate: how the returned step was certified: "nominal" (the policy's own action),
             "qp", "held_rotation" (translation re-solved with the rotation held and the
             normals fixed; with arm links, possibly that translation shortened and without
-            rotation), or "" (none: an emergency stop or no obstacles).
+            rotation), "no_recovery" (as held_rotation, or standing still, under the nominal
+            condition where no step recovers `recovery_step`), or "" (none: an emergency stop
+            or no obstacles).
         predicted_barrier_values: h_j - safety_margin [m] at the predicted next pose and obstacle
             positions, certified lower bounds (empty after an emergency stop).
         added_rotation: rotation in the returned step that the policy did not ask for [rad]:

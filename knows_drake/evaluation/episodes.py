@@ -132,7 +132,7 @@ class EpisodeRunner:
                     stops += status.emergency_stop
                     solve_ms.append(status.solve_time_s * 1e3)
                     rotations.append(self._added_rotation(context))
-                    held += getattr(status, "certificate", "") == "held_rotation"
+                    held += getattr(status, "certificate", "") in ("held_rotation", "no_recovery")
                 self.simulator.AdvanceTo(step * CONTROL_PERIOD)
                 scene = self.scene_system.SyncScene(context)  # the env after `step` steps
                 steps = step
