@@ -138,6 +138,13 @@ def test_rows_record_the_far_side_model():
     assert result_setting("naive", options).hidden_side is None
 
 
+def test_rows_of_the_learned_segmenter_are_labelled_apart():
+    simulator, learned = row(method="knows", segmenter="simulator"), row(method="knows")
+    learned["segmenter"] = "learned:1cf4f1c19548"
+    assert policy_label(learned) == policy_label(simulator) + ", learned:1cf4f1c19548 masks"
+    assert policy_label(row(method="knows")) == policy_label(simulator)  # before the field
+
+
 def test_rows_record_the_recovery_step():
     from knows_drake.evaluation import EvaluationOptions
     from knows_drake.evaluation.runners import result_setting

@@ -19,7 +19,7 @@ def policy_label(row: dict) -> str:
         label = f"{label}@{setting.policy_weights}"
     if setting.actions_per_chunk is not None:
         label = f"{label} x{setting.actions_per_chunk}"
-    # The filter's start and body are named only where they are not the defaults.
+    # The filter's and the tracker's settings are named only where they are not the defaults.
     if setting.initial_normal == "centre":
         label = f"{label}, centre normals"
     if setting.robot_body not in (None, "end_effector"):
@@ -28,6 +28,8 @@ def policy_label(row: dict) -> str:
         label = f"{label}, recovery {1000 * setting.recovery_step:g} mm"
     if setting.hidden_side in FIT_LABELS:
         label = f"{label}, {FIT_LABELS[setting.hidden_side]}"
+    if setting.segmenter not in (None, "simulator"):
+        label = f"{label}, {setting.segmenter} masks"
     return label
 
 
