@@ -1,10 +1,18 @@
 import os
+import signal
 
 import numpy as np
 import pytest
 
 # Keep BLAS single-threaded: the suite runs two pytest workers on two cores.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+# pytest-xdist's workers start with SIGINT ignored, and processes they start inherit that: a
+# Python child then never raises KeyboardInterrupt, and the tests that interrupt a child (the
+# policy server's and the sweep's Ctrl-C) fail on whichever worker no earlier test (a notebook's
+# kernel) happened to restore the handler.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
