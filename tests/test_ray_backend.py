@@ -292,7 +292,12 @@ def two_node_cluster(tmp_path):
     port = _free_port()
     # Unique, it identifies this cluster's processes; short, for Ray's AF_UNIX socket paths.
     folder = Path(tempfile.mkdtemp(prefix="kdray", dir="/tmp"))
-    env = {**os.environ, "MUJOCO_GL": "egl", "RAY_USAGE_STATS_ENABLED": "0"}
+    # Ray's memory monitor off: it kills workers once the whole machine passes 95 % of its
+    # memory, which the other pytest worker's scenes can push it to; the test kills its own.
+    env = {
+        **os.environ, "MUJOCO_GL": "egl", "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_memory_monitor_refresh_ms": "0",
+    }  # fmt: skip
     common = ["--num-cpus=1", "--block", "--disable-usage-stats"]
     head = [
         str(RAY), "start", "--head", f"--port={port}", f"--temp-dir={folder}",
