@@ -31,16 +31,15 @@ def segmenter_net_module():
     return module
 
 
-def time_network(network, device: str, batch: int, size: int, iterations: int) -> np.ndarray:
+def time_network(net, network, device: str, batch: int, size: int, iterations: int):
     """Wall time [s] of each forward pass and argmax on `batch` uint8 frames, transfer from host
-    memory included, as segment() does."""
-    frames = torch.randint(0, 256, (batch, 3, size, size), dtype=torch.uint8)
+    memory included, as segment() does (`net`: the segmenter_net module)."""
+    frames = np.random.default_rng(0).integers(0, 256, (batch, size, size, 3), dtype=np.uint8)
     times = []
     with torch.inference_mode():
         for i in range(iterations + 20):
             start = time.perf_counter()
-            x = frames.to(device, non_blocking=False).float().div_(255.0)
-            classes = network(x).argmax(dim=1).to("cpu")
+            classes = network(net.rgb_to_tensor(frames, device)).argmax(dim=1).to("cpu")
             if device.startswith("cuda"):
                 torch.cuda.synchronize()
             if i >= 20:  # warm-up
@@ -61,18 +60,15 @@ def main(argv=None) -> int:
     parser.add_argument("--results", type=Path)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    saved = torch.load(args.weights, map_location=args.device, weights_only=True)
-    config = saved["config"]
-    network = segmenter_net_module().SegmenterNet(len(config["classes"]), tuple(config["widths"]))
-    network.load_state_dict(saved["state_dict"])
-    network = network.to(args.device).eval()
+    net = segmenter_net_module()
+    network, config = net.load_saved_network(args.weights, args.device)
     name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
     print(f"{args.weights.name}, widths {config['widths']}, {args.size} px, on {name}")
     print("| frames per call | median ms per call | p95 | median ms per frame |")
     print("|---|---|---|---|")
     rows = []
     for batch in (1, 2):  # one camera, both cameras in one call
-        times = 1e3 * time_network(network, args.device, batch, args.size, args.iterations)
+        times = 1e3 * time_network(net, network, args.device, batch, args.size, args.iterations)
         median, p95 = float(np.median(times)), float(np.percentile(times, 95))
         print(f"| {batch} | {median:.2f} | {p95:.2f} | {median / batch:.2f} |")
         rows.append(dict(device=name, batch=batch, size=args.size, median_ms=median, p95_ms=p95))

@@ -112,23 +112,18 @@ def provenance_path(weights: str | Path) -> Path:
 
 def load_network(weights: str | Path = DEFAULT_WEIGHTS, device: str = "cpu"):
     """(network in eval mode, its saved config) from a weights file, offline."""
-    import torch
-
-    from knows_drake.perception.segmenter_net import SegmenterNet
+    from knows_drake.perception.segmenter_net import load_saved_network
 
     weights = Path(weights)
     if not weights.is_file():
         raise FileNotFoundError(f"segmenter weights {weights} do not exist")
-    saved = torch.load(weights, map_location=device, weights_only=True)
-    config = dict(saved["config"])
+    network, config = load_saved_network(weights, device)
     classes = tuple(config["classes"])
     if classes != SEGMENTER_CLASSES:
         raise ValueError(
             f"{weights} was trained for classes {classes}, this code has {SEGMENTER_CLASSES}"
         )
-    network = SegmenterNet(len(classes), tuple(config["widths"]))
-    network.load_state_dict(saved["state_dict"])
-    return network.to(device).eval(), config
+    return network, config
 
 
 def placement_priors(env) -> dict[str, tuple[float, float]]:

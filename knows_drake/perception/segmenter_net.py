@@ -83,5 +83,15 @@ def rgb_to_tensor(rgb, device="cpu") -> torch.Tensor:
     return tensor.permute(0, 3, 1, 2).float().div_(255.0)
 
 
+def load_saved_network(weights, device="cpu") -> tuple[SegmenterNet, dict]:
+    """(network in eval mode, its saved config) from a weights file segmenter_training
+    exported, offline, with torch alone."""
+    saved = torch.load(weights, map_location=device, weights_only=True)
+    config = dict(saved["config"])
+    network = SegmenterNet(len(config["classes"]), tuple(config["widths"]))
+    network.load_state_dict(saved["state_dict"])
+    return network.to(device).eval(), config
+
+
 def parameter_count(network: nn.Module) -> int:
     return sum(p.numel() for p in network.parameters())
