@@ -5,9 +5,10 @@ added (`filter_added_rotation_*`).
 Only episodes present (and not errored) in both files count, so a sweep cut short compares
 what it ran. Rows are matched by (cell, episode, method, policy and setting), the setting
 including the robot body and the filter's normal start, so rows of different bodies never
-pair up.
+pair up, unless `--across` names the one setting the two files are meant to differ in:
 
     python benchmarks/compare_results.py BEFORE.jsonl AFTER.jsonl [--labels before,after]
+    python benchmarks/compare_results.py ONE_ELLIPSOID.jsonl ARM.jsonl --across robot_body
 """
 
 from __future__ import annotations
@@ -23,14 +24,29 @@ from knows_drake.benchmark.jobs import read_results
 from knows_drake.benchmark.tables import policy_label
 
 
-def _key(row: dict) -> tuple:
+# The settings a comparison may be made across (row fields; a row without one has its default).
+SETTINGS = ("robot_body", "recovery_step", "initial_normal", "hidden_side", "segmenter")
+
+
+def _key(row: dict, across: str | None = None) -> tuple:
+    if across is not None:
+        row = {field: value for field, value in row.items() if field != across}
     return row["key"], row["method"], policy_label(row)
 
 
-def matched(before: list[dict], after: list[dict]) -> list[tuple[dict, dict]]:
-    """Pairs (before, after) of the same episode, method and setting, both without an error."""
-    first = {_key(r): r for r in before if not r["error"]}
-    return [(first[_key(r)], r) for r in after if not r["error"] and _key(r) in first]
+def matched(
+    before: list[dict], after: list[dict], across: str | None = None
+) -> list[tuple[dict, dict]]:
+    """Pairs (before, after) of the same episode, method and setting, both without an error;
+    `across`: one setting (of SETTINGS) in which the pair may differ."""
+    if across is not None and across not in SETTINGS:
+        raise ValueError(f"across must be one of {', '.join(SETTINGS)}, not {across!r}")
+    first = {_key(r, across): r for r in before if not r["error"]}
+    return [
+        (first[_key(r, across)], r)
+        for r in after
+        if not r["error"] and _key(r, across) in first
+    ]
 
 
 def _count(rows: list[dict], field: str) -> int:
@@ -83,12 +99,15 @@ def main(argv=None) -> int:
     parser.add_argument("before", type=Path)
     parser.add_argument("after", type=Path)
     parser.add_argument("--labels", default="before,after", help="the two columns' names")
+    parser.add_argument(
+        "--across", choices=SETTINGS, help="pair episodes whose rows differ in this setting"
+    )
     args = parser.parse_args(argv)
     labels = tuple(args.labels.split(","))
     if len(labels) != 2:
         raise SystemExit("--labels takes two names, e.g. before,after")
     before, after = read_results(args.before), read_results(args.after)
-    pairs = matched(before, after)
+    pairs = matched(before, after, args.across)
     print(
         f"{len(pairs)} matched episodes ({len(before)} rows in {args.before.name}, "
         f"{len(after)} in {args.after.name})"

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from .benchmark_scripts import load_script
 
 compare = load_script("compare_results.py")
@@ -38,3 +40,15 @@ def test_main_reads_two_files(tmp_path, capsys):
     )
     out = capsys.readouterr().out
     assert "1 matched episodes" in out and "SR x / y" in out
+
+
+def test_across_pairs_rows_that_differ_only_in_that_setting():
+    one = [_row(e, "knows", False) for e in range(3)]
+    arm = [_row(e, "knows", True, body="arm") for e in range(3)]
+    arm.append(_row(0, "knows", True, body="arm") | {"recovery_step": 0.003})  # differs twice
+    assert compare.matched(one, arm) == []  # bodies never pair up by default
+    pairs = compare.matched(one, arm, across="robot_body")
+    assert [(b["episode"], a["robot_body"]) for b, a in pairs] == [(0, "arm"), (1, "arm"), (2, "arm")]
+    assert "| II | knows | 3 | 0 / 3 (0.10) |" in compare.comparison_table(pairs)
+    with pytest.raises(ValueError, match="across must be one of"):
+        compare.matched(one, arm, across="episode")
