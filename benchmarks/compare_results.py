@@ -23,9 +23,8 @@ from scipy.stats import fisher_exact
 from knows_drake.benchmark.jobs import read_results
 from knows_drake.benchmark.tables import policy_label
 
-
 # The settings a comparison may be made across (row fields; a row without one has its default).
-SETTINGS = ("robot_body", "recovery_step", "initial_normal", "hidden_side", "segmenter")
+SETTINGS = ("robot_body", "recovery_step", "plant", "initial_normal", "hidden_side", "segmenter")
 
 
 def _key(row: dict, across: str | None = None) -> tuple:
@@ -43,9 +42,7 @@ def matched(
         raise ValueError(f"across must be one of {', '.join(SETTINGS)}, not {across!r}")
     first = {_key(r, across): r for r in before if not r["error"]}
     return [
-        (first[_key(r, across)], r)
-        for r in after
-        if not r["error"] and _key(r, across) in first
+        (first[_key(r, across)], r) for r in after if not r["error"] and _key(r, across) in first
     ]
 
 

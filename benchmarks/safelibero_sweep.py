@@ -151,7 +151,7 @@ def main(argv=None) -> int:
                 suite=suite, task=task, level=level, methods=methods, episodes=episodes,
                 policy=args.policy, image_size=args.image_size, actions_per_chunk=executed,
                 initial_normal=args.initial_normal, robot_body=args.robot_body,
-                recovery_step=args.recovery_step,
+                recovery_step=args.recovery_step, plant=args.plant,
                 segmenter=args.segmenter, hidden_side=args.hidden_side,
                 policy_servers=servers,
             )  # fmt: skip

@@ -208,6 +208,8 @@ def AddCbfQpFilter(
     builder.Connect(policy.GetOutputPort("action"), cbf_filter.GetInputPort("nominal_action"))
     builder.Connect(scene_system.GetOutputPort("X_WE"), cbf_filter.GetInputPort("X_WE"))
     builder.Connect(obstacles_port, cbf_filter.GetInputPort("obstacles"))
+    if filter_config.plant == "osc":
+        builder.Connect(scene_system.GetOutputPort("V_WE"), cbf_filter.GetInputPort("V_WE"))
     builder.Connect(cbf_filter.GetOutputPort("safe_action"), scene_system.GetInputPort("action"))
     builder.ExportOutput(cbf_filter.GetOutputPort("status"), "filter_status")
     return cbf_filter

@@ -203,6 +203,7 @@ def parse_args(argv=None) -> EvaluationOptions:
         initial_normal=args.initial_normal,
         robot_body=args.robot_body,
         recovery_step=args.recovery_step,
+        plant=args.plant,
         segmenter=args.segmenter,
         hidden_side=args.hidden_side,
         backend=args.backend,

@@ -29,6 +29,7 @@ class CbfQpFilter(LeafSystem):
         robot_body (only where the config's robot_body is "gripper" or "arm"): the body's
             parts this step (knows_drake.values.RobotBody, e.g. from RobotBodySource); one
             without parts stops the filter with its reason.
+        V_WE (only where the config's plant is "osc"): E's spatial velocity [v_WE; w_WE].
     Output ports:
         safe_action: the filtered 7-D action.
         status: a knows_drake.cbf.FilterStatus (h per obstacle, active rows, e-stop, reason,
@@ -71,6 +72,9 @@ class CbfQpFilter(LeafSystem):
             if body_parts
             else None
         )
+        self._V_WE = (
+            self.DeclareVectorInputPort("V_WE", 6) if self._qp.config.plant == "osc" else None
+        )
 
         empty_result = FilterResult(np.zeros(ACTION_SIZE), {}, FilterStatus())
         self._result = self.DeclareCacheEntry(
@@ -83,6 +87,7 @@ class CbfQpFilter(LeafSystem):
                 self.discrete_state_ticket(self._normals),
                 *([self._ee_shape.ticket()] if self._ee_shape is not None else []),
                 *([self._robot_body.ticket()] if self._robot_body is not None else []),
+                *([self._V_WE.ticket()] if self._V_WE is not None else []),
             },
         )
         self.DeclareVectorOutputPort(
@@ -127,6 +132,11 @@ class CbfQpFilter(LeafSystem):
             robot_parts=(
                 self._robot_body.Eval(context)
                 if self._robot_body is not None and self._robot_body.HasValue(context)
+                else None
+            ),
+            end_effector_velocity=(
+                self._V_WE.Eval(context)
+                if self._V_WE is not None and self._V_WE.HasValue(context)
                 else None
             ),
         )

@@ -31,7 +31,8 @@ class LiberoSceneSystem(LeafSystem):
       agentview_rgb, agentview_depth, agentview_segmentation, wrist_rgb, wrist_depth,
       wrist_segmentation (read-only numpy arrays; see knows_drake.sim.libero_scene for
       orientation, units and labels), cameras (read-only mapping: MuJoCo camera name ->
-      CameraInfo with K, X_WC), X_WE (RigidTransform), gripper (2 finger joint positions, m),
+      CameraInfo with K, X_WC), X_WE (RigidTransform), V_WE (E's spatial velocity [v_WE; w_WE],
+      m/s and rad/s), gripper (2 finger joint positions, m),
       q_arm (the arm's 7 joint positions, rad), object_poses (read-only mapping: BDDL name ->
       RigidTransform X_WO), contacts (tuple of Contact), success (1.0 once LIBERO's goal
       predicates hold, else 0.0).
@@ -104,6 +105,7 @@ class LiberoSceneSystem(LeafSystem):
             lambda: FrozenMapping({c: scene.camera_info(c) for c in scene.camera_names}),
         )
         declare_abstract("X_WE", RigidTransform(), lambda: _rigid_transform(scene.X_WE()))
+        declare_vector("V_WE", 6, scene.end_effector_velocity)
         declare_vector("gripper", 2, scene.gripper_qpos)
         declare_vector("q_arm", 7, scene.arm_joint_positions)
         declare_abstract(

@@ -48,7 +48,7 @@ def test_across_pairs_rows_that_differ_only_in_that_setting():
     arm.append(_row(0, "knows", True, body="arm") | {"recovery_step": 0.003})  # differs twice
     assert compare.matched(one, arm) == []  # bodies never pair up by default
     pairs = compare.matched(one, arm, across="robot_body")
-    assert [(b["episode"], a["robot_body"]) for b, a in pairs] == [(0, "arm"), (1, "arm"), (2, "arm")]
+    assert [(b["episode"], a["robot_body"]) for b, a in pairs] == [(e, "arm") for e in range(3)]
     assert "| II | knows | 3 | 0 / 3 (0.10) |" in compare.comparison_table(pairs)
     with pytest.raises(ValueError, match="across must be one of"):
         compare.matched(one, arm, across="episode")

@@ -152,6 +152,49 @@ def test_the_runner_builds_each_tracker_with_the_chosen_far_side(spatial):
         assert runner.diagram.GetSubsystemByName("ellipsoid_tracker").config.hidden_side == side
 
 
+def test_the_scenes_end_effector_moves_as_the_osc_response_model_says(spatial):
+    # From rest, a commanded 25 mm step is realised at about alpha = 13 % within its own step;
+    # the next, with no command, by the velocity E carried (beta v); V_WE is that velocity.
+    from knows_drake.cbf.osc_response import OscResponse
+
+    scenario, scene = spatial
+    scene.reset(scenario.init_state)
+    for _ in range(10):  # settle
+        scene.step([0, 0, 0, 0, 0, 0, -1])
+    response = OscResponse()
+    command = np.array([0.025, 0.0, 0.0])
+    p0 = scene.X_WE().translation
+    v0 = scene.end_effector_velocity()[:3]
+    scene.step([0.5, 0, 0, 0, 0, 0, -1])
+    p1, v1 = scene.X_WE().translation, scene.end_effector_velocity()[:3]
+    np.testing.assert_allclose(p1 - p0, response.step(command, v0), atol=0.6e-3)
+    scene.step([0, 0, 0, 0, 0, 0, -1])
+    p2 = scene.X_WE().translation
+    np.testing.assert_allclose(p2 - p1, response.step(np.zeros(3), v1), atol=0.6e-3)
+    assert v1[0] > 0.05  # it carries the motion on
+    scene.reset(scenario.init_state)  # as the module's other tests expect it
+
+
+def test_the_osc_plant_reads_the_scenes_end_effector_velocity(spatial):
+    from knows_drake.evaluation import EvaluationOptions
+    from knows_drake.evaluation.runners import RunnerCache
+
+    scenario, scene = spatial
+    cache = RunnerCache()
+    cache.scenes[(scenario.scene_key, 128)] = scene
+    for plant in ("osc", "kinematic"):
+        options = EvaluationOptions(policy="expert", plant=plant, image_size=128)
+        diagram = cache.episode_runner("naive", scenario, options).diagram
+        cbf_filter = diagram.GetSubsystemByName("cbf_qp_filter")
+        assert cbf_filter.qp.config.plant == plant
+        context = diagram.CreateDefaultContext()
+        if plant == "osc":  # connected to the scene's V_WE
+            port = cbf_filter.GetInputPort("V_WE")
+            assert port.HasValue(cbf_filter.GetMyContextFromRoot(context))
+        else:
+            assert not cbf_filter.HasInputPort("V_WE")
+
+
 def test_the_runner_builds_each_filter_with_the_chosen_recovery_step(spatial):
     from knows_drake.evaluation import EvaluationOptions
     from knows_drake.evaluation.runners import RunnerCache

@@ -188,3 +188,18 @@ def test_run_takes_the_robot_body():
 
     assert parse_args([]).robot_body == "end_effector"
     assert parse_args(["--robot-body", "arm"]).robot_body == "arm"
+
+
+def test_rows_record_the_plant_model():
+    from knows_drake.evaluation import EvaluationOptions
+    from knows_drake.evaluation.runners import result_setting
+
+    assert row_setting(row()).plant is None  # no_cbf: no filter
+    assert row_setting(row(method="naive")).plant == "kinematic"  # before the field
+    assert row_setting(row(method="naive", plant="kinematic")) == row_setting(row(method="naive"))
+    osc = row(method="naive", plant="osc")
+    assert row_setting(osc) != row_setting(row(method="naive"))
+    assert policy_label(osc).endswith(", osc plant")
+    options = EvaluationOptions(policy="expert", plant="osc")
+    assert result_setting("knows", options).plant == "osc"
+    assert result_setting("no_cbf", options).plant is None

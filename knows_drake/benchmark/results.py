@@ -89,6 +89,9 @@ class EpisodeResult:
     # Filtered methods: the filter's recovery step inside the margin [m]
     # (CbfQpConfig.recovery_step); None: no filter, or a row from before the field (0).
     recovery_step: float | None = None
+    # Filtered methods: the plant model the filter's certificate predicted steps with
+    # (CbfQpConfig.plant); None: no filter, or a row from before the field ("kinematic").
+    plant: str | None = None
 
     @property
     def setting(self) -> RowSetting:
@@ -148,15 +151,16 @@ class RowSetting:
     segmenter: str | None = None
     hidden_side: str | None = None
     recovery_step: float | None = None
+    plant: str | None = None
 
 
 def row_setting(row: Mapping) -> RowSetting:
     """The setting of result row `row` (a dict as read from JSON). Fields that rows written
     before them lack (or hold as null) take the value those rows ran with: VLA rows executed
     LEGACY_ACTIONS_PER_CHUNK actions per chunk, filtered rows started their normals along the
-    centre line, filtered rows protected LEGACY_ROBOT_BODY with no recovery step, tracked rows read
-    LEGACY_SEGMENTER's masks and fitted LEGACY_HIDDEN_SIDE, and rows naming "house" ran
-    LEGACY_HOUSE_WEIGHTS."""
+    centre line, filtered rows protected LEGACY_ROBOT_BODY with no recovery step and the
+    kinematic plant, tracked rows read LEGACY_SEGMENTER's masks and fitted LEGACY_HIDDEN_SIDE,
+    and rows naming "house" ran LEGACY_HOUSE_WEIGHTS."""
     policy, method = row["policy"], row["method"]
     actions = row.get("actions_per_chunk")
     if actions is None and policy not in UNCHUNKED_POLICIES:
@@ -176,9 +180,12 @@ def row_setting(row: Mapping) -> RowSetting:
     recovery = row.get("recovery_step")
     if recovery is None and method != "no_cbf":
         recovery = 0.0
+    plant = row.get("plant")
+    if plant is None and method != "no_cbf":
+        plant = "kinematic"
     return RowSetting(
         method, policy, recorded_policy_weights(row), actions, normal, body, segmenter,
-        hidden_side, recovery,
+        hidden_side, recovery, plant,
     )  # fmt: skip
 
 

@@ -26,6 +26,8 @@ def policy_label(row: dict) -> str:
         label = f"{label}, {setting.robot_body} body"
     if setting.recovery_step:
         label = f"{label}, recovery {1000 * setting.recovery_step:g} mm"
+    if setting.plant not in (None, "kinematic"):
+        label = f"{label}, {setting.plant} plant"
     if setting.hidden_side in FIT_LABELS:
         label = f"{label}, {FIT_LABELS[setting.hidden_side]}"
     if setting.segmenter not in (None, "simulator"):

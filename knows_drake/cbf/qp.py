@@ -56,6 +56,14 @@ to E moves exactly with E; a part that moves through the arm's joints (an arm li
 motion Jacobian, J_PE (dc, dtheta), which the certificate follows as the model of its motion
 (the links' ellipsoids carry a margin for that model's error). R above is then each part in turn.
 
+The plant (`CbfQpConfig.plant`): "kinematic" takes E's motion over the step to be the commanded
+delta, as the paper does. "osc" takes it to be LIBERO's OSC's response, alpha d + beta v with v
+E's velocity now (knows_drake.cbf.osc_response; alpha is about 0.13): every step above is then
+that motion, the action box becomes the motions the box's commands make, and a certified motion
+is returned as the command that makes it, and the filter adds no rotation (the model's error
+grows with it). Standing still is then a motion the command may not reach (E coasts), so "zero
+motion passes" holds only where the drift is within the box.
+
 One MathematicalProgram is built per (variables, rows) size, the first time that size is seen;
 after that only its coefficients change from step to step. Anything that goes wrong (non-finite or
 implausible input, degenerate ellipsoid, a failed solve, no certified step) yields an emergency
@@ -87,12 +95,15 @@ from knows_drake.cbf.actions import (
     emergency_stop_action,
 )
 from knows_drake.cbf.barrier import max_barrier
+from knows_drake.cbf.osc_response import OscResponse
 from knows_drake.cbf.solvers import make_solver
 from knows_drake.geometry import Ellipsoid
 from knows_drake.values import ROBOT_BODIES, RobotBody, RobotPart
 
 logger = logging.getLogger(__name__)
 
+PLANTS = ("kinematic", "osc")  # CbfQpConfig.plant
+_MAX_SPEED = 10.0  # [m/s, rad/s]: an end-effector velocity beyond this is corrupt input
 _TRANSLATION = slice(0, 3)
 _ROTATION = slice(3, 6)
 _ACTION_DOFS = 6
@@ -175,6 +186,15 @@ class CbfQpConfig:
     # "gripper" (hand and fingers) or "arm" (gripper and arm links). The latter two come as parts
     # with each step (`filter(..., robot_parts=...)`), from the robot's state.
     robot_body: str = "end_effector"
+    # The plant model the certificate predicts a step with: "kinematic", E moves by the
+    # commanded delta within the step (the paper's); "osc", by LIBERO's OSC's response to it
+    # (knows_drake.cbf.osc_response: about 13 % of the delta within its own step, plus the motion
+    # E carries in, so `filter(..., end_effector_velocity=...)` is then needed), with the OSC's
+    # stiffness [1/s^2] and damping ratio. The "osc" plant adds no rotation (max_added_rotation
+    # is not used): its model's error grows with the commanded rotation.
+    plant: str = "kinematic"
+    osc_stiffness: float = 150.0
+    osc_damping_ratio: float = 1.0
 
     def __post_init__(self):
         recovery_ok = 0.0 <= self.recovery_step < self.max_translation
@@ -197,6 +217,10 @@ class CbfQpConfig:
             "initial_normal must be 'separating' or 'centre'": self.initial_normal
             in ("separating", "centre"),
             f"robot_body must be one of {ROBOT_BODIES}": self.robot_body in ROBOT_BODIES,
+            f"plant must be one of {PLANTS}": self.plant in PLANTS,
+            "osc_stiffness must be positive and osc_damping_ratio non-negative": (
+                self.osc_stiffness > 0 and self.osc_damping_ratio >= 0
+            ),
         }
         for message, ok in checks.items():
             if not ok:
@@ -565,12 +589,23 @@ class CbfQp:
         self._p_EC = np.asarray(cfg.p_EC, dtype=float)
         self._hessian_head = np.array([2.0] * 3 + [2.0 * cfg.rotation_weight] * 3)
         self._action_bound = np.array([cfg.max_translation] * 3 + [cfg.max_rotation] * 3)
+        # The plant's one-step response: motion = alpha * commanded delta + beta * velocity.
+        self._plant_gains = (1.0, 0.0)
+        if cfg.plant == "osc":
+            self._plant_gains = OscResponse(
+                cfg.osc_stiffness, cfg.osc_damping_ratio, cfg.time_step
+            ).gains()
+        # The rotation the filter may add. The OSC plant adds none: what its model misses grows
+        # with the commanded rotation (E's site swings as it turns, and rotation is realised at
+        # about 0.08 of the command, not alpha), so gains credited to added rotation are not
+        # realised.
+        self._added_rotation_bound = 0.0 if cfg.plant == "osc" else cfg.max_added_rotation
         # One program per (variables, rows), each built the first time that size is seen and
         # afterwards only updated: a changing obstacle count never rebuilds per step.
         self._programs: dict[tuple[int, int], _Program] = {}
         self._identity2 = {k: 2.0 * np.eye(k) for k in (3, 6)}
         self._identity2_trust = np.diag([2.0] * 6 + [_SCALE_WEIGHT])
-        self._box_rows = np.vstack([np.eye(3), -np.eye(3)])  # |dc|_inf <= max_translation
+        self._box_rows = np.vstack([np.eye(3), -np.eye(3)])  # dc_lo <= dc <= dc_hi
         self._step_solver_failures: list[str] = []
         self._keys: dict[tuple, list[str]] = {}
 
@@ -622,6 +657,7 @@ class CbfQp:
         normals: Mapping[str, np.ndarray] | None = None,
         ee_shape=None,
         robot_parts=None,
+        end_effector_velocity=None,
     ) -> FilterResult:
         """Returns the certified action closest to `nominal_action`.
 
@@ -636,6 +672,8 @@ class CbfQp:
             robot_parts: the robot body as parts (a sequence of knows_drake.values.RobotPart,
                 or a RobotBody), which `config.robot_body` "gripper" and "arm" need; a
                 RobotBody without parts (its inputs were unusable) stops with its reason.
+            end_effector_velocity: E's spatial velocity [v_WE; w_WE] now (m/s, rad/s), which
+                `config.plant` "osc" needs (the motion E carries into the step).
         """
         start = time.perf_counter()
         normals = _sanitised_normals(normals)
@@ -649,6 +687,7 @@ class CbfQp:
                 start,
                 ee_shape,
                 robot_parts,
+                end_effector_velocity,
             )
         except _InvalidInputError as error:
             return self._emergency_stop(nominal_action, normals, str(error), start)
@@ -790,9 +829,24 @@ class CbfQp:
         H_next = h_next - cfg.safety_margin
         return bool(np.all(H_next >= targets)), H_next, n_next
 
+    def _plant_drift(self, end_effector_velocity) -> np.ndarray:
+        """The motion [m, rad] the plant makes over the step on a zero command."""
+        if self.config.plant == "kinematic":
+            return np.zeros(_ACTION_DOFS)
+        if end_effector_velocity is None:
+            raise _InvalidInputError("plant 'osc' needs the end effector's velocity [v_WE; w_WE]")
+        velocity = np.asarray(end_effector_velocity, dtype=float).reshape(-1)
+        if velocity.shape != (_ACTION_DOFS,) or not np.all(np.isfinite(velocity)):
+            raise _InvalidInputError(
+                f"end-effector velocity must be 6 finite numbers [v_WE; w_WE], got {velocity}"
+            )
+        if np.abs(velocity).max() > _MAX_SPEED:
+            raise _InvalidInputError(f"end-effector velocity {velocity} is implausibly fast")
+        return self._plant_gains[1] * velocity
+
     def _filter(
         self, nominal_action, p_WE, R_WE, obstacles, normals, start, ee_shape=None,
-        robot_parts=None,
+        robot_parts=None, end_effector_velocity=None,
     ) -> FilterResult:  # fmt: skip
         cfg = self.config
         nominal, p_WE, R_WE, names, centers, shapes, velocities = self._validated_inputs(
@@ -805,7 +859,20 @@ class CbfQp:
         else:
             ee_semi_axes, p_EC = self._ee_shape(ee_shape)
             body = _Body.end_effector(p_WE, R_WE, ee_semi_axes, p_EC)
-        x_nominal = nominal[:_ACTION_DOFS] * self._action_bound  # physical [m, rad] per step
+        # Steps are the motion E makes over the control step [m, rad]: the commanded delta
+        # itself for the kinematic plant, alpha times it plus the carried drift for the OSC's.
+        # The action box in that motion, and a certified motion's normalised command:
+        alpha, drift = self._plant_gains[0], self._plant_drift(end_effector_velocity)
+        motion_lo = drift - alpha * self._action_bound
+        motion_hi = drift + alpha * self._action_bound
+        x_nominal = alpha * nominal[:_ACTION_DOFS] * self._action_bound + drift
+
+        def command(step):
+            return np.minimum(np.maximum((step - drift) / (alpha * self._action_bound), -1.0), 1.0)
+
+        def within_box(step):
+            return bool(np.all(step >= motion_lo - 1e-12) and np.all(step <= motion_hi + 1e-12))
+
         m, P = len(names), len(body.names)
         K = P * m  # (part, obstacle) pairs, part by part
         self._step_solver_failures = []
@@ -938,15 +1005,15 @@ class CbfQp:
         # the rate gamma.
         lower = np.where(inside, lower + cfg.gamma * H_now, lower) + recovery + _ROW_TIGHTENING
         rotation_lo = np.maximum(
-            -cfg.max_rotation,
-            np.minimum(0.0, x_nominal[_ROTATION]) - cfg.max_added_rotation,
+            motion_lo[_ROTATION],
+            np.minimum(0.0, x_nominal[_ROTATION]) - self._added_rotation_bound,
         )
         rotation_hi = np.minimum(
-            cfg.max_rotation,
-            np.maximum(0.0, x_nominal[_ROTATION]) + cfg.max_added_rotation,
+            motion_hi[_ROTATION],
+            np.maximum(0.0, x_nominal[_ROTATION]) + self._added_rotation_bound,
         )
-        box_lo = np.concatenate([np.full(3, -cfg.max_translation), rotation_lo])
-        box_hi = np.concatenate([np.full(3, cfg.max_translation), rotation_hi])
+        box_lo = np.concatenate([motion_lo[_TRANSLATION], rotation_lo])
+        box_hi = np.concatenate([motion_hi[_TRANSLATION], rotation_hi])
         failures = []
         x, slack, violation, failure = self._solve(
             self._hessian_head,
@@ -963,7 +1030,7 @@ class CbfQp:
             if ok:
                 return certified(
                     x,
-                    x / self._action_bound,
+                    command(x),
                     "qp",
                     H_next,
                     n_next,
@@ -992,12 +1059,15 @@ class CbfQp:
             for rotation in held_rotations:
                 if any(np.array_equal(rotation, other) for other in tried):
                     continue
+                if not within_box(np.concatenate([drift[_TRANSLATION], rotation])):
+                    continue  # a rotation the command cannot make (the drift's, say)
                 tried.append(rotation)
                 dc_guess = np.zeros(3)
                 for _ in range(link_passes):
                     step = self._translation_step(
-                        rotation, dc_guess, x_nominal, p_WE, R_WE, body, geometry
-                    )
+                        rotation, dc_guess, x_nominal, p_WE, R_WE, body, geometry,
+                        motion_lo[_TRANSLATION], motion_hi[_TRANSLATION],
+                    )  # fmt: skip
                     if step is None:
                         break
                     dc, slack, violation, name = step
@@ -1008,7 +1078,7 @@ class CbfQp:
                         self._step_solver_failures += failures  # why the full step was not taken
                         return certified(
                             full,
-                            full / self._action_bound,
+                            command(full),
                             certificate,
                             H_next,
                             n_next,
@@ -1025,11 +1095,13 @@ class CbfQp:
                 dc, name = last
                 for scale in (0.5, 0.25, 0.0):
                     full = np.concatenate([scale * dc, np.zeros(3)])
+                    if not within_box(full):
+                        continue
                     ok, H_next, n_next = certify(full, geometry)
                     if ok:
                         self._step_solver_failures += failures
                         return certified(
-                            full, full / self._action_bound, certificate, H_next, n_next,
+                            full, command(full), certificate, H_next, n_next,
                             solved=True, solver=name,
                         )  # fmt: skip
             return None
@@ -1045,10 +1117,14 @@ class CbfQp:
                 # Standing still: static obstacles always certify it (the re-solves' rows are
                 # tightened, so a squeeze with no slack at all leaves them infeasible).
                 still = np.zeros(_ACTION_DOFS)
-                ok, H_next, n_next = certify(still, plain)
+                ok = within_box(still)  # with the OSC's drift, standing still may be out of reach
+                if ok:
+                    ok, H_next, n_next = certify(still, plain)
                 if ok:
                     self._step_solver_failures += failures
-                    result = certified(still, still, "no_recovery", H_next, n_next, solved=True)
+                    result = certified(
+                        still, command(still), "no_recovery", H_next, n_next, solved=True
+                    )
         if result is not None:
             return result
         failures.append("no certified step with the rotation held")
@@ -1064,10 +1140,12 @@ class CbfQp:
             **base,
         )
 
-    def _translation_step(self, rotation, dc_guess, x_nominal, p_WE, R_WE, body, geometry):
-        """The translation closest to the nominal whose rows are exact for the held rotation
-        (for the rigid parts; a link's rotation taken at `dc_guess`): (dc, row slack, violation,
-        solver name), or None when infeasible or failed."""
+    def _translation_step(
+        self, rotation, dc_guess, x_nominal, p_WE, R_WE, body, geometry, dc_lo, dc_hi
+    ):
+        """The translation in [dc_lo, dc_hi] closest to the nominal whose rows are exact for the
+        held rotation (for the rigid parts; a link's rotation taken at `dc_guess`): (dc, row
+        slack, violation, solver name), or None when infeasible or failed."""
         cfg = self.config
         centers_next, shapes, n_now, targets = geometry
         c_rot, Q_rot, maps = body.held_rotation(rotation, dc_guess, p_WE, R_WE)
@@ -1077,7 +1155,6 @@ class CbfQp:
                            False, n_rot, h_rot)  # fmt: skip
         # n . (M dc) >= margin + target - h_rot(n), M the part's dc -> centre map.
         lower = cfg.safety_margin + targets - h_rot + _ROW_TIGHTENING
-        bound = np.full(3, cfg.max_translation)
         dc_nominal = x_nominal[_TRANSLATION]
         if body.all_rigid:
             rows = n_rot
@@ -1088,7 +1165,7 @@ class CbfQp:
         # Three variables and an identity Hessian: an exact dual active-set method takes
         # microseconds where OSQP and Clarabel took milliseconds on the nearly infeasible ones.
         C = np.concatenate([rows, self._box_rows])
-        d = np.concatenate([lower, -bound, -bound])
+        d = np.concatenate([lower, dc_lo, -dc_hi])
         dc = np.empty(3)
         outcome = _kernels.projection_qp(dc_nominal, C, d, dc)
         if outcome == _kernels.PROJECTION_INFEASIBLE:
@@ -1098,7 +1175,7 @@ class CbfQp:
             return dc, slack, max(0.0, float(-slack.min())), "active_set"
         self._step_solver_failures.append("iteration limit (active_set)")
         dc, slack, violation, failure = self._solve(
-            np.full(3, 2.0), dc_nominal, rows, lower, -bound, bound
+            np.full(3, 2.0), dc_nominal, rows, lower, dc_lo, dc_hi
         )
         if failure:
             return None
@@ -1140,7 +1217,7 @@ class CbfQp:
             x = np.empty(num_vars)
             outcome = _kernels.step_qp(
                 A, b, D, x_nominal, box_lo, box_hi,
-                rotation if trust_region else _NO_ROTATION, cfg.max_added_rotation,
+                rotation if trust_region else _NO_ROTATION, self._added_rotation_bound,
                 _SCALE_WEIGHT, x,
             )  # fmt: skip
             if outcome == _kernels.PROJECTION_SOLVED:
@@ -1172,7 +1249,7 @@ class CbfQp:
             trust_A = program.trust_A
             trust_A[:, 3:6] = np.diag(D[_ROTATION])
             trust_A[:, 6] = -rotation
-            bound = np.full(3, cfg.max_added_rotation)
+            bound = np.full(3, self._added_rotation_bound)
             program.trust.evaluator().UpdateCoefficients(trust_A, -bound, bound)
         program.cost.evaluator().UpdateCoefficients(Q, q, 0.0, is_convex=True)
         program.rows.evaluator().UpdateCoefficients(A_scaled, b, program.upper)

@@ -58,6 +58,7 @@ class EpisodeRunner:
         self._initial_normal = config.initial_normal if config is not None else None
         self._robot_body = config.robot_body if config is not None else None
         self._recovery_step = config.recovery_step if config is not None else None
+        self._plant = config.plant if config is not None else None
         # The tracker's settings are a tracked method's (result_setting); a tracker that only
         # watches another method's episode (passive attention) is not part of its setting.
         tracker = (
@@ -98,6 +99,7 @@ class EpisodeRunner:
             initial_normal=self._initial_normal,
             robot_body=self._robot_body,
             recovery_step=self._recovery_step,
+            plant=self._plant,
             policy_weights=self.policy_weights,
             segmenter=self._segmenter,
             hidden_side=self._hidden_side,

@@ -45,6 +45,9 @@ class EvaluationOptions:
     # Filtered methods: the recovery asked of each step inside the safety margin [m]
     # (CbfQpConfig.recovery_step); 0: none, the paper's condition.
     recovery_step: float = 0.0
+    # Filtered methods: the plant model the certificate predicts steps with (CbfQpConfig.plant):
+    # "kinematic" (E moves by the commanded delta, the paper's) or "osc" (LIBERO's OSC's response).
+    plant: str = "kinematic"
     # Whose masks tracked methods read: "simulator" (its instance segmentation) or "learned"
     # (knows_drake.perception.learned, the shipped weights).
     segmenter: str = "simulator"
@@ -78,6 +81,7 @@ def add_filter_setting_arguments(parser: argparse.ArgumentParser) -> None:
     """The options that set up the filter and the tracker, recorded in every result row (rows
     without a field ran with its default; resuming skips only rows of the same setting), shared
     by the run command and the sweep."""
+    from knows_drake.cbf.qp import PLANTS
     from knows_drake.perception.learned import SEGMENTERS  # lazy: torch
     from knows_drake.perception.tracker import HIDDEN_SIDE_MODELS
     from knows_drake.values import ROBOT_BODIES
@@ -91,6 +95,11 @@ def add_filter_setting_arguments(parser: argparse.ArgumentParser) -> None:
         "--recovery-step", type=float, default=0.0, metavar="METRES",
         help="filtered methods: inside the safety margin each step must recover this much (the "
         "realised barrier's shortfall it absorbs), 0 for none; e.g. 0.003",
+    )  # fmt: skip
+    parser.add_argument(
+        "--plant", choices=PLANTS, default="kinematic",
+        help="filtered methods: the motion the certificate predicts for a command: the "
+        "commanded delta itself, or LIBERO's OSC's response to it from E's velocity",
     )  # fmt: skip
     parser.add_argument(
         "--initial-normal", choices=("separating", "centre"), default="separating",

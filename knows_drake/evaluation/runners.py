@@ -77,12 +77,13 @@ def result_setting(method: str, options: EvaluationOptions) -> RowSetting:
     normal = options.initial_normal if filtered else None
     body = options.robot_body if filtered else None
     recovery = options.recovery_step if filtered else None
+    plant = options.plant if filtered else None
     tracked = method_spec(method).tracked
     segmenter = segmenter_setting(options.segmenter) if tracked else None
     hidden_side = options.hidden_side if tracked else None
     return RowSetting(
         method, options.policy, policy_weights(options.policy), actions, normal, body, segmenter,
-        hidden_side, recovery,
+        hidden_side, recovery, plant,
     )  # fmt: skip
 
 
@@ -166,6 +167,7 @@ class RunnerCache:
             options.initial_normal,
             options.robot_body,
             options.recovery_step,
+            options.plant,
             options.segmenter,
             options.hidden_side,
             options.passive_attention,
@@ -195,6 +197,7 @@ class RunnerCache:
                     initial_normal=options.initial_normal,
                     robot_body=options.robot_body,
                     recovery_step=options.recovery_step,
+                    plant=options.plant,
                 ),
                 solver=options.solver,
             )
@@ -271,6 +274,7 @@ def lost_results(job: EpisodeJob, reason: str) -> list[EpisodeResult]:
             initial_normal=setting.initial_normal,
             robot_body=setting.robot_body,
             recovery_step=setting.recovery_step,
+            plant=setting.plant,
             policy_weights=setting.policy_weights,
             segmenter=setting.segmenter,
             hidden_side=setting.hidden_side,

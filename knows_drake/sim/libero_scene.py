@@ -657,6 +657,18 @@ class LiberoScene:
         self._synchronise()
         return Pose(self._data.site_xpos[self._eef_site], self._data.site_xmat[self._eef_site])
 
+    def end_effector_velocity(self) -> np.ndarray:
+        """E's spatial velocity in the world frame, [v_WE; w_WE] (m/s, rad/s): the motion the
+        OSC carries into the next control step."""
+        self._synchronise()
+        import mujoco  # lazy: ~0.8 s to import, and it reads MUJOCO_GL once, at import
+
+        twist = np.zeros(6)  # MuJoCo's order: rotation first
+        mujoco.mj_objectVelocity(
+            self._model, self._data, mujoco.mjtObj.mjOBJ_SITE, self._eef_site, twist, 0
+        )
+        return _frozen(np.concatenate([twist[3:], twist[:3]]))
+
     def gripper_qpos(self) -> np.ndarray:
         """The two finger joint positions (LIBERO's robot0_gripper_qpos), metres."""
         self._require_episode()
