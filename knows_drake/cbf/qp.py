@@ -60,7 +60,7 @@ The plant (`CbfQpConfig.plant`): "kinematic" takes E's motion over the step to b
 delta, as the paper does. "osc" takes it to be LIBERO's OSC's response, alpha d + beta v with v
 E's velocity now (knows_drake.cbf.osc_response; alpha is about 0.13): every step above is then
 that motion, the action box becomes the motions the box's commands make, and a certified motion
-is returned as the command that makes it, and the filter adds no rotation (the model's error
+is returned as the command that makes it; the filter then adds no rotation (the model's error
 grows with it). Standing still is then a motion the command may not reach (E coasts), so "zero
 motion passes" holds only where the drift is within the box.
 
