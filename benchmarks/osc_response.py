@@ -1,4 +1,4 @@
-"""How far LIBERO's OSC carries one commanded end-effector step, against three predictions.
+"""How far LIBERO's OSC carries one commanded end-effector step, against its predictions.
 
 Runs the privileged scripted expert on standard LIBERO tasks (and, with --noise, the same with
 Gaussian noise on its action, for less regular motion) and at every control step compares the
