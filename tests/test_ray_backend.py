@@ -207,7 +207,11 @@ def _run_command(results: Path, *extra: str, env=None, wait=True):
         sys.executable, "-m", "knows_drake.run", "--policy", "expert", "--method", "no_cbf",
         "--episodes", EPISODES, "--results", str(results), *extra,
     ]  # fmt: skip
-    environment = {**os.environ, "MUJOCO_GL": "egl", **(env or {})}
+    # Ray's memory monitor kills workers at 95 % of the machine's memory, which the other pytest
+    # worker's scenes can reach on a small CI host; a retry it causes is not what these test.
+    environment = {
+        **os.environ, "MUJOCO_GL": "egl", "RAY_memory_monitor_refresh_ms": "0", **(env or {})
+    }  # fmt: skip
     process = subprocess.Popen(
         argv, cwd=REPOSITORY, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True, start_new_session=True,
