@@ -25,10 +25,9 @@ import time
 
 import numpy as np
 
-from knows_drake.benchmark.init_states import load_init_states
-from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
+from knows_drake.policies.expert_motion import expert_steps, start_expert_episode
 from knows_drake.sim.libero_scene import LiberoScene
-from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file, task_init_states_file
+from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file
 from knows_drake.sim.robot_body import (
     SINGULAR_VALUE_FLOOR,
     RobotBodyModel,
@@ -36,7 +35,6 @@ from knows_drake.sim.robot_body import (
 )
 
 TASKS = (("libero_spatial", 0), ("libero_spatial", 1), ("libero_object", 1), ("libero_object", 3))
-MAX_TRANSLATION, MAX_ROTATION = 0.05, 0.5
 
 
 def motion(before, after) -> np.ndarray:
@@ -51,29 +49,14 @@ def surface_error(error6, semi_axes) -> float:
 
 
 def run_episode(scene, body, suite, task, episode, *, noise, max_steps, rng):
-    name = suite_task_names(suite)[task]
-    init_states = load_init_states(task_init_states_file(suite, name))
-    scene.reset(init_states[episode % len(init_states)])
-    expert = ScriptedExpert.from_scene(derive_plan(task_bddl_file(suite, name)), scene)
+    expert = start_expert_episode(scene, suite, task, episode)
     rows = []
     q_gripper = scene.gripper_qpos()
     parts = body.parts(scene.arm_joint_positions(), q_gripper)
-    for _ in range(max_steps):
+    for step in expert_steps(scene, expert, noise=noise, max_steps=max_steps, rng=rng):
+        # E's Jacobian at the step's start: the body model was last posed before the step.
         singular_value = body.end_effector_min_singular_value()
         rows.append({"part": "", "singular_value": singular_value})
-        X_WE = scene.X_WE()
-        action = np.array(expert.act(X_WE, scene.gripper_qpos(), scene.object_poses()))
-        if noise > 0:
-            action[:6] = np.clip(action[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
-        scene.step(action)
-        X_WE_next = scene.X_WE()
-        achieved = np.concatenate(
-            [
-                X_WE_next.translation - X_WE.translation,
-                rotation_vector(X_WE_next.rotation @ X_WE.rotation.T),
-            ]
-        )
-        commanded = np.concatenate([action[:3] * MAX_TRANSLATION, action[3:6] * MAX_ROTATION])
         # The fingers' own sliding is left out (their ellipsoids enclose one step's travel):
         # the parts after the step with the fingers where they were.
         held = body.parts(scene.arm_joint_positions(), q_gripper)
@@ -84,15 +67,13 @@ def run_episode(scene, body, suite, task, episode, *, noise, max_steps, rng):
                 {
                     "part": part.name,
                     "moved": surface_error(actual, a),
-                    "kinematic": surface_error(actual - part.J_PE @ achieved, a),
-                    "commanded": surface_error(actual - part.J_PE @ commanded, a),
+                    "kinematic": surface_error(actual - part.J_PE @ step.realised, a),
+                    "commanded": surface_error(actual - part.J_PE @ step.commanded, a),
                     "near_singular": singular_value < SINGULAR_VALUE_FLOOR,
                 }
             )
         q_gripper = scene.gripper_qpos()
         parts = body.parts(scene.arm_joint_positions(), q_gripper)
-        if scene.success():
-            break
     return rows
 
 

@@ -25,42 +25,21 @@ import time
 
 import numpy as np
 
-from knows_drake.benchmark.init_states import load_init_states
 from knows_drake.cbf.osc_response import OscResponse
-from knows_drake.policies.scripted_expert import ScriptedExpert, derive_plan
+from knows_drake.policies.expert_motion import expert_steps, start_expert_episode
 from knows_drake.sim.libero_scene import LiberoScene
-from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file, task_init_states_file
-from knows_drake.sim.robot_body import rotation_vector
+from knows_drake.sim.libero_setup import suite_task_names, task_bddl_file
 
 TASKS = (("libero_spatial", 0), ("libero_spatial", 1), ("libero_object", 1), ("libero_object", 3))
-MAX_TRANSLATION, MAX_ROTATION = 0.05, 0.5
 
 
 def run_episode(scene, suite, task, episode, *, noise, max_steps, rng) -> list[np.ndarray]:
     """Per step: [commanded (6), velocity at the start (6), realised (6), R_WE (9)]."""
-    name = suite_task_names(suite)[task]
-    init_states = load_init_states(task_init_states_file(suite, name))
-    scene.reset(init_states[episode % len(init_states)])
-    expert = ScriptedExpert.from_scene(derive_plan(task_bddl_file(suite, name)), scene)
-    steps = []
-    for _ in range(max_steps):
-        X_WE, velocity = scene.X_WE(), scene.end_effector_velocity()
-        action = np.array(expert.act(X_WE, scene.gripper_qpos(), scene.object_poses()))
-        if noise > 0:
-            action[:6] = np.clip(action[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
-        scene.step(action)
-        X_WE_next = scene.X_WE()
-        realised = np.concatenate(
-            [
-                X_WE_next.translation - X_WE.translation,
-                rotation_vector(X_WE_next.rotation @ X_WE.rotation.T),
-            ]
-        )
-        commanded = np.concatenate([action[:3] * MAX_TRANSLATION, action[3:6] * MAX_ROTATION])
-        steps.append(np.concatenate([commanded, velocity, realised, X_WE.rotation.reshape(-1)]))
-        if scene.success():
-            break
-    return steps
+    expert = start_expert_episode(scene, suite, task, episode)
+    return [
+        np.concatenate([s.commanded, s.V_WE, s.realised, s.X_WE.rotation.reshape(-1)])
+        for s in expert_steps(scene, expert, noise=noise, max_steps=max_steps, rng=rng)
+    ]
 
 
 def fit(commanded, velocity, realised) -> tuple[float, float]:
