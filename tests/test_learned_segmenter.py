@@ -103,6 +103,67 @@ def test_edge_pixels_that_bleed_onto_the_background_are_dropped(random_weights):
     assert trimmed.masks_from_classes(classes).pixel_counts() == {"plate_1": 256}  # no depth
 
 
+def test_mask_pixels_on_the_supporting_surface_are_dropped(random_weights):
+    plate = SEGMENTER_CLASSES.index("plate")
+    classes = np.zeros((32, 32), dtype=np.int32)
+    classes[8:24, 8:24] = plate
+    depth = np.full(classes.shape, 1.0)  # the table, at height 0 (_Camera: height 1 - depth)
+    depth[9:23, 9:23] = 0.985  # the plate, 1.5 cm high; its mask's edges bleed onto the table
+    trimmed = LearnedSegmenter({"plate_1": "plate"}, weights=random_weights)
+    mask = trimmed.masks_from_classes(classes, depth=depth, camera_info=_Camera()).mask("plate_1")
+    assert mask[9:23, 9:23].all() and mask.sum() == 14 * 14  # the table's ring is not the plate
+    kept = LearnedSegmenter({"plate_1": "plate"}, weights=random_weights, support_band_m=None)
+    masks = kept.masks_from_classes(classes, depth=depth, camera_info=_Camera())
+    assert masks.pixel_counts() == {"plate_1": 256}
+    depth[8:24, 8:24] = 1.0  # a mask all at the table's height (an object lying flat): kept whole
+    masks = trimmed.masks_from_classes(classes, depth=depth, camera_info=_Camera())
+    assert masks.pixel_counts() == {"plate_1": 256}
+
+
+def test_a_parked_look_alike_takes_only_what_no_placed_object_explains(random_weights):
+    milk = SEGMENTER_CLASSES.index("milk")
+    objects = {"milk_1": "milk", "milk_obstacle_1": "kd_milk_obstacle"}
+    # the carton's region at (0.1, 0.05); the obstacle's a parking place far off the table
+    priors = {"milk_1": (0.1, 0.05), "milk_obstacle_1": (10.0, -0.6)}
+    segmenter = LearnedSegmenter(objects, weights=random_weights, priors=priors)
+    classes = np.zeros((32, 96), dtype=np.int32)
+    classes[5:15, 15:25] = milk  # at about (0.1, 0.05): the carton
+    depth = np.ones(classes.shape)
+    masks = segmenter.masks_from_classes(classes, depth=depth, camera_info=_Camera())
+    # the parked obstacle is not painted on the carton
+    assert masks.pixel_counts() == {"milk_1": 100, "milk_obstacle_1": 0}
+    classes[5:25, 70:90] = milk  # a larger one 0.3 m away: the obstacle, brought in
+    masks = segmenter.masks_from_classes(classes, depth=depth, camera_info=_Camera())
+    assert masks.pixel_counts() == {"milk_1": 100, "milk_obstacle_1": 400}
+    assert masks.mask("milk_obstacle_1")[10, 80]
+
+
+def test_placement_priors_follow_what_objects_stand_on():
+    from types import SimpleNamespace
+
+    from knows_drake.perception.learned import placement_priors
+
+    def region(x, y):
+        return SimpleNamespace(x_ranges=[[x - 0.01, x + 0.01]], y_ranges=[[y, y]],
+                               reference_pos=(0.0, 0.0, 0.9))  # fmt: skip
+
+    env = SimpleNamespace(
+        placement_initializer=SimpleNamespace(samplers={
+            "ramekin_1": region(-0.2, 0.2), "cabinet_1_sampler": region(0.0, -0.3),
+        }),
+        parsed_problem={"initial_state": [
+            ["on", "bowl_1", "ramekin_1"], ["on", "bowl_2", "cabinet_1_top_region"],
+            ["on", "bowl_3", "bowl_1"], ["on", "ramekin_1", "main_table_ramekin_region"],
+            ["on", "book_1", "shelf_1_top_region"],
+        ]},
+    )  # fmt: skip
+    priors = placement_priors(env)
+    assert priors["ramekin_1"] == pytest.approx((-0.2, 0.2))
+    assert priors["bowl_1"] == priors["bowl_3"] == priors["ramekin_1"]  # chains too
+    assert priors["cabinet_1"] == priors["bowl_2"] == pytest.approx((0.0, -0.3))
+    assert "book_1" not in priors  # stands on nothing placed
+
+
 def test_random_network_segments_as_the_protocol_says(random_weights):
     from knows_drake.perception import Segmenter
 
@@ -212,6 +273,34 @@ def test_shipped_segmenter_on_a_rendered_frame(learned_scene):
                 both = (masks.mask(label) & truth.mask(label)).sum()
                 ious.append(both / (masks.mask(label) | truth.mask(label)).sum())
     assert len(ious) >= 6 and np.median(ious) > 0.5, ious
+
+
+@pytest.mark.slow
+def test_two_same_looking_bowls_named_by_what_they_stand_on():
+    """spatial/1: one black bowl on the ramekin, one on the cookie box, neither with a table
+    region of its own; each learned fit lies at its own bowl."""
+    from knows_drake.benchmark.ground_truth import ground_truth_ellipsoid
+    from knows_drake.benchmark.scenarios import episode_scenarios, make_scene, reset_scene
+    from knows_drake.perception import CameraFrame, ObjectEllipsoidTracker
+
+    scenario = episode_scenarios("spatial", 1, "I", [0])[0]
+    scene = make_scene(scenario, image_size=128)
+    try:
+        reset_scene(scene, scenario)
+        segmenter = LearnedSegmenter.for_scene(scene)
+        frames, masks = [], {}
+        for camera in scene.camera_names:
+            depth, info = scene.depth(camera), scene.camera_info(camera)
+            masks[camera] = segmenter.segment(
+                camera, rgb=scene.rgb(camera), depth=depth, camera_info=info
+            )
+            frames.append(CameraFrame.from_camera_info(info, depth))
+        state = ObjectEllipsoidTracker().initialize(frames, masks)
+        for bowl in ("akita_black_bowl_1", "akita_black_bowl_2"):
+            truth = ground_truth_ellipsoid(scene, bowl)
+            assert np.linalg.norm(state.track(bowl).center - truth.center) < 0.03, bowl
+    finally:
+        scene.close()
 
 
 @pytest.mark.slow

@@ -15,9 +15,11 @@ milk-carton obstacle is LIBERO's milk scaled, its red mug LIBERO's red mug, and 
   a milk-carton obstacle): one component per object. With depth and the camera's pose (the
   EllipsoidTracker hands the CameraInfo to a segmenter with `uses_camera_info`) the
   components' world positions are matched to the objects' BDDL placement regions
-  (`placement_priors`: what the task says, not where the objects are) at minimum total
-  distance; an object whose region is a parking place (an obstacle not in use) or that has
-  none takes the largest component left; without depth, components are named left to right.
+  (`placement_priors`: what the task says, not where the objects are; an object on another
+  object has that one's region) at minimum total distance; an object whose region is a parking
+  place (an obstacle not in use, which a level may bring in) or that has none takes only a
+  component no object within UNPLACED_COST of its region explains; without depth, components
+  are named left to right.
   Further components join the nearest named one, or are dropped if far. A swap the naming
   makes later on (objects carried away from their regions) is the tracker's to undo: it
   re-associates labels by colour and distance.
@@ -96,6 +98,11 @@ _SAME_LOOK = {
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "segmenter.pt"
 WORKSPACE_RADIUS = 2.0  # m about the world origin: placement regions farther off are parking
+# What naming a component after an object without a region in the workspace (a parked obstacle,
+# which a level may bring in) costs, in metres of distance from a region: an object within this
+# of its own region keeps the component, so a parked obstacle of the same look takes only a
+# component that none of them explains.
+UNPLACED_COST = 0.3
 
 
 def segmenter_class(category: str) -> str | None:
@@ -127,9 +134,11 @@ def load_network(weights: str | Path = DEFAULT_WEIGHTS, device: str = "cpu"):
 
 
 def placement_priors(env) -> dict[str, tuple[float, float]]:
-    """Object name -> the centre (x, y) of its BDDL placement region in the world, for the
-    objects that LIBERO places on a table region (its placement samplers' ranges about their
-    reference position); objects placed on fixtures or without a region are left out."""
+    """Object name -> the centre (x, y) of its BDDL placement region in the world: for the objects
+    that LIBERO places on a table region, its placement samplers' ranges about their reference
+    position; for an object the BDDL places on or in another (a bowl on a ramekin, a bowl on a
+    cabinet's top region), the centre of what it stands on. Objects without either are left
+    out."""
     initializer = getattr(env, "placement_initializer", None)
     samplers = getattr(initializer, "samplers", {}) or {}
     priors = {}
@@ -140,7 +149,27 @@ def placement_priors(env) -> dict[str, tuple[float, float]]:
             continue
         x = float(np.mean([np.mean(r) for r in x_ranges])) + float(reference[0])
         y = float(np.mean([np.mean(r) for r in y_ranges])) + float(reference[1])
-        priors[str(name)] = (x, y)
+        priors[str(name).removesuffix("_sampler")] = (x, y)  # fixtures' samplers: "<name>_sampler"
+    problem = getattr(env, "parsed_problem", None) or {}
+    supports = {
+        str(fact[1]): str(fact[2])
+        for fact in problem.get("initial_state", ())
+        if len(fact) == 3 and str(fact[0]).lower() in ("on", "in") and str(fact[1]) not in priors
+    }
+    changed = True
+    while changed:  # along chains of objects standing on objects
+        changed = False
+        for name, support in supports.items():
+            if name in priors:
+                continue
+            # the support itself, or the fixture or object whose region it is ("<name>_<region>")
+            owner = support if support in priors else next(
+                (k for k in sorted(priors, key=len, reverse=True) if support.startswith(k + "_")),
+                None,
+            )
+            if owner is not None:
+                priors[name] = priors[owner]
+                changed = True
     return priors
 
 
@@ -154,6 +183,7 @@ def scene_object_categories(env) -> dict[str, str]:
 
 
 EDGE_PX = 2  # how deep into a mask its edge reaches, for depth_edge_m [pixels]
+SUPPORT_RING_PX = 3  # how far around a mask the surface it stands on is looked for [pixels]
 
 
 class LearnedSegmenter:
@@ -167,7 +197,8 @@ class LearnedSegmenter:
         weights: the weights file (default: the shipped one).
         priors: object name -> (x, y) of its BDDL placement region (`placement_priors`), to
             name same-looking objects; without, left to right.
-        device: torch device of the network.
+        device: torch device of the network; None: the GPU where there is one, as the policies
+            load (the masks differ only by float rounding).
         min_pixels: smaller components are noise.
         min_confidence: pixels whose top class probability is lower are no object.
         keep_fraction: without depth and pose, an object's components smaller than this
@@ -181,6 +212,11 @@ class LearnedSegmenter:
             the mask's inner pixels around them are dropped: edges that bleed onto the
             background behind an object (or an occluder before it) would pull the fit there.
             None: kept.
+        support_band_m: with depth and the camera's pose, a mask's pixels less than this high
+            above the surface its object stands on (the median height of the unlabelled pixels
+            around the mask that lie lower than the mask's median) are dropped: the mask's edges
+            bleed onto the table, and one such point beside a flat object (a plate) tilts and
+            shifts its whole minimum-volume fit. None: kept.
     """
 
     inputs = frozenset({"rgb", "depth"})
@@ -192,7 +228,7 @@ class LearnedSegmenter:
         *,
         weights: str | Path = DEFAULT_WEIGHTS,
         priors: Mapping[str, Sequence[float]] | None = None,
-        device: str = "cpu",
+        device: str | None = None,
         min_pixels: int = 10,
         min_confidence: float = 0.7,
         keep_fraction: float = 0.2,
@@ -200,10 +236,12 @@ class LearnedSegmenter:
         seed_fraction: float = 0.05,
         erode_px: int = 0,
         depth_edge_m: float | None = 0.03,
+        support_band_m: float | None = 0.003,
     ):
         import torch  # lazy: seconds to import
 
         self._torch = torch
+        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self._labels = tuple(objects)
         self._network, self.config = load_network(weights, device)
         self._device = device
@@ -220,6 +258,7 @@ class LearnedSegmenter:
             else None
         )
         self._depth_edge_m = None if depth_edge_m is None else float(depth_edge_m)
+        self._support_band_m = None if support_band_m is None else float(support_band_m)
         self._priors = {k: np.asarray(v, dtype=float)[:2] for k, v in (priors or {}).items()}
         self._names_of_class: dict[int, list[int]] = {}
         for index, name in enumerate(self._labels):
@@ -313,6 +352,8 @@ class LearnedSegmenter:
             label_image = np.where(chosen >= 0, chosen, label_image)
         if self._depth_edge_m is not None and depth is not None:
             label_image = self._trim_depth_edges(label_image, np.asarray(depth, dtype=np.float32))
+        if self._support_band_m is not None and depth is not None and camera_info is not None:
+            label_image = self._trim_support(label_image, np.asarray(depth), camera_info)
         if self._erosion is not None:  # boundary pixels are the least sure
             for label in np.unique(label_image[label_image >= 0]):
                 mask = (label_image == label).astype(np.uint8)
@@ -338,6 +379,30 @@ class LearnedSegmenter:
             label_image[edge & (off | ~finite)] = -1
         return label_image
 
+    def _trim_support(self, label_image: np.ndarray, depth: np.ndarray, camera_info):
+        """Each mask without its pixels within support_band_m above the surface it stands on
+        (see the class docstring); a mask that would lose half its pixels or more is kept whole
+        (its object lies on its side, or the surface is not what surrounds it)."""
+        valid = np.isfinite(depth) & (depth > camera_info.near) & (depth < camera_info.far)
+        v, u = np.nonzero(valid)
+        height = np.full(depth.shape, np.nan)
+        height[v, u] = camera_info.back_project(u, v, depth[v, u].astype(float))[:, 2]
+        ring_kernel = np.ones((2 * SUPPORT_RING_PX + 1,) * 2, np.uint8)
+        unlabelled = (label_image < 0) & valid
+        for label in np.unique(label_image[label_image >= 0]):
+            mask = label_image == label
+            inside = height[mask & valid]
+            ring = height[(cv2.dilate(mask.astype(np.uint8), ring_kernel) > 0) & unlabelled]
+            if len(inside) == 0 or len(ring) == 0:
+                continue
+            below = ring[ring < np.median(inside)]
+            if len(below) < 5:
+                continue  # nothing around it lower than itself: no surface seen
+            band = mask & valid & (height < np.median(below) + self._support_band_m)
+            if band.sum() < 0.5 * mask.sum():
+                label_image[band] = -1
+        return label_image
+
     def _positions(self, components, count, centroids, depth, camera_info):
         """Per component: its mean world position (True: metric) where it has valid depth,
         else its image centroid (False), for every component at once."""
@@ -357,11 +422,11 @@ class LearnedSegmenter:
 
     def _name_components(self, names, seeds, places, metric, areas) -> dict[int, int]:
         """component -> label index for a class's candidate components (`seeds`, largest
-        first): with positions and regions, minimum total cost, where the cost of naming a
-        component after an object is its distance (m) to the object's region, or, for an object
-        whose region lies outside the workspace (a parked obstacle) or that has none, a
-        preference for larger components (1 minus its area over the largest's); else left to
-        right, one component per object, largest first."""
+        first). With positions and regions: the minimum total cost, where naming a component
+        after an object costs its distance (m) from the object's region, or, for an object
+        without a region in the workspace (a parked obstacle, or none given), UNPLACED_COST plus
+        up to 0.1 for smaller components; objects left over get none. Without: left to right,
+        one component per object, largest first."""
         if metric:
             from scipy.optimize import linear_sum_assignment  # lazy: ~0.8 s
 
@@ -373,7 +438,7 @@ class LearnedSegmenter:
                     if prior is not None and np.linalg.norm(prior) < WORKSPACE_RADIUS:
                         cost[row, column] = np.linalg.norm(places[s][:2] - prior)
                     else:
-                        cost[row, column] = 1.0 - areas[s] / largest
+                        cost[row, column] = UNPLACED_COST + 0.1 * (1.0 - areas[s] / largest)
             rows, columns = linear_sum_assignment(cost)
             return {seeds[r]: names[c] for r, c in zip(rows, columns, strict=True)}
         seeds = seeds[: len(names)]
