@@ -162,15 +162,20 @@ def placement_priors(env) -> dict[str, tuple[float, float]]:
         for name, support in supports.items():
             if name in priors:
                 continue
-            # the support itself, or the fixture or object whose region it is ("<name>_<region>")
-            owner = support if support in priors else next(
-                (k for k in sorted(priors, key=len, reverse=True) if support.startswith(k + "_")),
-                None,
-            )
+            owner = _owner(support, priors)
             if owner is not None:
                 priors[name] = priors[owner]
                 changed = True
     return priors
+
+
+def _owner(support: str, placed) -> str | None:
+    """What `support` belongs to among the `placed` names: itself, or the fixture or object
+    whose region it is ("<name>_<region>", the longest such name), None if neither."""
+    if support in placed:
+        return support
+    owners = [name for name in placed if support.startswith(name + "_")]
+    return max(owners, key=len, default=None)
 
 
 def scene_object_categories(env) -> dict[str, str]:
