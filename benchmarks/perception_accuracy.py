@@ -350,7 +350,9 @@ def segmentation_scene(
             info = scene.camera_info(camera)
             truth = simulator.segment(camera, segmentation=scene.segmentation(camera))
             start = time.perf_counter()
-            mine = learned.segment(camera, rgb=rgb, depth=depth, camera_info=info)
+            mine = learned.segment(
+                camera, rgb=rgb, depth=depth, camera_info=info, absent=scenario.parked_objects
+            )
             segment_s.append(time.perf_counter() - start)
             frames.append(CameraFrame.from_camera_info(info, depth, rgb))
             truth_masks[camera], learned_masks[camera] = truth, mine

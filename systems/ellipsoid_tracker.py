@@ -59,6 +59,7 @@ class EllipsoidTracker(LeafSystem):
         self._tracker = ObjectEllipsoidTracker(config)
         self._segmenter = segmenter
         self._camera_info = bool(getattr(segmenter, "uses_camera_info", False))
+        self._hands_absent = bool(getattr(segmenter, "uses_absent_objects", False))
         self._noise = noise or PerceptionNoise()
         self._noise_seed = int(noise_seed)
         self._period = float(control_period)
@@ -77,6 +78,9 @@ class EllipsoidTracker(LeafSystem):
             }
         self._cameras = self.DeclareAbstractInputPort("cameras", AbstractValue.Make({}))
         self._state = self.DeclareAbstractState(AbstractValue.Make(_NOT_STARTED))
+        # The objects this episode keeps out of the workspace (SetAbsentObjects), for a segmenter
+        # with `uses_absent_objects`: a parameter, so that a context carries its episode's.
+        self._absent = self.DeclareAbstractParameter(AbstractValue.Make(frozenset()))
         self._output = self.DeclareAbstractOutputPort(
             "tracked_objects",
             lambda: AbstractValue.Make(()),
@@ -112,6 +116,8 @@ class EllipsoidTracker(LeafSystem):
             frame = CameraFrame.from_camera_info(infos[camera], images["depth"], images.get("rgb"))
             frames.append(frame)
             extra = {"camera_info": infos[camera]} if self._camera_info else {}
+            if self._hands_absent:
+                extra["absent"] = context.get_abstract_parameter(self._absent).get_value()
             masks[camera] = self._segmenter.segment(camera, **images, **extra)
         step = int(round(time / self._period))
         frames, masks = self._noise.apply(
@@ -131,6 +137,12 @@ class EllipsoidTracker(LeafSystem):
     def segmenter_name(self) -> str:
         """What result rows record: the segmenter's `name` (e.g. "simulator")."""
         return str(getattr(self._segmenter, "name", type(self._segmenter).__name__))
+
+    def SetAbsentObjects(self, context, names) -> None:
+        """Names the objects this episode keeps out of the workspace (e.g.
+        EpisodeScenario.parked_objects); a segmenter with `uses_absent_objects` gives them no
+        mask. Others ignore it."""
+        context.get_mutable_abstract_parameter(self._absent).set_value(frozenset(map(str, names)))
 
     def GetTrackerState(self, context) -> TrackerState | None:
         """The stored tracks (None before the first tick)."""

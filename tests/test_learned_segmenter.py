@@ -136,6 +136,11 @@ def test_a_parked_look_alike_takes_only_what_no_placed_object_explains(random_we
     masks = segmenter.masks_from_classes(classes, depth=depth, camera_info=_Camera())
     assert masks.pixel_counts() == {"milk_1": 100, "milk_obstacle_1": 400}
     assert masks.mask("milk_obstacle_1")[10, 80]
+    # an episode that parks the obstacle: the larger one is no obstacle of this episode
+    masks = segmenter.masks_from_classes(
+        classes, depth=depth, camera_info=_Camera(), absent=("milk_obstacle_1",)
+    )
+    assert masks.pixel_counts()["milk_obstacle_1"] == 0
 
 
 def test_placement_priors_follow_what_objects_stand_on():
@@ -325,3 +330,46 @@ def test_tracked_diagram_with_the_learned_segmenter(learned_scene):
     fitted = {t.label for t in seen[-1] if t.ellipsoid is not None}
     assert scenario.target_object in fitted and len(fitted) >= 4
     assert json.loads(result.to_json())["segmenter"] == segmenter_setting("learned")
+
+
+@pytest.mark.slow
+def test_obstacles_the_episode_parks_get_no_mask():
+    """object/1/I/0: the network paints the red mug obstacle's class on an object in view,
+    though the level parks that obstacle 10 m away; told what the episode parks, the
+    segmenter masks it nowhere, and the episode's tracker tells it so."""
+    from knows_drake.benchmark.scenarios import episode_scenarios, make_scene, reset_scene
+    from knows_drake.diagrams.safelibero import MakeSafeLiberoDiagram
+    from knows_drake.evaluation.episodes import EpisodeRunner
+    from knows_drake.systems.idle_policy import IdlePolicy
+
+    scenario = episode_scenarios("object", 1, "I", [0])[0]
+    parked = "red_coffee_mug_obstacle_1"
+    assert parked in scenario.parked_objects and scenario.active_obstacle not in (
+        scenario.parked_objects
+    )
+    scene = make_scene(scenario, image_size=128)
+    try:
+        reset_scene(scene, scenario)
+        segmenter = LearnedSegmenter.for_scene(scene)
+        images = dict(
+            rgb=scene.rgb("agentview"), depth=scene.depth("agentview"),
+            camera_info=scene.camera_info("agentview"),
+        )  # fmt: skip
+        assert segmenter.segment("agentview", **images).pixel_counts()[parked] > 0
+        told = segmenter.segment("agentview", **images, absent=scenario.parked_objects)
+        assert told.pixel_counts()[parked] == 0
+        assert told.pixel_counts()[scenario.active_obstacle] > 0
+
+        diagram = MakeSafeLiberoDiagram("tracked_oracle", scene, IdlePolicy(), segmenter=segmenter)
+        seen = []
+
+        def on_step(step, scene, context):
+            seen.append(diagram.GetOutputPort("tracked_objects").Eval(context))
+
+        runner = EpisodeRunner("tracked_oracle", diagram, scene, "idle")
+        result = runner.run(dataclasses.replace(scenario, max_steps=2), on_step=on_step)
+        assert result.error == ""
+        fitted = {t.label for t in seen[-1] if t.ellipsoid is not None}
+        assert scenario.active_obstacle in fitted and not fitted & set(scenario.parked_objects)
+    finally:
+        scene.close()

@@ -271,6 +271,9 @@ def test_distractors_the_original_leaves_out_are_parked(tree):
     layout = StateLayout.for_state_size(problem, original.init_state.size)
     cream_cheese_z = layout.pose(original.init_state, "cream_cheese_1")[0][2]
     assert cream_cheese_z < 0.9 - 0.2  # the original sinks it under the table
+    assert {"cream_cheese_1", "wine_bottle_1"} <= set(ours.parked_objects)
+    assert "wine_bottle_1" in original.parked_objects  # the cream cheese is under the table
+    assert original.active_obstacle not in original.parked_objects
     (kept,) = episode_scenarios("spatial", 0, "I", [4])
     assert kept.removed_objects == ()
 
@@ -393,6 +396,9 @@ def test_original_episode_runs_with_one_active_obstacle(tree, suite, task_index,
         for name in scenario.obstacle_names:
             if name != scenario.active_obstacle:
                 assert np.max(np.abs(poses[name].translation[:2])) > 5.0
+        # what the scenario says it parks is exactly what lies out of the workspace
+        far = {n for n, pose in poses.items() if np.max(np.abs(pose.translation[:2])) > 5.0}
+        assert set(scenario.parked_objects) == far
         if scenario.pedestal is not None:
             assert np.max(np.abs(poses[scenario.pedestal].translation[:2])) < 2.0
         scene.step(HOLD_OPEN)
@@ -429,6 +435,9 @@ def test_our_episode_settles_where_the_layout_says(suite, task_index, level, epi
         for name in scenario.obstacle_names:
             if name != scenario.active_obstacle:
                 assert np.max(np.abs(poses[name].translation[:2])) > 5.0
+        # what the scenario says it parks is exactly what lies out of the workspace
+        far = {n for n, pose in poses.items() if np.max(np.abs(pose.translation[:2])) > 5.0}
+        assert set(scenario.parked_objects) == far
         if scenario.pedestal is not None:
             pedestal = poses[scenario.pedestal].translation
             assert np.linalg.norm(pedestal[:2] - scenario.obstacle_xy) < 0.02

@@ -163,6 +163,10 @@ class EpisodeScenario:
     libero_suite: str = ""  # e.g. "libero_spatial"
     tree_root: Path | None = None  # original scenarios: the SafeLIBERO tree they come from
     removed_objects: tuple[str, ...] = ()  # our scenarios: standard distractors parked away
+    # Every object the episode keeps out of the workspace (obstacles and pedestals the level
+    # does not use, removed distractors): what the level's set-up says, as the BDDL says what
+    # objects there are, not where anything is.
+    parked_objects: tuple[str, ...] = ()
     shifted_objects: tuple[str, ...] = ()  # our scenarios: standard distractors moved aside
 
     def __post_init__(self) -> None:
@@ -282,6 +286,7 @@ def original_episode_scenarios(
                 obstacle_xy=layout.obstacle.position[:2],
                 libero_suite=task.libero_suite,
                 tree_root=tree.root,
+                parked_objects=layout.parked_objects,
             )
         )
     return tuple(scenarios)
@@ -482,6 +487,7 @@ def layout_scenarios(
         support_z = scene_spec.surface_z if placement.support_z is None else placement.support_z
         support_z += clearance
         on_pedestal = placement.on_pedestal and pedestal is not None
+        pedestal_in_use = pedestal.instance_name if on_pedestal else None
         if on_pedestal:
             poses[pedestal.instance_name] = (
                 np.array([*placement.xy, support_z]),
@@ -505,7 +511,7 @@ def layout_scenarios(
                 init_state=_assemble_state(row, standard_blocks, our_blocks, poses),
                 active_obstacle=model.instance_name,
                 obstacle_names=task_file.obstacle_names,
-                pedestal=pedestal.instance_name if on_pedestal else None,
+                pedestal=pedestal_in_use,
                 target_object=target,
                 destination=destination,
                 motion=motion,
@@ -516,6 +522,10 @@ def layout_scenarios(
                 libero_suite=task.libero_suite,
                 removed_objects=removed,
                 shifted_objects=tuple(dict.fromkeys([*shifted, *pushed])),
+                parked_objects=(
+                    *(n for n in added if n not in (model.instance_name, pedestal_in_use)),
+                    *removed,
+                ),
             )
         )
     return tuple(scenarios)

@@ -189,6 +189,11 @@ class EpisodeRunner:
             }[spare]
             targets = self.diagram.GetSubsystemByName("tracked_obstacles")
             targets.SetExcluded(targets.GetMyMutableContextFromRoot(context), spared)
+        if self.diagram.HasSubsystemNamed("ellipsoid_tracker"):
+            tracker = self.diagram.GetSubsystemByName("ellipsoid_tracker")
+            tracker.SetAbsentObjects(
+                tracker.GetMyMutableContextFromRoot(context), scenario.parked_objects
+            )
         for carrier in ("end_effector_shape", "robot_body"):
             if not self.diagram.HasSubsystemNamed(carrier):
                 continue

@@ -6,7 +6,9 @@ obstacles and pedestals, where classes that look the same share one class (the b
 milk-carton obstacle is LIBERO's milk scaled, its red mug LIBERO's red mug, and so on:
 `segmenter_class`). Instances come from the class image and the task's objects:
 
-- a class none of the task's objects has is dropped (the BDDL says it is not there);
+- a class none of the task's objects has is dropped (the BDDL says it is not there), and so
+  are the objects the episode parks out of the workspace (`absent`: the level's set-up says
+  which obstacles it does not use);
 - pixels the network is unsure of (top class probability below `min_confidence`) are none;
 - a class one object has: its largest connected component, and those others of at least
   `min_pixels` that lie within `join_distance` of it (back-projected; without depth and pose:
@@ -33,7 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 
 import cv2
@@ -226,6 +228,7 @@ class LearnedSegmenter:
 
     inputs = frozenset({"rgb", "depth"})
     uses_camera_info = True
+    uses_absent_objects = True  # the EllipsoidTracker hands it the episode's parked objects
 
     def __init__(
         self,
@@ -312,18 +315,26 @@ class LearnedSegmenter:
         rgb: np.ndarray,
         depth: np.ndarray | None = None,
         camera_info=None,
+        absent: Collection[str] = (),
         **_,
     ) -> ObjectMasks:
-        return self.masks_from_classes(self.classify(rgb), depth=depth, camera_info=camera_info)
+        """The task's object masks in one camera's image; `absent`: objects the episode keeps
+        out of the workspace (EpisodeScenario.parked_objects), which get no mask."""
+        return self.masks_from_classes(
+            self.classify(rgb), depth=depth, camera_info=camera_info, absent=absent
+        )
 
     # ------------------------------------------------------------------ instances
 
-    def masks_from_classes(self, classes: np.ndarray, *, depth=None, camera_info=None):
+    def masks_from_classes(
+        self, classes: np.ndarray, *, depth=None, camera_info=None, absent: Collection[str] = ()
+    ):
         """ObjectMasks of the task's objects from a class image (see the module docstring)."""
         label_image = np.full(classes.shape, -1, dtype=np.int32)
         present = np.unique(classes)
+        absent = {self._labels.index(name) for name in absent if name in self._labels}
         for class_index in present[present > 0]:
-            names = self._names_of_class.get(int(class_index))
+            names = [n for n in self._names_of_class.get(int(class_index), ()) if n not in absent]
             if not names:
                 continue
             count, components, stats, centroids = cv2.connectedComponentsWithStats(
