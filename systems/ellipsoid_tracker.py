@@ -38,6 +38,8 @@ class EllipsoidTracker(LeafSystem):
     Timing as in knows_drake.systems: tracked_objects at t_k comes from the images at t_k and the
     tracks of t_{k-1}.
     State: the tracker's immutable TrackerState (None until the first tick: the t = 0 fit).
+    Parameter: the objects the episode parks out of the workspace (SetAbsentObjects), handed
+    to a segmenter with `uses_absent_objects` (the learned one masks none of them).
     `noise` corrupts what the tracker reads, reproducibly: step k uses the generator seeded by
     (noise_seed, k).
     """
