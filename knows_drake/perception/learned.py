@@ -331,6 +331,11 @@ class LearnedSegmenter:
     ):
         """ObjectMasks of the task's objects from a class image (see the module docstring)."""
         label_image = np.full(classes.shape, -1, dtype=np.int32)
+        # Every pixel's world point, once per image (NaN without depth): naming and the support
+        # band both read it.
+        world = None
+        if depth is not None and camera_info is not None:
+            world = _world_points(np.asarray(depth), camera_info)
         present = np.unique(classes)
         absent = {self._labels.index(name) for name in absent if name in self._labels}
         for class_index in present[present > 0]:
@@ -346,7 +351,7 @@ class LearnedSegmenter:
             if not order:
                 continue
             lookup = np.full(count, -1, dtype=np.int32)  # component -> label index
-            places, metric = self._positions(components, count, centroids, depth, camera_info)
+            places, metric = self._positions(components, count, centroids, world)
             if len(names) == 1 and not metric:
                 keep = [c for c in order if areas[c] >= self._keep_fraction * areas[order[0]]]
                 lookup[keep] = names[0]
@@ -368,8 +373,8 @@ class LearnedSegmenter:
             label_image = np.where(chosen >= 0, chosen, label_image)
         if self._depth_edge_m is not None and depth is not None:
             label_image = self._trim_depth_edges(label_image, np.asarray(depth, dtype=np.float32))
-        if self._support_band_m is not None and depth is not None and camera_info is not None:
-            label_image = self._trim_support(label_image, np.asarray(depth), camera_info)
+        if self._support_band_m is not None and world is not None:
+            label_image = self._trim_support(label_image, world[..., 2])
         if self._erosion is not None:  # boundary pixels are the least sure
             for label in np.unique(label_image[label_image >= 0]):
                 mask = (label_image == label).astype(np.uint8)
@@ -395,14 +400,12 @@ class LearnedSegmenter:
             label_image[edge & (off | ~finite)] = -1
         return label_image
 
-    def _trim_support(self, label_image: np.ndarray, depth: np.ndarray, camera_info):
+    def _trim_support(self, label_image: np.ndarray, height: np.ndarray) -> np.ndarray:
         """Each mask without its pixels within support_band_m above the surface it stands on
         (see the class docstring); a mask that would lose half its pixels or more is kept whole
-        (its object lies on its side, or the surface is not what surrounds it)."""
-        valid = np.isfinite(depth) & (depth > camera_info.near) & (depth < camera_info.far)
-        v, u = np.nonzero(valid)
-        height = np.full(depth.shape, np.nan)
-        height[v, u] = camera_info.back_project(u, v, depth[v, u].astype(float))[:, 2]
+        (its object lies on its side, or the surface is not what surrounds it). `height`: each
+        pixel's world z, NaN where it has no depth."""
+        valid = np.isfinite(height)
         ring_kernel = np.ones((2 * SUPPORT_RING_PX + 1,) * 2, np.uint8)
         unlabelled = (label_image < 0) & valid
         for label in np.unique(label_image[label_image >= 0]):
@@ -419,16 +422,15 @@ class LearnedSegmenter:
                 label_image[band] = -1
         return label_image
 
-    def _positions(self, components, count, centroids, depth, camera_info):
+    def _positions(self, components, count, centroids, world):
         """Per component: its mean world position (True: metric) where it has valid depth,
-        else its image centroid (False), for every component at once."""
-        if depth is not None and camera_info is not None:
-            depth = np.asarray(depth)
+        else its image centroid (False), for every component at once. `world`: each pixel's
+        world point (NaN where it has no depth), or None."""
+        if world is not None:
             v, u = np.nonzero(components > 0)
-            z = depth[v, u].astype(float)
-            valid = np.isfinite(z) & (z > camera_info.near) & (z < camera_info.far)
-            ids = components[v[valid], u[valid]]
-            points = camera_info.back_project(u[valid], v[valid], z[valid])
+            points = world[v, u]
+            valid = np.isfinite(points[:, 0])
+            ids, points = components[v[valid], u[valid]], points[valid]
             counts = np.bincount(ids, minlength=count)
             if np.all(counts[1:] > 0):
                 sums = np.stack([np.bincount(ids, points[:, k], count) for k in range(3)], 1)
@@ -460,6 +462,15 @@ class LearnedSegmenter:
         seeds = seeds[: len(names)]
         ranked = sorted(seeds, key=lambda s: places[s][0])
         return {s: n for s, n in zip(ranked, names, strict=False)}
+
+
+def _world_points(depth: np.ndarray, camera_info) -> np.ndarray:
+    """(H, W, 3) world point of each pixel of a depth image, NaN where its depth is not valid."""
+    valid = np.isfinite(depth) & (depth > camera_info.near) & (depth < camera_info.far)
+    v, u = np.nonzero(valid)
+    world = np.full((*depth.shape, 3), np.nan)
+    world[v, u] = camera_info.back_project(u, v, depth[v, u].astype(float))
+    return world
 
 
 def learned_segmenter_name(weights: str | Path = DEFAULT_WEIGHTS) -> str:
